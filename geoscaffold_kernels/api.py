@@ -1,0 +1,68 @@
+"""The public selection API: ``select`` and ``keep_count``."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from . import ops  # noqa: F401  (registers torch.ops.geoscaffold.select)
+from .presets import RANDOM_METHODS
+from .validation import check_finite_attention, check_ratio, check_select_args, sync_checks_allowed
+
+
+def keep_count(tokens_per_view: int, ratio: float) -> int:
+    """Tokens kept per view at pruning ratio ``ratio`` in [0, 1): ``max(1, floor(T * (1 - ratio) + 1e-9))``.
+
+    For T = 256: 0.8 -> 51, 0.85 -> 38, 0.875 -> 32, 0.9 -> 25.
+    """
+    if not isinstance(tokens_per_view, int) or isinstance(tokens_per_view, bool) or tokens_per_view < 1:
+        raise ValueError(f"tokens_per_view must be a positive int, got {tokens_per_view!r}")
+    ratio = check_ratio(ratio)
+    return max(1, math.floor(tokens_per_view * (1.0 - ratio) + 1e-9))
+
+
+def select(
+    attn: torch.Tensor,
+    *,
+    keep: int,
+    grid: tuple[int, int],
+    num_views: int = 1,
+    method: str = "geoscaffold",
+    regions: tuple[int, int] = (4, 4),
+    rho: float = 0.2,
+    query_mask: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+    check_finite: bool = True,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """Pick ``keep`` visual tokens per view (SPEC.md).
+
+    attn: [B, H, Tq, V*T] per-head or [B, Tq, V*T] head-averaged text-query -> visual-token attention
+        (float32/bfloat16/float16, any strides); view v owns columns [v*T, (v+1)*T), T = grid[0]*grid[1].
+    keep: tokens kept per view, 1 <= keep <= T (see ``keep_count``).
+    grid: (h, w) patch grid of every view, row-major.
+    method: one of ``METHODS``; regions: (nr, nc) split of the grid; rho: fraction of queries kept.
+    query_mask: [B, Tq] bool, True for valid text queries (default: all valid).
+    generator: RNG of the random presets ("random", "stratified_random"), on attn's device.
+    check_finite: raise on NaN/Inf attention (one host sync; skipped automatically under
+        ``torch.compile`` and CUDA-graph capture, where non-finite entries read as 0).
+    backend: "auto" (fused Triton kernel on CUDA, PyTorch path elsewhere), "triton" (the kernel; on CPU
+        tensors needs ``TRITON_INTERPRET=1``) or "torch" (the vectorized PyTorch path).
+
+    Returns [B, V*keep] int64: per sample, view 0's kept indices ascending, then view 1's, ... .
+    """
+    (h, w), (nr, nc) = check_select_args(
+        attn, keep=keep, grid=grid, num_views=num_views, method=method, regions=regions, rho=rho,
+        query_mask=query_mask, generator=generator, backend=backend,
+    )
+    if check_finite and sync_checks_allowed(attn):
+        check_finite_attention(attn)
+    random_keys = None
+    if method in RANDOM_METHODS:
+        random_keys = torch.rand(
+            attn.shape[0], num_views, h * w, generator=generator, device=attn.device, dtype=torch.float32
+        )
+    return torch.ops.geoscaffold.select(
+        attn, query_mask, random_keys, keep, h, w, num_views, method, nr, nc, float(rho), backend
+    )

@@ -1,0 +1,272 @@
+"""Fused Triton kernel of every deterministic preset: one launch per ``select`` call.
+
+Grid ``(B*V, S)``. Program ``(p, c)`` (``p = b*V + v``) first streams query chunk ``c`` of view ``v``:
+head average, per-query variance (semantic presets) or per-token partial sums (FastV), written to small
+workspaces. It then bumps the view's arrival counter; the program that arrives last for ``p`` (so
+exactly one per view, whatever the scheduling) finishes the view: top-m query selection by radix
+threshold, token scores from the selected rows (re-read, mostly from L2), region weights, the whole
+allocation of SPEC step 3, intra-region picks by lookup in the precomputed order tables, and the
+sorted compaction into the output. It resets its counter to 0, so the counter buffer is reusable by
+the next launch and by CUDA-graph replays without a memset.
+
+Pointers / arguments:
+  attn_ptr            attention [B, H, Tq, V*T] (any float dtype, any strides; 3-D input has stride_h 0, H 1)
+  stride_b/h/q/t      its strides in elements
+  mask_ptr            query mask [B, Tq] as uint8 (read only when HAS_MASK), strides stride_mb, stride_mq
+  tables_ptr          int32 [7, T] layout tables: region, center_rank, corner_rank, local, capacity of the
+                      token's region, seed local index of the token's region, global center-FPS rank
+  qkeep_ptr           int32 [Tq + 1]: m(n), queries kept out of n valid
+  nu_ptr              float32 [B*V, Tq] variance workspace (semantic presets)
+  part_ptr            float32 [B*V, S, T] FastV partial column sums
+  score_ptr           float32 [B*V, T] token-score scratch (region_semantic)
+  rank_ptr            int32 [B*V, T] rank scratch (region_semantic)
+  counter_ptr         int32 [>= B*V], zero between launches
+  out_ptr             int64 [B, V*keep] output
+  H, Tq, T, V, keep, M, S, QC   sizes; QC queries per chunk (a multiple of BLOCK_Q)
+Constexprs: METHOD (preset id, see ``presets.METHODS``), HAS_MASK, BLOCK_T >= T, BLOCK_Q (query rows
+per tile), BLOCK_TQ >= Tq, BLOCK_M >= M, CHUNK (tokens per rank tile of region_semantic).
+"""
+
+from __future__ import annotations
+
+import triton
+import triton.language as tl
+
+# preset ids: positions in presets.METHODS (checked by the launcher)
+GEOSCAFFOLD: tl.constexpr = 0
+FASTV: tl.constexpr = 1
+STRIDE: tl.constexpr = 3
+GLOBAL_FPS: tl.constexpr = 4
+REGION_SEMANTIC: tl.constexpr = 6
+REGION_STRIDE: tl.constexpr = 7
+REGION_STRIDE_CENTER: tl.constexpr = 8
+REGION_FPS_CORNER: tl.constexpr = 9
+
+
+@triton.jit
+def _finite_or_zero(x):
+    return tl.where((x == x) & (tl.abs(x) < float("inf")), x, 0.0)
+
+
+@triton.jit
+def _order_key(x, valid):
+    """Monotone map float32 -> int64 in [1, 2^32] (0 for invalid entries), so radix select can count."""
+    bits = (x + 0.0).to(tl.int32, bitcast=True)  # + 0.0 folds -0.0 onto +0.0, as float compares do
+    u = bits.to(tl.int64) & 0xFFFFFFFF
+    ordered = tl.where(bits < 0, 0xFFFFFFFF - u, u + 0x80000000)
+    return tl.where(valid, ordered + 1, 0)
+
+
+@triton.jit
+def _kth_largest_key(key, k):
+    """Largest threshold ``thr`` with ``count(key >= thr) >= k`` (= the k-th largest key), bit by bit."""
+    prefix = tl.zeros((), dtype=tl.int64)
+    for i in range(33):
+        cand = prefix | (tl.full((), 1, tl.int64) << (32 - i))
+        count = tl.sum((key >= cand).to(tl.int32), axis=0)
+        prefix = tl.where(count >= k, cand, prefix)
+    return prefix
+
+
+@triton.jit
+def _rank_descending(key, valid, BLOCK: tl.constexpr):
+    """Rank of each entry by ``key`` descending among valid entries, ties to the lower index."""
+    idx = tl.arange(0, BLOCK)
+    ahead = (key[None, :] > key[:, None]) | ((key[None, :] == key[:, None]) & (idx[None, :] < idx[:, None]))
+    return tl.sum((ahead & valid[None, :]).to(tl.int32), axis=1)
+
+
+@triton.jit
+def _proportional_split(w, cap, budget, open_, BLOCK_M: tl.constexpr):
+    """``allocation.proportional_split`` for one view: floor of shares, then largest fractional parts."""
+    wo = tl.where(open_, w, 0.0)
+    total = tl.sum(wo, axis=0)
+    use_w = (total > 0) & (total < float("inf"))
+    x = wo / tl.where(use_w, total, 1.0) * budget.to(tl.float32)
+    floor_w = tl.floor(x)
+    frac_w = x - floor_w
+    capo = tl.where(open_, cap, 0)
+    cap_total = tl.maximum(tl.sum(capo, axis=0), 1)
+    floor_c = (capo * budget) // cap_total
+    frac_c = ((capo * budget) % cap_total).to(tl.float32)
+    base = tl.where(use_w, floor_w.to(tl.int32), floor_c)
+    frac = tl.where(open_, tl.where(use_w, frac_w, frac_c), -1.0)
+    missing = tl.maximum(budget - tl.sum(base, axis=0), 0)
+    # closed and padding regions sit at -1, behind every open one, so all entries may be compared
+    rank = _rank_descending(frac, frac == frac, BLOCK_M)
+    return base + ((rank < missing) & open_).to(tl.int32)
+
+
+@triton.jit
+def _linspace_hit(local, cap, count):
+    """Is ``local`` one of ``floor(i * cap / count)``, ``i < count``? (see torch_path._linspace_hit)"""
+    i = (local * count + cap - 1) // cap
+    return (count > 0) & (i < count) & ((i * cap) // tl.maximum(count, 1) == local)
+
+
+@triton.jit
+def geoscaffold_select_kernel(
+    attn_ptr, stride_b, stride_h, stride_q, stride_t,
+    mask_ptr, stride_mb, stride_mq,
+    tables_ptr, qkeep_ptr, nu_ptr, part_ptr, score_ptr, rank_ptr, counter_ptr, out_ptr,
+    H, Tq, T, V, keep, M, S, QC,
+    METHOD: tl.constexpr, HAS_MASK: tl.constexpr,
+    BLOCK_T: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_TQ: tl.constexpr, BLOCK_M: tl.constexpr,
+    CHUNK: tl.constexpr,
+):
+    pid = tl.program_id(0)
+    chunk = tl.program_id(1)
+    b = pid // V
+    v = pid % V
+    SEMANTIC: tl.constexpr = (
+        (METHOD == GEOSCAFFOLD) | (METHOD == REGION_SEMANTIC) | (METHOD == REGION_STRIDE)
+        | (METHOD == REGION_STRIDE_CENTER) | (METHOD == REGION_FPS_CORNER)
+    )
+    READS_ATTN: tl.constexpr = SEMANTIC | (METHOD == FASTV)
+
+    t = tl.arange(0, BLOCK_T)
+    t_ok = t < T
+    attn_view = attn_ptr + b.to(tl.int64) * stride_b + (v * T + t).to(tl.int64) * stride_t
+
+    # ---- phase 1: this program's query chunk --------------------------------------------------------
+    if READS_ATTN:
+        q_lo = chunk * QC
+        q_hi = tl.minimum(q_lo + QC, Tq)
+        col_sum = tl.zeros((BLOCK_T,), dtype=tl.float32)
+        for q0 in range(q_lo, q_hi, BLOCK_Q):
+            q = q0 + tl.arange(0, BLOCK_Q)
+            q_ok = q < q_hi
+            ptrs = attn_view[None, :] + q.to(tl.int64)[:, None] * stride_q
+            ld = q_ok[:, None] & t_ok[None, :]
+            acc = tl.zeros((BLOCK_Q, BLOCK_T), dtype=tl.float32)
+            for h in range(H):
+                acc += tl.load(ptrs + h * stride_h, mask=ld, other=0.0).to(tl.float32)
+            a = tl.where(ld, _finite_or_zero(acc / H), 0.0)
+            if SEMANTIC:
+                mean = tl.sum(a, axis=1) / T
+                dev = tl.where(ld, a - mean[:, None], 0.0)
+                var = tl.sum(dev * dev, axis=1) / T
+                tl.store(nu_ptr + pid.to(tl.int64) * Tq + q, var, mask=q_ok)
+            else:
+                if HAS_MASK:
+                    q_valid = tl.load(mask_ptr + b * stride_mb + q * stride_mq, mask=q_ok, other=0) != 0
+                else:
+                    q_valid = q_ok
+                col_sum += tl.sum(tl.where(q_valid[:, None], a, 0.0), axis=0)
+        if METHOD == FASTV:
+            tl.store(part_ptr + (pid.to(tl.int64) * S + chunk) * T + t, col_sum, mask=t_ok)
+        # every thread's workspace stores precede the arrival (acq_rel atomic after a CTA barrier)
+        tl.debug_barrier()
+        arrived = tl.atomic_add(counter_ptr + pid, 1, sem="acq_rel")
+        is_last = arrived == S - 1
+    else:
+        is_last = chunk == 0
+
+    # ---- phase 2: the last program of the view finishes it ----------------------------------------
+    if is_last:
+        if READS_ATTN:
+            tl.atomic_xchg(counter_ptr + pid, 0, sem="acq_rel")
+            tl.debug_barrier()
+            qq = tl.arange(0, BLOCK_TQ)
+            if HAS_MASK:
+                q_valid_all = tl.load(mask_ptr + b * stride_mb + qq * stride_mq, mask=qq < Tq, other=0) != 0
+            else:
+                q_valid_all = qq < Tq
+            n_valid = tl.sum(q_valid_all.to(tl.int32), axis=0)
+
+        if SEMANTIC:
+            m = tl.load(qkeep_ptr + n_valid)
+            nu = tl.load(nu_ptr + pid.to(tl.int64) * Tq + qq, mask=qq < Tq, other=0.0, cache_modifier=".cg")
+            key = _order_key(nu, q_valid_all)
+            thr = _kth_largest_key(key, m)
+            ties_needed = m - tl.sum((key > thr).to(tl.int32), axis=0)
+            ties_seen = tl.zeros((), dtype=tl.int32)
+            total = tl.zeros((BLOCK_T,), dtype=tl.float32)
+            for q0 in range(0, Tq, BLOCK_Q):
+                q = q0 + tl.arange(0, BLOCK_Q)
+                q_ok = q < Tq
+                if HAS_MASK:
+                    q_valid = tl.load(mask_ptr + b * stride_mb + q * stride_mq, mask=q_ok, other=0) != 0
+                else:
+                    q_valid = q_ok
+                nu_q = tl.load(nu_ptr + pid.to(tl.int64) * Tq + q, mask=q_ok, other=0.0, cache_modifier=".cg")
+                key_q = _order_key(nu_q, q_valid)
+                tie = (key_q == thr) & q_valid
+                tie_rank = ties_seen + tl.cumsum(tie.to(tl.int32), axis=0) - 1
+                chosen = ((key_q > thr) & q_valid) | (tie & (tie_rank < ties_needed))
+                ties_seen += tl.sum(tie.to(tl.int32), axis=0)
+                ptrs = attn_view[None, :] + q.to(tl.int64)[:, None] * stride_q
+                ld = chosen[:, None] & t_ok[None, :]
+                acc = tl.zeros((BLOCK_Q, BLOCK_T), dtype=tl.float32)
+                for h in range(H):
+                    acc += tl.load(ptrs + h * stride_h, mask=ld, other=0.0).to(tl.float32)
+                total += tl.sum(tl.where(ld, _finite_or_zero(acc / H), 0.0), axis=0)
+            score = tl.where(t_ok, _finite_or_zero(total / m.to(tl.float32)), 0.0)
+
+        if METHOD == FASTV:
+            total = tl.zeros((BLOCK_T,), dtype=tl.float32)
+            for c in range(0, S):
+                total += tl.load(part_ptr + (pid.to(tl.int64) * S + c) * T + t, mask=t_ok, other=0.0,
+                                 cache_modifier=".cg")
+            score = tl.where(t_ok, _finite_or_zero(total / tl.maximum(n_valid, 1).to(tl.float32)), 0.0)
+            key_t = _order_key(score, t_ok)
+            thr = _kth_largest_key(key_t, keep)
+            ties_needed = keep - tl.sum((key_t > thr).to(tl.int32), axis=0)
+            tie = key_t == thr
+            keep_mask = (key_t > thr) | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
+        elif METHOD == STRIDE:
+            keep_mask = t_ok & _linspace_hit(t, T, keep)
+        elif METHOD == GLOBAL_FPS:
+            rank_g = tl.load(tables_ptr + 6 * T + t, mask=t_ok, other=2147483647)
+            keep_mask = t_ok & (rank_g < keep)
+        else:
+            # ---- regions: weights, allocation (SPEC step 3), per-token budget ----
+            region = tl.load(tables_ptr + t, mask=t_ok, other=-1)
+            r = tl.arange(0, BLOCK_M)
+            r_ok = r < M
+            member = region[None, :] == r[:, None]  # [BLOCK_M, BLOCK_T]
+            cap = tl.sum(member.to(tl.int32), axis=1)
+            w = tl.sum(tl.where(member, score[None, :], 0.0), axis=1)
+            w = tl.where((w == w) & (w > 0) & (w < float("inf")), w, 0.0)
+            if keep < M:
+                n = (r_ok & (_rank_descending(tl.where(r_ok, w, -1.0), r_ok, BLOCK_M) < keep)).to(tl.int32)
+            else:
+                n = tl.where(r_ok, 1 + _proportional_split(w, cap, keep - M, r_ok, BLOCK_M), 0)
+                for _ in range(M):
+                    excess = tl.sum(tl.maximum(n - cap, 0), axis=0)
+                    n = tl.minimum(n, cap)
+                    n += _proportional_split(w, cap, excess, r_ok & (n < cap), BLOCK_M)
+            per_token = tl.sum(tl.where(member, n[:, None], 0), axis=0)  # [BLOCK_T]
+            if METHOD == GEOSCAFFOLD:
+                keep_mask = t_ok & (tl.load(tables_ptr + T + t, mask=t_ok, other=0) < per_token)
+            elif METHOD == REGION_FPS_CORNER:
+                keep_mask = t_ok & (tl.load(tables_ptr + 2 * T + t, mask=t_ok, other=0) < per_token)
+            elif METHOD == REGION_SEMANTIC:
+                # rank of each token inside its region by score (ties: lower token), CHUNK rows at a time
+                base = pid.to(tl.int64) * T
+                tl.store(score_ptr + base + t, score, mask=t_ok)
+                tl.debug_barrier()
+                for i0 in range(0, T, CHUNK):
+                    i = i0 + tl.arange(0, CHUNK)
+                    i_ok = i < T
+                    s_i = tl.load(score_ptr + base + i, mask=i_ok, other=0.0, cache_modifier=".cg")
+                    reg_i = tl.load(tables_ptr + i, mask=i_ok, other=-2)
+                    ahead = (region[None, :] == reg_i[:, None]) & (
+                        (score[None, :] > s_i[:, None]) | ((score[None, :] == s_i[:, None]) & (t[None, :] < i[:, None]))
+                    )
+                    tl.store(rank_ptr + base + i, tl.sum(ahead.to(tl.int32), axis=1), mask=i_ok)
+                tl.debug_barrier()
+                rank_s = tl.load(rank_ptr + base + t, mask=t_ok, other=0, cache_modifier=".cg")
+                keep_mask = t_ok & (rank_s < per_token)
+            else:
+                local = tl.load(tables_ptr + 3 * T + t, mask=t_ok, other=0)
+                cap_t = tl.load(tables_ptr + 4 * T + t, mask=t_ok, other=1)
+                if METHOD == REGION_STRIDE_CENTER:
+                    seed = tl.load(tables_ptr + 5 * T + t, mask=t_ok, other=0)
+                    local = (local - seed + cap_t) % cap_t
+                keep_mask = t_ok & _linspace_hit(local, cap_t, per_token)
+
+        # ---- sorted compaction: the k-th kept token (ascending) goes to slot k ----
+        slot = tl.cumsum(keep_mask.to(tl.int32), axis=0) - 1
+        dest = out_ptr + b.to(tl.int64) * V * keep + v * keep + slot
+        tl.store(dest, (v * T + t).to(tl.int64), mask=keep_mask & (slot < keep))

@@ -1,0 +1,157 @@
+"""Launcher of the fused selection kernel: tables, workspaces, grid and block sizes.
+
+Imported lazily (it imports triton). ``TRITON_INTERPRET=1`` must be set before this module is first
+imported for the kernel to run on CPU tensors in Triton's interpreter.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+import triton
+
+from .kernels.select_kernel import geoscaffold_select_kernel
+from .layout import query_keep_table, view_layout
+from .presets import KERNEL_METHODS, METHODS, REGION_METHODS, SEMANTIC_ALLOCATION, method_id
+
+# Kernel limits: token and region vectors live in registers of one program.
+MAX_TOKENS = 1024  # grids up to 32x32
+MAX_REGIONS = 64
+MAX_QUERIES = 4096
+
+_TABLE_ROWS = ("region", "center_rank", "corner_rank", "local", "capacity", "seed_local", "global_rank")
+
+
+def kernel_supports(*, grid: tuple[int, int], regions: tuple[int, int], num_queries: int, method: str) -> bool:
+    """Whether the fused kernel handles this configuration (else "auto" uses the PyTorch path)."""
+    M = regions[0] * regions[1] if method in REGION_METHODS else 1
+    return (
+        method in KERNEL_METHODS
+        and grid[0] * grid[1] <= MAX_TOKENS
+        and M <= MAX_REGIONS
+        and num_queries <= MAX_QUERIES
+    )
+
+
+@functools.cache
+def _tables_cpu(grid: tuple[int, int], regions: tuple[int, int]) -> torch.Tensor:
+    """int32 [7, T] per-token layout tables in the order the kernel reads them (``_TABLE_ROWS``)."""
+    layout = view_layout(grid, regions)
+    per_region_as_token = {"capacity": layout.capacity, "seed_local": layout.seed_local}
+    rows = []
+    for name in _TABLE_ROWS:
+        if name in per_region_as_token:
+            rows.append(per_region_as_token[name][layout.region])
+        else:
+            rows.append(getattr(layout, name))
+    return torch.stack(rows).to(torch.int32).contiguous()
+
+
+_device_cache: dict[tuple, torch.Tensor] = {}
+
+
+def _on_device(key: tuple, make, device: torch.device) -> torch.Tensor:
+    """Copy a host table to ``device`` once (warm up before CUDA-graph capture: no copies during it)."""
+    full_key = key + (device,)
+    cached = _device_cache.get(full_key)
+    if cached is None:
+        cached = make().to(device)
+        _device_cache[full_key] = cached
+    return cached
+
+
+_counters: dict[tuple[torch.device, int], torch.Tensor] = {}
+
+
+def _arrival_counters(device: torch.device, size: int) -> torch.Tensor:
+    """Zeroed int32 counters, one per (sample, view); the kernel leaves them zeroed again.
+
+    One buffer per (device, stream), so launches on different streams never share counters. Grown
+    (and zeroed) outside the hot path; size it by warming up before CUDA-graph capture.
+    """
+    stream = torch.cuda.current_stream(device).cuda_stream if device.type == "cuda" else 0
+    key = (device, stream)
+    buf = _counters.get(key)
+    if buf is None or buf.numel() < size:
+        buf = torch.zeros(max(size, 1024), dtype=torch.int32, device=device)
+        _counters[key] = buf
+    return buf
+
+
+@functools.cache
+def _multiprocessors(device: torch.device) -> int:
+    if device.type == "cuda":
+        return torch.cuda.get_device_properties(device).multi_processor_count
+    return 4  # interpreter: still split queries over a few programs so CI exercises the arrival logic
+
+
+def _launch_shape(T: int, Tq: int, programs: int, device: torch.device) -> tuple[int, int, int]:
+    """(BLOCK_Q, queries per chunk QC, chunks S): enough programs to fill the chip, tiles of ~8K elements."""
+    block_t = triton.next_power_of_2(T)
+    block_q = max(1, min(8192 // block_t, triton.next_power_of_2(Tq)))
+    want_chunks = max(1, -(-4 * _multiprocessors(device) // programs))
+    qc = max(block_q, -(-triton.cdiv(Tq, want_chunks) // block_q) * block_q)
+    return block_q, qc, triton.cdiv(Tq, qc)
+
+
+def select_triton(
+    attn: torch.Tensor,
+    query_mask: torch.Tensor | None,
+    *,
+    keep: int,
+    grid: tuple[int, int],
+    num_views: int,
+    method: str,
+    regions: tuple[int, int],
+    rho: float,
+) -> torch.Tensor:
+    """Run the fused kernel. attn: [B, H, Tq, V*T] or [B, Tq, V*T]; query_mask: [B, Tq] bool or None.
+
+    Returns [B, V*keep] int64 (contract of ``api.select``).
+    """
+    if not kernel_supports(grid=grid, regions=regions, num_queries=attn.shape[-2], method=method):
+        raise ValueError(
+            f"the Triton kernel supports grids up to {MAX_TOKENS} tokens, {MAX_REGIONS} regions, "
+            f"{MAX_QUERIES} queries and the presets {', '.join(KERNEL_METHODS)}; got grid={grid}, "
+            f"regions={regions}, Tq={attn.shape[-2]}, method={method!r}"
+        )
+    assert METHODS[0] == "geoscaffold" and method_id("region_fps_corner") == 9  # ids mirrored in the kernel
+    device = attn.device
+    if attn.dim() == 3:
+        B, Tq, _ = attn.shape
+        H, strides = 1, (attn.stride(0), 0, attn.stride(1), attn.stride(2))
+    else:
+        B, H, Tq, _ = attn.shape
+        strides = attn.stride()
+    V = num_views
+    T = grid[0] * grid[1]
+    region_split = regions if method in REGION_METHODS else (1, 1)
+    M = region_split[0] * region_split[1]
+    tables = _on_device(("tables", grid, region_split), lambda: _tables_cpu(grid, region_split), device)
+    qkeep = _on_device(("qkeep", rho, Tq), lambda: query_keep_table(rho, Tq).to(torch.int32), device)
+    reads_attn = method in SEMANTIC_ALLOCATION or method == "fastv"
+    block_q, qc, S = _launch_shape(T, Tq, B * V, device) if reads_attn else (1, Tq, 1)
+    f32 = dict(dtype=torch.float32, device=device)
+    dummy = torch.empty(1, **f32)
+    nu = torch.empty(B * V * Tq, **f32) if method in SEMANTIC_ALLOCATION else dummy
+    part = torch.empty(B * V * S * T, **f32) if method == "fastv" else dummy
+    scores = torch.empty(B * V * T, **f32) if method == "region_semantic" else dummy
+    ranks = torch.empty(B * V * T, dtype=torch.int32, device=device) if method == "region_semantic" else dummy
+    counters = _arrival_counters(device, B * V)
+    out = torch.empty(B, V * keep, dtype=torch.long, device=device)
+    if query_mask is not None:
+        mask = query_mask.view(torch.uint8)
+        mask_strides = mask.stride()
+    else:
+        mask, mask_strides = dummy, (0, 0)
+    geoscaffold_select_kernel[(B * V, S)](
+        attn, *strides, mask, *mask_strides,
+        tables, qkeep, nu, part, scores, ranks, counters, out,
+        H, Tq, T, V, keep, M, S, qc,
+        METHOD=method_id(method), HAS_MASK=query_mask is not None,
+        BLOCK_T=triton.next_power_of_2(T), BLOCK_Q=block_q, BLOCK_TQ=triton.next_power_of_2(Tq),
+        BLOCK_M=max(2, triton.next_power_of_2(M)), CHUNK=max(1, min(64, 8192 // triton.next_power_of_2(T))),
+        num_warps=4,
+    )
+    return out

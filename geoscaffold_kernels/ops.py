@@ -1,0 +1,84 @@
+"""``torch.ops.geoscaffold.select``: the custom-op registration (schema, device kernels, fake).
+
+The configuration is flattened into plain ints/floats/strings so the schema never changes. The op is
+opaque to ``torch.compile`` (no graph break around it) and its fake implementation gives the static
+output shape ``[B, num_views*keep]`` from the arguments alone.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .presets import KERNEL_METHODS
+from .torch_path import select_torch
+from .validation import triton_interpreter_enabled
+
+
+def _run(
+    attn: torch.Tensor,
+    query_mask: torch.Tensor | None,
+    random_keys: torch.Tensor | None,
+    keep: int,
+    grid_h: int,
+    grid_w: int,
+    num_views: int,
+    method: str,
+    regions_h: int,
+    regions_w: int,
+    rho: float,
+    backend: str,
+) -> torch.Tensor:
+    on_cuda = attn.device.type == "cuda"
+    use_kernel = method in KERNEL_METHODS and (
+        backend == "triton" or (backend == "auto" and on_cuda)
+    )
+    if use_kernel and (on_cuda or triton_interpreter_enabled()):
+        from .launch import kernel_supports, select_triton  # lazy: the torch path needs no triton
+
+        supported = kernel_supports(
+            grid=(grid_h, grid_w), regions=(regions_h, regions_w), num_queries=attn.shape[-2], method=method
+        )
+        if backend == "auto" and not supported:
+            return select_torch(
+                attn, query_mask, random_keys, keep=keep, grid=(grid_h, grid_w), num_views=num_views,
+                method=method, regions=(regions_h, regions_w), rho=rho,
+            )
+        return select_triton(
+            attn, query_mask, keep=keep, grid=(grid_h, grid_w), num_views=num_views, method=method,
+            regions=(regions_h, regions_w), rho=rho,
+        )
+    return select_torch(
+        attn, query_mask, random_keys, keep=keep, grid=(grid_h, grid_w), num_views=num_views, method=method,
+        regions=(regions_h, regions_w), rho=rho,
+    )
+
+
+@torch.library.custom_op("geoscaffold::select", mutates_args=())
+def select_op(
+    attn: torch.Tensor,
+    query_mask: torch.Tensor | None,
+    random_keys: torch.Tensor | None,
+    keep: int,
+    grid_h: int,
+    grid_w: int,
+    num_views: int,
+    method: str,
+    regions_h: int,
+    regions_w: int,
+    rho: float,
+    backend: str,
+) -> torch.Tensor:
+    """Kept visual-token indices [B, num_views*keep] int64. Arguments as in ``geoscaffold_kernels.select``.
+
+    Any device: CUDA tensors run the fused Triton kernel for deterministic presets (``backend`` "auto" or
+    "triton"), everything else the vectorized PyTorch path; "triton" on CPU runs the kernel in
+    Triton's interpreter when ``TRITON_INTERPRET=1``.
+    """
+    return _run(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h,
+                regions_w, rho, backend)
+
+
+@select_op.register_fake
+def _select_fake(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h,
+                 regions_w, rho, backend):
+    return attn.new_empty((attn.shape[0], num_views * keep), dtype=torch.long)

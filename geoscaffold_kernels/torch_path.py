@@ -1,0 +1,169 @@
+"""Vectorized PyTorch implementation of every preset (CPU and any other device).
+
+No host sync, no Python loop over tokens or regions at call time (the only loop is the fixed
+``M``-round capacity redistribution in ``allocation.allocate``), output shape from the arguments alone.
+Arguments are assumed validated by ``geoscaffold_kernels.api``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .allocation import allocate
+from .layout import ViewLayout, query_keep_table_on, view_layout_on
+from .presets import REGION_METHODS, SEMANTIC_ALLOCATION
+
+
+def head_average(attn: torch.Tensor, num_views: int) -> torch.Tensor:
+    """attn: [B, H, Tq, V*T] or [B, Tq, V*T] -> A: [B, V, Tq, T] float32 (float64 stays float64).
+
+    Non-finite entries read as 0 (SPEC change notes), so garbage input still yields valid indices.
+    """
+    dtype = torch.float64 if attn.dtype == torch.float64 else torch.float32
+    a = attn.to(dtype)
+    if a.dim() == 4:
+        a = a.mean(1)
+    a = torch.where(torch.isfinite(a), a, torch.zeros((), dtype=dtype, device=a.device))
+    B, Tq, VT = a.shape
+    return a.reshape(B, Tq, num_views, VT // num_views).permute(0, 2, 1, 3)
+
+
+def _finite_or_zero(x: torch.Tensor) -> torch.Tensor:
+    return torch.where(torch.isfinite(x), x, torch.zeros((), dtype=x.dtype, device=x.device))
+
+
+def semantic_scores(a: torch.Tensor, query_mask: torch.Tensor, rho: float) -> torch.Tensor:
+    """SPEC step 1. a: [B, V, Tq, T]; query_mask: [B, Tq] bool -> s: [B, V, T].
+
+    Per (sample, view): the ``m(n)`` valid queries of largest population variance (ties: lower query),
+    then the mean of their rows. No valid query gives s = 0.
+    """
+    mean = a.mean(-1, keepdim=True)
+    variance = ((a - mean) ** 2).mean(-1)  # [B, V, Tq]
+    valid = query_mask.unsqueeze(1).expand_as(variance)
+    key = torch.where(valid, variance, torch.full_like(variance, float("-inf")))
+    order = torch.sort(key, dim=-1, descending=True, stable=True).indices
+    rank = torch.empty_like(order).scatter_(
+        -1, order, torch.arange(order.shape[-1], device=a.device).expand_as(order)
+    )
+    table = query_keep_table_on(rho, query_mask.shape[1], a.device)
+    m = table[query_mask.sum(-1)]  # [B]
+    chosen = (rank < m[:, None, None]) & valid
+    total = torch.matmul(chosen.to(a.dtype).unsqueeze(-2), a).squeeze(-2)  # [B, V, T]
+    return _finite_or_zero(total / m[:, None, None].to(a.dtype))
+
+
+def all_query_scores(a: torch.Tensor, query_mask: torch.Tensor) -> torch.Tensor:
+    """FastV's ``s'``: mean over all valid queries. a: [B, V, Tq, T] -> [B, V, T] (0 without queries)."""
+    weight = query_mask.to(a.dtype)[:, None, None, :]  # [B, 1, 1, Tq]
+    total = torch.matmul(weight, a).squeeze(-2)
+    n = query_mask.sum(-1).clamp(min=1).to(a.dtype)[:, None, None]
+    return _finite_or_zero(total / n)
+
+
+def region_weights(scores: torch.Tensor, layout: ViewLayout) -> torch.Tensor:
+    """scores: [B, V, T] -> w: [B, V, M], summed in a fixed order (no atomics, deterministic)."""
+    padded = torch.cat([scores, scores.new_zeros(scores.shape[:-1] + (1,))], dim=-1)
+    return padded[..., layout.members].sum(-1)
+
+
+def rank_within_region(key: torch.Tensor, layout: ViewLayout) -> torch.Tensor:
+    """Rank of each token inside its region by ``key`` descending, ties to the lower token.
+
+    key: [B, V, T] -> [B, V, T] int64.
+    """
+    by_key = torch.sort(key, dim=-1, descending=True, stable=True).indices
+    by_region = torch.sort(layout.region[by_key], dim=-1, stable=True).indices
+    order = by_key.gather(-1, by_region)  # tokens grouped by region, best first
+    T = key.shape[-1]
+    region_start = torch.cumsum(layout.capacity, 0) - layout.capacity
+    position = torch.arange(T, device=key.device)
+    rank_sorted = position - region_start[layout.region[order]]
+    return torch.empty_like(order).scatter_(-1, order, rank_sorted)
+
+
+def _linspace_hit(local: torch.Tensor, capacity: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+    """Is local index ``j`` one of ``floor(i * c / n)``, ``i < n``? All int64, broadcast together.
+
+    The map ``i -> floor(i*c/n)`` is injective for ``n <= c``, so ``j`` is hit iff its only candidate
+    ``i = ceil(j*n/c)`` maps back onto it.
+    """
+    i = (local * count + capacity - 1) // capacity
+    return (count > 0) & (i < count) & ((i * capacity) // count.clamp(min=1) == local)
+
+
+def _valid_queries(a: torch.Tensor, query_mask: torch.Tensor | None) -> torch.Tensor:
+    """query_mask, or all-True [B, Tq] when absent."""
+    if query_mask is not None:
+        return query_mask
+    return torch.ones(a.shape[0], a.shape[2], dtype=torch.bool, device=a.device)
+
+
+def _compact(mask: torch.Tensor, keep: int) -> torch.Tensor:
+    """mask: [B, V, T] bool with ``keep`` True per view -> their token ids ascending: [B, V, keep]."""
+    T = mask.shape[-1]
+    token = torch.arange(T, device=mask.device)
+    key = torch.where(mask, token, token + T)
+    return torch.sort(key, dim=-1).values[..., :keep]
+
+
+def select_torch(
+    attn: torch.Tensor,
+    query_mask: torch.Tensor | None,
+    random_keys: torch.Tensor | None,
+    *,
+    keep: int,
+    grid: tuple[int, int],
+    num_views: int,
+    method: str,
+    regions: tuple[int, int],
+    rho: float,
+) -> torch.Tensor:
+    """The PyTorch path of ``select`` (see ``api.select`` for the contract).
+
+    attn: [B, H, Tq, V*T] or [B, Tq, V*T]; query_mask: [B, Tq] bool or None;
+    random_keys: [B, V, T] float in [0, 1) for random presets (smallest keys win), else None.
+    Returns [B, V*keep] int64.
+    """
+    device = attn.device
+    B = attn.shape[0]
+    V = num_views
+    T = grid[0] * grid[1]
+    if method == "stride":
+        token = (torch.arange(keep, device=device) * T) // keep
+        picked = token.expand(B, V, keep)
+    elif method == "random":
+        picked = torch.sort(torch.sort(random_keys, dim=-1, stable=True).indices[..., :keep], dim=-1).values
+    else:
+        layout = view_layout_on(grid, regions if method in REGION_METHODS else (1, 1), device)
+        if method == "global_fps":
+            mask = (layout.global_rank < keep).expand(B, V, T)
+        elif method == "fastv":
+            a = head_average(attn, V)
+            mask = rank_within_region(all_query_scores(a, _valid_queries(a, query_mask)), layout) < keep
+        else:
+            if method in SEMANTIC_ALLOCATION:
+                a = head_average(attn, V)
+                scores = semantic_scores(a, _valid_queries(a, query_mask), rho)
+                weights = region_weights(scores, layout)
+            else:  # stratified_random: uniform allocation, i.e. capacities as weights
+                weights = torch.zeros(B, V, layout.num_regions, device=device)
+            n = allocate(weights, layout.capacity, keep, uniform=method not in SEMANTIC_ALLOCATION)  # [B, V, M]
+            per_token = n[..., layout.region]  # [B, V, T]
+            if method == "geoscaffold":
+                mask = layout.center_rank < per_token
+            elif method == "region_fps_corner":
+                mask = layout.corner_rank < per_token
+            elif method == "region_semantic":
+                mask = rank_within_region(scores, layout) < per_token
+            elif method == "stratified_random":
+                mask = rank_within_region(-random_keys, layout) < per_token
+            else:
+                local = layout.local
+                cap = layout.capacity[layout.region]
+                if method == "region_stride_center":
+                    local = (local - layout.seed_local[layout.region]) % cap
+                mask = _linspace_hit(local, cap, per_token)
+        picked = _compact(mask, keep)
+    offset = (torch.arange(V, device=device) * T)[None, :, None]
+    return (picked + offset).reshape(B, V * keep)
