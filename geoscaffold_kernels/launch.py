@@ -7,6 +7,7 @@ imported for the kernel to run on CPU tensors in Triton's interpreter.
 from __future__ import annotations
 
 import functools
+import os
 
 import torch
 import triton
@@ -19,6 +20,9 @@ from .presets import KERNEL_METHODS, METHODS, REGION_METHODS, SEMANTIC_ALLOCATIO
 MAX_TOKENS = 1024  # grids up to 32x32
 MAX_REGIONS = 64
 MAX_QUERIES = 4096
+
+# GEOSCAFFOLD_NUM_WARPS: warps per program of the fused kernel (default 4); a tuning knob for benchmarks.
+NUM_WARPS = int(os.environ.get("GEOSCAFFOLD_NUM_WARPS", "4"))
 
 _TABLE_ROWS = ("region", "center_rank", "corner_rank", "local", "capacity", "seed_local", "global_rank")
 
@@ -86,13 +90,17 @@ def _multiprocessors(device: torch.device) -> int:
     return 4  # interpreter: still split queries over a few programs so CI exercises the arrival logic
 
 
-def _launch_shape(T: int, Tq: int, programs: int, device: torch.device) -> tuple[int, int, int]:
-    """(BLOCK_Q, queries per chunk QC, chunks S): enough programs to fill the chip, tiles of ~8K elements."""
+TILE_ELEMENTS = 8192  # elements per [BLOCK_H, BLOCK_Q, BLOCK_T] load: enough bytes in flight, no spills
+
+
+def _launch_shape(H: int, T: int, Tq: int, programs: int, device: torch.device) -> tuple[int, int, int, int]:
+    """(BLOCK_H, BLOCK_Q, queries per chunk QC, chunks S): ~4 programs per SM, tiles of ~8K elements."""
     block_t = triton.next_power_of_2(T)
-    block_q = max(1, min(8192 // block_t, triton.next_power_of_2(Tq)))
+    block_h = max(1, min(triton.next_power_of_2(H), TILE_ELEMENTS // block_t))
+    block_q = max(1, min(TILE_ELEMENTS // (block_t * block_h), triton.next_power_of_2(Tq)))
     want_chunks = max(1, -(-4 * _multiprocessors(device) // programs))
     qc = max(block_q, -(-triton.cdiv(Tq, want_chunks) // block_q) * block_q)
-    return block_q, qc, triton.cdiv(Tq, qc)
+    return block_h, block_q, qc, triton.cdiv(Tq, qc)
 
 
 def select_triton(
@@ -105,9 +113,11 @@ def select_triton(
     method: str,
     regions: tuple[int, int],
     rho: float,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Run the fused kernel. attn: [B, H, Tq, V*T] or [B, Tq, V*T]; query_mask: [B, Tq] bool or None.
 
+    out: optional preallocated [B, V*keep] int64 buffer (tests poison it to prove every slot is written).
     Returns [B, V*keep] int64 (contract of ``api.select``).
     """
     if not kernel_supports(grid=grid, regions=regions, num_queries=attn.shape[-2], method=method):
@@ -131,15 +141,19 @@ def select_triton(
     tables = _on_device(("tables", grid, region_split), lambda: _tables_cpu(grid, region_split), device)
     qkeep = _on_device(("qkeep", rho, Tq), lambda: query_keep_table(rho, Tq).to(torch.int32), device)
     reads_attn = method in SEMANTIC_ALLOCATION or method == "fastv"
-    block_q, qc, S = _launch_shape(T, Tq, B * V, device) if reads_attn else (1, Tq, 1)
+    block_h, block_q, qc, S = _launch_shape(H, T, Tq, B * V, device) if reads_attn else (1, 1, Tq, 1)
     f32 = dict(dtype=torch.float32, device=device)
     dummy = torch.empty(1, **f32)
-    nu = torch.empty(B * V * Tq, **f32) if method in SEMANTIC_ALLOCATION else dummy
+    semantic = method in SEMANTIC_ALLOCATION
+    nu = torch.empty(B * V * Tq, **f32) if semantic else dummy
+    chosen = torch.empty(B * V * Tq, dtype=torch.int32, device=device) if semantic else dummy
+    rows = torch.empty(B * V * Tq * T, **f32) if semantic else dummy
     part = torch.empty(B * V * S * T, **f32) if method == "fastv" else dummy
     scores = torch.empty(B * V * T, **f32) if method == "region_semantic" else dummy
     ranks = torch.empty(B * V * T, dtype=torch.int32, device=device) if method == "region_semantic" else dummy
     counters = _arrival_counters(device, B * V)
-    out = torch.empty(B, V * keep, dtype=torch.long, device=device)
+    if out is None:
+        out = torch.empty(B, V * keep, dtype=torch.long, device=device)
     if query_mask is not None:
         mask = query_mask.view(torch.uint8)
         mask_strides = mask.stride()
@@ -147,11 +161,13 @@ def select_triton(
         mask, mask_strides = dummy, (0, 0)
     geoscaffold_select_kernel[(B * V, S)](
         attn, *strides, mask, *mask_strides,
-        tables, qkeep, nu, part, scores, ranks, counters, out,
+        tables, qkeep, nu, chosen, rows, part, scores, ranks, counters, out,
         H, Tq, T, V, keep, M, S, qc,
         METHOD=method_id(method), HAS_MASK=query_mask is not None,
-        BLOCK_T=triton.next_power_of_2(T), BLOCK_Q=block_q, BLOCK_TQ=triton.next_power_of_2(Tq),
-        BLOCK_M=max(2, triton.next_power_of_2(M)), CHUNK=max(1, min(64, 8192 // triton.next_power_of_2(T))),
-        num_warps=4,
+        BLOCK_T=triton.next_power_of_2(T), BLOCK_H=block_h, BLOCK_Q=block_q,
+        BLOCK_TQ=triton.next_power_of_2(Tq), BLOCK_M=max(2, triton.next_power_of_2(M)),
+        BLOCK_SEL=max(1, min(triton.next_power_of_2(Tq), TILE_ELEMENTS // triton.next_power_of_2(T))),
+        CHUNK=max(1, min(64, TILE_ELEMENTS // triton.next_power_of_2(T))),
+        num_warps=NUM_WARPS,
     )
     return out

@@ -1,10 +1,11 @@
 """Fused Triton kernel of every deterministic preset: one launch per ``select`` call.
 
 Grid ``(B*V, S)``. Program ``(p, c)`` (``p = b*V + v``) first streams query chunk ``c`` of view ``v``:
-head average, per-query variance (semantic presets) or per-token partial sums (FastV), written to small
-workspaces. It then bumps the view's arrival counter; the program that arrives last for ``p`` (so
-exactly one per view, whatever the scheduling) finishes the view: top-m query selection by radix
-threshold, token scores from the selected rows (re-read, mostly from L2), region weights, the whole
+head average, per-query variance and the head-averaged rows (semantic presets) or per-token partial sums
+(FastV), written to workspaces. It then bumps the view's arrival counter; the program that arrives last
+for ``p`` (so exactly one per view, whatever the scheduling) finishes the view: top-m query selection by
+radix threshold, token scores from the selected head-averaged rows (a gather of m rows, mostly from L2,
+instead of re-reading m*H rows of attention), region weights, the whole
 allocation of SPEC step 3, intra-region picks by lookup in the precomputed order tables, and the
 sorted compaction into the output. It resets its counter to 0, so the counter buffer is reusable by
 the next launch and by CUDA-graph replays without a memset.
@@ -17,14 +18,17 @@ Pointers / arguments:
                       token's region, seed local index of the token's region, global center-FPS rank
   qkeep_ptr           int32 [Tq + 1]: m(n), queries kept out of n valid
   nu_ptr              float32 [B*V, Tq] variance workspace (semantic presets)
+  sel_ptr             int32 [B*V, Tq] ids of the chosen queries, compacted (semantic presets)
+  a_ptr               float32 [B*V, Tq, T] head-averaged rows (semantic presets)
   part_ptr            float32 [B*V, S, T] FastV partial column sums
   score_ptr           float32 [B*V, T] token-score scratch (region_semantic)
   rank_ptr            int32 [B*V, T] rank scratch (region_semantic)
   counter_ptr         int32 [>= B*V], zero between launches
   out_ptr             int64 [B, V*keep] output
   H, Tq, T, V, keep, M, S, QC   sizes; QC queries per chunk (a multiple of BLOCK_Q)
-Constexprs: METHOD (preset id, see ``presets.METHODS``), HAS_MASK, BLOCK_T >= T, BLOCK_Q (query rows
-per tile), BLOCK_TQ >= Tq, BLOCK_M >= M, CHUNK (tokens per rank tile of region_semantic).
+Constexprs: METHOD (preset id, see ``presets.METHODS``), HAS_MASK, BLOCK_T >= T, BLOCK_H (heads per
+tile), BLOCK_Q (query rows per tile), BLOCK_TQ >= Tq, BLOCK_M >= M, BLOCK_SEL (chosen rows per gather
+tile), CHUNK (tokens per rank tile of region_semantic).
 """
 
 from __future__ import annotations
@@ -108,11 +112,11 @@ def _linspace_hit(local, cap, count):
 def geoscaffold_select_kernel(
     attn_ptr, stride_b, stride_h, stride_q, stride_t,
     mask_ptr, stride_mb, stride_mq,
-    tables_ptr, qkeep_ptr, nu_ptr, part_ptr, score_ptr, rank_ptr, counter_ptr, out_ptr,
+    tables_ptr, qkeep_ptr, nu_ptr, sel_ptr, a_ptr, part_ptr, score_ptr, rank_ptr, counter_ptr, out_ptr,
     H, Tq, T, V, keep, M, S, QC,
     METHOD: tl.constexpr, HAS_MASK: tl.constexpr,
-    BLOCK_T: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_TQ: tl.constexpr, BLOCK_M: tl.constexpr,
-    CHUNK: tl.constexpr,
+    BLOCK_T: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_TQ: tl.constexpr,
+    BLOCK_M: tl.constexpr, BLOCK_SEL: tl.constexpr, CHUNK: tl.constexpr,
 ):
     pid = tl.program_id(0)
     chunk = tl.program_id(1)
@@ -132,21 +136,28 @@ def geoscaffold_select_kernel(
     if READS_ATTN:
         q_lo = chunk * QC
         q_hi = tl.minimum(q_lo + QC, Tq)
+        hh = tl.arange(0, BLOCK_H)
         col_sum = tl.zeros((BLOCK_T,), dtype=tl.float32)
         for q0 in range(q_lo, q_hi, BLOCK_Q):
             q = q0 + tl.arange(0, BLOCK_Q)
             q_ok = q < q_hi
-            ptrs = attn_view[None, :] + q.to(tl.int64)[:, None] * stride_q
             ld = q_ok[:, None] & t_ok[None, :]
+            # [BLOCK_H, BLOCK_Q, BLOCK_T] tiles: every head of the rows is in flight at once
+            ptrs = (attn_view[None, None, :] + (q.to(tl.int64) * stride_q)[None, :, None]
+                    + (hh.to(tl.int64) * stride_h)[:, None, None])
             acc = tl.zeros((BLOCK_Q, BLOCK_T), dtype=tl.float32)
-            for h in range(H):
-                acc += tl.load(ptrs + h * stride_h, mask=ld, other=0.0).to(tl.float32)
+            for h0 in range(0, H, BLOCK_H):
+                ld3 = ((h0 + hh) < H)[:, None, None] & ld[None, :, :]
+                tile = tl.load(ptrs + h0 * stride_h, mask=ld3, other=0.0).to(tl.float32)
+                acc += tl.sum(tile, axis=0)
             a = tl.where(ld, _finite_or_zero(acc / H), 0.0)
             if SEMANTIC:
                 mean = tl.sum(a, axis=1) / T
                 dev = tl.where(ld, a - mean[:, None], 0.0)
                 var = tl.sum(dev * dev, axis=1) / T
-                tl.store(nu_ptr + pid.to(tl.int64) * Tq + q, var, mask=q_ok)
+                row = pid.to(tl.int64) * Tq + q
+                tl.store(nu_ptr + row, var, mask=q_ok)
+                tl.store(a_ptr + row[:, None] * T + t[None, :], a, mask=ld)
             else:
                 if HAS_MASK:
                     q_valid = tl.load(mask_ptr + b * stride_mb + q * stride_mq, mask=q_ok, other=0) != 0
@@ -176,31 +187,27 @@ def geoscaffold_select_kernel(
 
         if SEMANTIC:
             m = tl.load(qkeep_ptr + n_valid)
-            nu = tl.load(nu_ptr + pid.to(tl.int64) * Tq + qq, mask=qq < Tq, other=0.0, cache_modifier=".cg")
+            row0 = pid.to(tl.int64) * Tq
+            nu = tl.load(nu_ptr + row0 + qq, mask=qq < Tq, other=0.0, cache_modifier=".cg")
             key = _order_key(nu, q_valid_all)
             thr = _kth_largest_key(key, m)
+            tie = (key == thr) & q_valid_all  # invalid queries sit at key 0: never ties, even when n = 0
             ties_needed = m - tl.sum((key > thr).to(tl.int32), axis=0)
-            ties_seen = tl.zeros((), dtype=tl.int32)
+            chosen = (key > thr) | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
+            # list the chosen queries compactly (reusing the variance slots), then gather their A rows
+            slot = tl.cumsum(chosen.to(tl.int32), axis=0) - 1
+            tl.debug_barrier()
+            tl.store(sel_ptr + row0 + slot, qq, mask=chosen)
+            tl.debug_barrier()
+            n_chosen = tl.sum(chosen.to(tl.int32), axis=0)  # m, or 0 without valid queries
             total = tl.zeros((BLOCK_T,), dtype=tl.float32)
-            for q0 in range(0, Tq, BLOCK_Q):
-                q = q0 + tl.arange(0, BLOCK_Q)
-                q_ok = q < Tq
-                if HAS_MASK:
-                    q_valid = tl.load(mask_ptr + b * stride_mb + q * stride_mq, mask=q_ok, other=0) != 0
-                else:
-                    q_valid = q_ok
-                nu_q = tl.load(nu_ptr + pid.to(tl.int64) * Tq + q, mask=q_ok, other=0.0, cache_modifier=".cg")
-                key_q = _order_key(nu_q, q_valid)
-                tie = (key_q == thr) & q_valid
-                tie_rank = ties_seen + tl.cumsum(tie.to(tl.int32), axis=0) - 1
-                chosen = ((key_q > thr) & q_valid) | (tie & (tie_rank < ties_needed))
-                ties_seen += tl.sum(tie.to(tl.int32), axis=0)
-                ptrs = attn_view[None, :] + q.to(tl.int64)[:, None] * stride_q
-                ld = chosen[:, None] & t_ok[None, :]
-                acc = tl.zeros((BLOCK_Q, BLOCK_T), dtype=tl.float32)
-                for h in range(H):
-                    acc += tl.load(ptrs + h * stride_h, mask=ld, other=0.0).to(tl.float32)
-                total += tl.sum(tl.where(ld, _finite_or_zero(acc / H), 0.0), axis=0)
+            for k0 in range(0, n_chosen, BLOCK_SEL):
+                k = k0 + tl.arange(0, BLOCK_SEL)
+                rows = tl.load(sel_ptr + row0 + k, mask=k < n_chosen, other=0, cache_modifier=".cg")
+                ld = (k < n_chosen)[:, None] & t_ok[None, :]
+                a = tl.load(a_ptr + (row0 + rows)[:, None] * T + t[None, :], mask=ld, other=0.0,
+                            cache_modifier=".cg")
+                total += tl.sum(a, axis=0)
             score = tl.where(t_ok, _finite_or_zero(total / m.to(tl.float32)), 0.0)
 
         if METHOD == FASTV:
@@ -212,7 +219,7 @@ def geoscaffold_select_kernel(
             key_t = _order_key(score, t_ok)
             thr = _kth_largest_key(key_t, keep)
             ties_needed = keep - tl.sum((key_t > thr).to(tl.int32), axis=0)
-            tie = key_t == thr
+            tie = (key_t == thr) & t_ok
             keep_mask = (key_t > thr) | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
         elif METHOD == STRIDE:
             keep_mask = t_ok & _linspace_hit(t, T, keep)
@@ -232,10 +239,14 @@ def geoscaffold_select_kernel(
                 n = (r_ok & (_rank_descending(tl.where(r_ok, w, -1.0), r_ok, BLOCK_M) < keep)).to(tl.int32)
             else:
                 n = tl.where(r_ok, 1 + _proportional_split(w, cap, keep - M, r_ok, BLOCK_M), 0)
-                for _ in range(M):
-                    excess = tl.sum(tl.maximum(n - cap, 0), axis=0)
+                excess = tl.sum(tl.maximum(n - cap, 0), axis=0)
+                rounds = 0
+                # each round closes every clipped region: at most M rounds, usually none
+                while (excess > 0) & (rounds < M):
                     n = tl.minimum(n, cap)
                     n += _proportional_split(w, cap, excess, r_ok & (n < cap), BLOCK_M)
+                    excess = tl.sum(tl.maximum(n - cap, 0), axis=0)
+                    rounds += 1
             per_token = tl.sum(tl.where(member, n[:, None], 0), axis=0)  # [BLOCK_T]
             if METHOD == GEOSCAFFOLD:
                 keep_mask = t_ok & (tl.load(tables_ptr + T + t, mask=t_ok, other=0) < per_token)

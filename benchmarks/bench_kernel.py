@@ -1,0 +1,118 @@
+"""Selection latency on a GPU: fused Triton kernel vs the PyTorch path vs FastV in plain torch vs the oracle.
+
+    python benchmarks/bench_kernel.py --out benchmarks/results
+
+Medians of ``triton.testing.do_bench`` (plain launches) and ``do_bench_cudagraph`` (graph replays), bf16
+attention ``[B, 8, Tq, V*T]``, keep = 20% of each view. GB/s counts the attention bytes read once, against
+a measured device-to-device copy (bytes read + written). Writes ``kernel_<card>.json`` (the generic
+results form read by ``geoscaffold_kernels.results_table``) and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import pathlib
+import sys
+import time
+
+import torch
+import triton
+from triton.testing import do_bench, do_bench_cudagraph
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+import reference  # noqa: E402
+from geoscaffold_kernels import keep_count, select  # noqa: E402
+
+SHAPES = [  # (B, V, Tq, grid)
+    (1, 3, 200, (16, 16)), (1, 2, 48, (16, 16)), (1, 3, 200, (24, 24)),
+    (8, 3, 200, (16, 16)), (8, 2, 48, (24, 24)),
+    (64, 3, 200, (16, 16)), (64, 2, 48, (16, 16)), (64, 3, 200, (24, 24)),
+]
+H = 8
+
+
+def fastv_torch(attn: torch.Tensor, keep: int, V: int) -> torch.Tensor:
+    """FastV selection as the paper's baseline does it: mean, topk, sort."""
+    B, _, _, VT = attn.shape
+    scores = attn.float().mean(dim=(1, 2)).reshape(B, V, VT // V)
+    top = scores.topk(keep, dim=-1).indices.sort(dim=-1).values
+    return (top + (torch.arange(V, device=attn.device) * (VT // V))[:, None]).reshape(B, V * keep)
+
+
+def copy_bandwidth() -> float:
+    src = torch.empty(1 << 28, dtype=torch.float32, device="cuda")  # 1 GiB
+    dst = torch.empty_like(src)
+    ms = do_bench(lambda: dst.copy_(src), warmup=50, rep=300, return_mode="median")
+    return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="benchmarks/results")
+    parser.add_argument("--quick", action="store_true", help="fewer shapes and repetitions")
+    args = parser.parse_args()
+    if not torch.cuda.is_available():
+        raise SystemExit("bench_kernel.py needs a CUDA GPU")
+    card = torch.cuda.get_device_name()
+    copy_gbs = copy_bandwidth()
+    print(f"{card}: device-to-device copy {copy_gbs:.0f} GB/s (read + write)", flush=True)
+    rows = []
+    shapes = SHAPES[:3] if args.quick else SHAPES
+    for B, V, Tq, grid in shapes:
+        T = grid[0] * grid[1]
+        keep = keep_count(T, 0.8)
+        g = torch.Generator(device="cuda").manual_seed(0)
+        attn = torch.randn(B, H, Tq, V * T, device="cuda", generator=g).softmax(-1).to(torch.bfloat16)
+        qmask = torch.ones(B, Tq, dtype=torch.bool, device="cuda")
+        qmask[:, Tq * 3 // 4:] = False  # padded prompts
+        kw = dict(keep=keep, grid=grid, num_views=V, query_mask=qmask, check_finite=False)
+        fused = lambda: select(attn, backend="triton", **kw)  # noqa: E731
+        torch_path = lambda: select(attn, backend="torch", **kw)  # noqa: E731
+        fastv = lambda: fastv_torch(attn, keep, V)  # noqa: E731
+        assert torch.equal(fused(), torch_path()), "kernel and PyTorch path disagree"
+        t = {}
+        t["fused"] = do_bench(fused, warmup=25, rep=200, return_mode="median")
+        t["fused_graph"] = do_bench_cudagraph(fused, rep=200, return_mode="median")
+        t["torch_path"] = do_bench(torch_path, warmup=5, rep=100, return_mode="median")
+        t["fastv_torch"] = do_bench(fastv, warmup=25, rep=200, return_mode="median")
+        t["fastv_graph"] = do_bench_cudagraph(fastv, rep=200, return_mode="median")
+        if B == 1 and Tq == 200 and grid == (16, 16):
+            cpu_attn, cpu_mask = attn.cpu(), qmask.cpu()
+            start = time.perf_counter()
+            reference.select(cpu_attn, query_mask=cpu_mask, keep=keep, grid=grid, num_views=V)
+            t["oracle_cpu"] = (time.perf_counter() - start) * 1e3
+        gbs = attn.numel() * attn.element_size() / (t["fused"] * 1e-3) / 1e9
+        row = dict(B=B, V=V, Tq=Tq, grid=f"{grid[0]}x{grid[1]}", keep=keep,
+                   **{k: round(v * 1e3, 2) for k, v in t.items()},  # microseconds
+                   fused_GBps=round(gbs, 1), copy_frac=round(gbs / copy_gbs, 3),
+                   speedup_vs_torch_path=round(t["torch_path"] / t["fused_graph"], 1))
+        rows.append(row)
+        print(row, flush=True)
+    columns = ["B", "V", "Tq", "grid", "keep", "fused", "fused_graph", "torch_path", "fastv_torch",
+               "fastv_graph", "oracle_cpu", "fused_GBps", "copy_frac", "speedup_vs_torch_path"]
+    result = {
+        "title": "Selection latency, microseconds (median), bf16 attention, H=8, keep 20%",
+        "card": card,
+        "torch": torch.__version__,
+        "triton": triton.__version__,
+        "cuda": torch.version.cuda,
+        "date": datetime.date.today().isoformat(),
+        "command": "python benchmarks/bench_kernel.py --out benchmarks/results",
+        "notes": f"device-to-device copy {copy_gbs:.0f} GB/s; fused_GBps = attention bytes / fused time; "
+                 "*_graph = CUDA-graph replay; oracle_cpu = loop oracle on the host CPU",
+        "columns": columns,
+        "rows": [[r.get(c, "") for c in columns] for r in rows],
+    }
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = "kernel_" + card.replace(" ", "_").replace("/", "_") + ".json"
+    (out / name).write_text(json.dumps(result, indent=1))
+    print("\n" + " | ".join(columns))
+    for r in result["rows"]:
+        print(" | ".join(str(x) for x in r))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Triton kernels (imported lazily by ``geoscaffold_kernels.launch``)."""

@@ -1,0 +1,112 @@
+"""Fused Triton kernel == oracle == PyTorch path, exact indices.
+
+Without a GPU the kernel runs in Triton's interpreter (``TRITON_INTERPRET=1``, set by conftest) on a
+deterministic subset of the covering sweep; with a GPU the whole CI covering sweep runs on CUDA.
+The output buffer is poisoned with -1 before every call and every slot is checked.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import reference
+from geoscaffold_kernels import select
+from geoscaffold_kernels.presets import KERNEL_METHODS
+from sweep import cases, make_inputs
+
+CUDA = torch.cuda.is_available()
+DEVICE = "cuda" if CUDA else "cpu"
+
+
+def _kernel_cases() -> list:
+    if CUDA:
+        chosen = cases(KERNEL_METHODS, budget="ci")
+    else:
+        # the interpreter runs each program in Python: every 4th case of the CI design still covers every
+        # preset, grid, region split and keep regime (the stride 4 is co-prime with the keep-list length)
+        chosen = cases(KERNEL_METHODS, budget="ci")[::4]
+    return [pytest.param(c, id=c.id) for c in chosen]
+
+
+def _launch_poisoned(attn, query_mask, case):
+    from geoscaffold_kernels.launch import select_triton
+
+    out = torch.full((case.B, case.V * case.keep), -1, dtype=torch.long, device=attn.device)
+    select_triton(attn, query_mask, keep=case.keep, grid=case.grid, num_views=case.V, method=case.method,
+                  regions=case.regions, rho=case.rho, out=out)
+    return out
+
+
+def assert_valid(indices: torch.Tensor, *, keep: int, T: int, V: int) -> None:
+    """Sorted, unique, in range, exactly ``keep`` per view inside the view's columns; no slot left at -1."""
+    assert indices.dtype == torch.long
+    per_view = indices.reshape(indices.shape[0], V, keep).cpu()
+    lo = (torch.arange(V) * T)[None, :, None]
+    assert bool((per_view >= lo).all()) and bool((per_view < lo + T).all()), "index outside its view"
+    assert bool((per_view[..., 1:] > per_view[..., :-1]).all()), "not strictly ascending within a view"
+
+
+@pytest.mark.parametrize("case", _kernel_cases())
+def test_kernel_matches_oracle_and_torch_path(case):
+    attn, query_mask = make_inputs(case, seed=0)
+    expected = reference.select(attn, query_mask=query_mask, **case.select_kwargs())
+    attn_d = attn.to(DEVICE)
+    mask_d = None if query_mask is None else query_mask.to(DEVICE)
+    got = _launch_poisoned(attn_d, mask_d, case)
+    assert_valid(got, keep=case.keep, T=case.T, V=case.V)
+    assert torch.equal(got.cpu(), expected)
+    torch_path = select(attn_d, query_mask=mask_d, backend="torch", **case.select_kwargs())
+    assert torch.equal(torch_path.cpu(), expected)
+
+
+@pytest.mark.parametrize("method", KERNEL_METHODS)
+@pytest.mark.parametrize("kind", ["nan", "inf", "zeros", "one_hot", "negative"])
+def test_kernel_degenerate_inputs_give_valid_indices(method, kind):
+    B, H, Tq, V, grid, keep = 2, 2, 9, 2, (6, 10), 17
+    T = grid[0] * grid[1]
+    g = torch.Generator().manual_seed(7)
+    attn = torch.rand(B, H, Tq, V * T, generator=g)
+    if kind == "nan":
+        attn[0, :, 2:5, 3:40] = float("nan")
+        attn[1] = float("nan")
+    elif kind == "inf":
+        attn[0, 0, 1, 7] = float("inf")
+        attn[1, 1, :, :50] = float("-inf")
+    elif kind == "zeros":
+        attn.zero_()
+    elif kind == "one_hot":
+        attn.zero_()
+        attn[:, :, :, 5] = 1.0
+    else:
+        attn = attn - 0.7
+    attn = attn.to(DEVICE)
+    case = type("C", (), dict(B=B, V=V, keep=keep, grid=grid, method=method, regions=(3, 4), rho=0.2))
+    got = _launch_poisoned(attn, None, case)
+    assert_valid(got, keep=keep, T=T, V=V)
+    if kind in ("zeros", "one_hot"):  # exact ties everywhere: tie rules must agree too
+        expected = reference.select(attn.cpu(), keep=keep, grid=grid, num_views=V, method=method, regions=(3, 4))
+        assert torch.equal(got.cpu(), expected)
+
+
+def test_kernel_strided_and_3d_inputs():
+    g = torch.Generator().manual_seed(3)
+    base = torch.rand(2, 20, 4, 2 * 64, generator=g).softmax(-1)  # [B, Tq, H, V*T] in memory
+    attn = base.permute(0, 2, 1, 3).to(DEVICE)  # non-contiguous [B, H, Tq, V*T]
+    mask = (torch.rand(2, 20, generator=g) < 0.7).to(DEVICE)
+    kw = dict(keep=13, grid=(8, 8), num_views=2, regions=(3, 3))
+    expected = reference.select(attn.cpu(), query_mask=mask.cpu(), **kw)
+    assert torch.equal(select(attn, query_mask=mask, backend="triton", **kw).cpu(), expected)
+    averaged = attn.mean(1)[:, ::1, :]
+    expected3 = reference.select(averaged.cpu(), query_mask=mask.cpu(), **kw)
+    assert torch.equal(select(averaged, query_mask=mask, backend="triton", **kw).cpu(), expected3)
+
+
+def test_counters_are_reset_between_launches():
+    """The arrival counters are reused across launches: a second call on new data must still be right."""
+    g = torch.Generator().manual_seed(11)
+    kw = dict(keep=20, grid=(10, 10), num_views=3, regions=(4, 4))
+    for _ in range(3):
+        attn = torch.rand(2, 3, 40, 300, generator=g).softmax(-1)
+        expected = reference.select(attn, **kw)
+        assert torch.equal(select(attn.to(DEVICE), backend="triton", **kw).cpu(), expected)
