@@ -56,9 +56,11 @@ def _finite_or_zero(x):
 def _order_key(x, valid):
     """Monotone map float32 -> int64 in [1, 2^32] (0 for invalid entries), so radix select can count."""
     bits = (x + 0.0).to(tl.int32, bitcast=True)  # + 0.0 folds -0.0 onto +0.0, as float compares do
-    u = bits.to(tl.int64) & 0xFFFFFFFF
-    ordered = tl.where(bits < 0, 0xFFFFFFFF - u, u + 0x80000000)
-    return tl.where(valid, ordered + 1, 0)
+    low32 = tl.full((), 0xFFFFFFFF, tl.int64)  # int64 constants: a bare literal this wide is uint32
+    sign = tl.full((), 0x80000000, tl.int64)
+    u = bits.to(tl.int64) & low32
+    ordered = tl.where(bits < 0, low32 - u, u + sign)
+    return tl.where(valid, ordered + 1, tl.zeros_like(ordered))
 
 
 @triton.jit
