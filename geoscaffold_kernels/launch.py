@@ -103,6 +103,11 @@ def _launch_shape(H: int, T: int, Tq: int, programs: int, device: torch.device) 
     return block_h, block_q, qc, triton.cdiv(Tq, qc)
 
 
+def _radix_bits(n: int) -> int:
+    """Bits per radix-select pass over ``n`` keys: a [2^bits, n] count tile of at most ~8K elements."""
+    return max(1, min(5, (TILE_ELEMENTS // n).bit_length() - 1))
+
+
 def select_triton(
     attn: torch.Tensor,
     query_mask: torch.Tensor | None,
@@ -168,6 +173,7 @@ def select_triton(
         BLOCK_TQ=triton.next_power_of_2(Tq), BLOCK_M=max(2, triton.next_power_of_2(M)),
         BLOCK_SEL=max(1, min(triton.next_power_of_2(Tq), TILE_ELEMENTS // triton.next_power_of_2(T))),
         CHUNK=max(1, min(64, TILE_ELEMENTS // triton.next_power_of_2(T))),
+        RADIX_BITS_Q=_radix_bits(triton.next_power_of_2(Tq)), RADIX_BITS_T=_radix_bits(triton.next_power_of_2(T)),
         num_warps=NUM_WARPS,
     )
     return out

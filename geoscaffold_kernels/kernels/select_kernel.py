@@ -28,7 +28,8 @@ Pointers / arguments:
   H, Tq, T, V, keep, M, S, QC   sizes; QC queries per chunk (a multiple of BLOCK_Q)
 Constexprs: METHOD (preset id, see ``presets.METHODS``), HAS_MASK, BLOCK_T >= T, BLOCK_H (heads per
 tile), BLOCK_Q (query rows per tile), BLOCK_TQ >= Tq, BLOCK_M >= M, BLOCK_SEL (chosen rows per gather
-tile), CHUNK (tokens per rank tile of region_semantic).
+tile), CHUNK (tokens per rank tile of region_semantic), RADIX_BITS_Q / RADIX_BITS_T (bits per radix-select
+pass over queries / tokens).
 """
 
 from __future__ import annotations
@@ -64,13 +65,22 @@ def _order_key(x, valid):
 
 
 @triton.jit
-def _kth_largest_key(key, k):
-    """Largest threshold ``thr`` with ``count(key >= thr) >= k`` (= the k-th largest key), bit by bit."""
+def _kth_largest_key(key, k, RADIX_BITS: tl.constexpr):
+    """Largest ``thr`` with ``count(key >= thr) >= k`` (= the k-th largest key; keys < 2^33, k >= 1).
+
+    Radix search, ``RADIX_BITS`` bits a pass: each pass counts all ``2^RADIX_BITS`` candidate digits at
+    once in one [digits, N] reduction, so the search costs ``ceil(33 / RADIX_BITS)`` reductions, not 33.
+    """
+    DIGITS: tl.constexpr = 1 << RADIX_BITS
+    PASSES: tl.constexpr = (33 + RADIX_BITS - 1) // RADIX_BITS
+    digit = tl.arange(0, DIGITS).to(tl.int64)
     prefix = tl.zeros((), dtype=tl.int64)
-    for i in range(33):
-        cand = prefix | (tl.full((), 1, tl.int64) << (32 - i))
-        count = tl.sum((key >= cand).to(tl.int32), axis=0)
-        prefix = tl.where(count >= k, cand, prefix)
+    for p in tl.static_range(PASSES):
+        shift: tl.constexpr = (PASSES - 1 - p) * RADIX_BITS
+        cand = prefix | (digit << shift)  # digit 0 is prefix itself, whose count is >= k by induction
+        count = tl.sum((key[None, :] >= cand[:, None]).to(tl.int32), axis=1)
+        best = tl.max(tl.where(count >= k, digit, 0), axis=0)
+        prefix = prefix | (best << shift)
     return prefix
 
 
@@ -119,6 +129,7 @@ def geoscaffold_select_kernel(
     METHOD: tl.constexpr, HAS_MASK: tl.constexpr,
     BLOCK_T: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_TQ: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_SEL: tl.constexpr, CHUNK: tl.constexpr,
+    RADIX_BITS_Q: tl.constexpr, RADIX_BITS_T: tl.constexpr,
 ):
     pid = tl.program_id(0)
     chunk = tl.program_id(1)
@@ -192,7 +203,7 @@ def geoscaffold_select_kernel(
             row0 = pid.to(tl.int64) * Tq
             nu = tl.load(nu_ptr + row0 + qq, mask=qq < Tq, other=0.0, cache_modifier=".cg")
             key = _order_key(nu, q_valid_all)
-            thr = _kth_largest_key(key, m)
+            thr = _kth_largest_key(key, m, RADIX_BITS_Q)
             tie = (key == thr) & q_valid_all  # invalid queries sit at key 0: never ties, even when n = 0
             ties_needed = m - tl.sum((key > thr).to(tl.int32), axis=0)
             chosen = (key > thr) | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
@@ -219,7 +230,7 @@ def geoscaffold_select_kernel(
                                  cache_modifier=".cg")
             score = tl.where(t_ok, _finite_or_zero(total / tl.maximum(n_valid, 1).to(tl.float32)), 0.0)
             key_t = _order_key(score, t_ok)
-            thr = _kth_largest_key(key_t, keep)
+            thr = _kth_largest_key(key_t, keep, RADIX_BITS_T)
             ties_needed = keep - tl.sum((key_t > thr).to(tl.int32), axis=0)
             tie = (key_t == thr) & t_ok
             keep_mask = (key_t > thr) | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
