@@ -28,29 +28,18 @@ def _run(
     rho: float,
     backend: str,
 ) -> torch.Tensor:
+    grid, regions = (grid_h, grid_w), (regions_h, regions_w)
     on_cuda = attn.device.type == "cuda"
-    use_kernel = method in KERNEL_METHODS and (
-        backend == "triton" or (backend == "auto" and on_cuda)
-    )
-    if use_kernel and (on_cuda or triton_interpreter_enabled()):
+    wants_kernel = method in KERNEL_METHODS and (backend == "triton" or (backend == "auto" and on_cuda))
+    if wants_kernel and (on_cuda or triton_interpreter_enabled()):
         from .launch import kernel_supports, select_triton  # lazy: the torch path needs no triton
 
-        supported = kernel_supports(
-            grid=(grid_h, grid_w), regions=(regions_h, regions_w), num_queries=attn.shape[-2], method=method
-        )
-        if backend == "auto" and not supported:
-            return select_torch(
-                attn, query_mask, random_keys, keep=keep, grid=(grid_h, grid_w), num_views=num_views,
-                method=method, regions=(regions_h, regions_w), rho=rho,
-            )
-        return select_triton(
-            attn, query_mask, keep=keep, grid=(grid_h, grid_w), num_views=num_views, method=method,
-            regions=(regions_h, regions_w), rho=rho,
-        )
-    return select_torch(
-        attn, query_mask, random_keys, keep=keep, grid=(grid_h, grid_w), num_views=num_views, method=method,
-        regions=(regions_h, regions_w), rho=rho,
-    )
+        fits = kernel_supports(grid=grid, regions=regions, num_queries=attn.shape[-2], method=method)
+        if fits or backend == "triton":  # "triton" beyond the kernel's limits raises a clear error
+            return select_triton(attn, query_mask, keep=keep, grid=grid, num_views=num_views, method=method,
+                                 regions=regions, rho=rho)
+    return select_torch(attn, query_mask, random_keys, keep=keep, grid=grid, num_views=num_views,
+                        method=method, regions=regions, rho=rho)
 
 
 @torch.library.custom_op("geoscaffold::select", mutates_args=())

@@ -38,14 +38,14 @@ import triton
 import triton.language as tl
 
 # preset ids: positions in presets.METHODS (checked by the launcher)
-GEOSCAFFOLD: tl.constexpr = 0
-FASTV: tl.constexpr = 1
-STRIDE: tl.constexpr = 3
-GLOBAL_FPS: tl.constexpr = 4
-REGION_SEMANTIC: tl.constexpr = 6
-REGION_STRIDE: tl.constexpr = 7
-REGION_STRIDE_CENTER: tl.constexpr = 8
-REGION_FPS_CORNER: tl.constexpr = 9
+GEOSCAFFOLD = tl.constexpr(0)
+FASTV = tl.constexpr(1)
+STRIDE = tl.constexpr(3)
+GLOBAL_FPS = tl.constexpr(4)
+REGION_SEMANTIC = tl.constexpr(6)
+REGION_STRIDE = tl.constexpr(7)
+REGION_STRIDE_CENTER = tl.constexpr(8)
+REGION_FPS_CORNER = tl.constexpr(9)
 
 
 @triton.jit
@@ -76,7 +76,7 @@ def _kth_largest_key(key, k, RADIX_BITS: tl.constexpr):
     digit = tl.arange(0, DIGITS).to(tl.int64)
     prefix = tl.zeros((), dtype=tl.int64)
     for p in tl.static_range(PASSES):
-        shift: tl.constexpr = (PASSES - 1 - p) * RADIX_BITS
+        shift = (PASSES - 1 - p) * RADIX_BITS
         cand = prefix | (digit << shift)  # digit 0 is prefix itself, whose count is >= k by induction
         count = tl.sum((key[None, :] >= cand[:, None]).to(tl.int32), axis=1)
         best = tl.max(tl.where(count >= k, digit, 0), axis=0)
