@@ -1,0 +1,1 @@
+"""Integrations of GeoScaffold pruning into model libraries (each imported on demand)."""

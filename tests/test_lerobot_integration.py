@@ -1,0 +1,401 @@
+"""Physical pruning inside lerobot's pi0.5 / pi0 against independent references (CPU, tiny models)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+pytest.importorskip("lerobot")
+pytest.importorskip("transformers")
+
+from lerobot_fixtures import (
+    CAMERAS,
+    MASKED,
+    assert_same_inputs,
+    batch_for,
+    capture_eager_weights,
+    clone_inputs,
+    layers_of,
+    masked_from_layer,
+    pruned_mask,
+    sample,
+    tiny_policy,
+    tokens_per_view,
+)
+
+from geoscaffold_kernels import keep_count, select
+from geoscaffold_kernels.integrations.lerobot import PruningHandle, enable_pruning
+
+pytestmark = pytest.mark.lerobot
+
+KINDS = ["pi05", "pi0"]
+IMPLS = [None, "sdpa"]  # None: lerobot's forced eager
+
+
+@pytest.fixture(scope="module", params=KINDS)
+def policy(request):
+    return tiny_policy(request.param)
+
+
+def test_import_does_not_import_lerobot():
+    code = ("import sys, geoscaffold_kernels, geoscaffold_kernels.integrations.lerobot; "
+            "assert 'lerobot' not in sys.modules and 'transformers' not in sys.modules, sorted(sys.modules)")
+    subprocess.run([sys.executable, "-c", code], check=True, env=None)
+
+
+@pytest.mark.parametrize("impl", IMPLS, ids=["eager", "sdpa"])
+def test_keep_all_matches_unpatched(policy, impl):
+    batch = batch_for(policy)
+    reference = sample(policy, batch)
+    with enable_pruning(policy, ratio=0.0, attn_implementation=impl) as handle:
+        actions = sample(policy, batch)
+    assert handle.last_indices.shape == (2, CAMERAS * tokens_per_view(policy))
+    torch.testing.assert_close(actions, reference, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("impl", IMPLS, ids=["eager", "sdpa"])
+@pytest.mark.parametrize(("method", "ratio", "layer"), [("geoscaffold", 0.8, 2), ("fastv", 0.9, 1),
+                                                        ("geoscaffold", 0.875, 3)],
+                         ids=["geoscaffold-R0.8-K2", "fastv-R0.9-K1", "geoscaffold-R0.875-K3"])
+def test_pruning_matches_masked_reference(policy, impl, method, ratio, layer):
+    batch = batch_for(policy, seed=3)
+    with enable_pruning(policy, ratio=ratio, layer=layer, method=method, attn_implementation=impl) as handle:
+        actions = sample(policy, batch)
+    tokens = tokens_per_view(policy)
+    keep = keep_count(tokens, ratio)
+    prefix_len = CAMERAS * tokens + batch["model_inputs"]["masks" if "masks" in batch["model_inputs"]
+                                                          else "lang_masks"].shape[1]
+    depth = len(layers_of(policy)[0])
+    assert handle.last_lengths == [prefix_len] * layer + [prefix_len - CAMERAS * (tokens - keep)] * (depth - layer)
+    indices = handle.last_indices
+    assert indices.shape == (2, CAMERAS * keep) and indices.dtype == torch.int64
+    for view in range(CAMERAS):  # exactly keep per view, ascending, inside the view
+        block = indices[:, view * keep:(view + 1) * keep]
+        assert bool(((block >= view * tokens) & (block < (view + 1) * tokens)).all())
+        assert bool((block.diff(dim=1) > 0).all())
+    with masked_from_layer(policy, layer, pruned_mask(policy, indices, prefix_len)):
+        reference = sample(policy, batch)
+    torch.testing.assert_close(actions, reference, atol=1e-4, rtol=0)
+    # Pruning must matter at all, or the comparison above proves nothing.
+    assert (actions - sample(policy, batch)).abs().max() > 1e-3
+
+
+def test_scores_match_materialized_eager_weights(policy):
+    """``record=True`` attention equals the unpatched eager weights of layer K-1; indices = select of it."""
+    layer = 2
+    batch = batch_for(policy, seed=5)
+    with capture_eager_weights(policy, layer - 1) as captured:
+        sample(policy, batch)
+    weights = captured[0]  # the prefill call: [B, H, P, P]
+    vis = CAMERAS * tokens_per_view(policy)
+    expected = weights[:, :, vis:, :vis].float().mean(dim=1)
+    with enable_pruning(policy, ratio=0.8, layer=layer, record=True) as handle:
+        sample(policy, batch)
+    torch.testing.assert_close(handle.last_attention, expected, atol=1e-6, rtol=1e-5)
+    masks = batch["model_inputs"].get("masks", batch["model_inputs"].get("lang_masks"))
+    assert torch.equal(handle.last_query_mask, masks)
+    side = int(tokens_per_view(policy) ** 0.5)
+    again = select(handle.last_attention, keep=keep_count(side * side, 0.8), grid=(side, side),
+                   num_views=CAMERAS, query_mask=masks)
+    assert torch.equal(again, handle.last_indices)
+
+
+def test_disable_restores_bit_identical_and_inputs_untouched(policy):
+    model = policy.model
+    pwe = model.paligemma_with_expert
+    batch = batch_for(policy, seed=7)
+    before = sample(policy, batch)
+    pristine = clone_inputs(batch)
+    handle = enable_pruning(policy, ratio=0.9)
+    assert "forward" in pwe.__dict__ and "embed_prefix" in model.__dict__
+    pruned = sample(policy, batch)
+    assert_same_inputs(pristine, batch)
+    handle.disable()
+    assert "forward" not in pwe.__dict__ and "embed_prefix" not in model.__dict__
+    assert torch.equal(sample(policy, batch), before)
+    assert not torch.equal(pruned, before)
+    handle.disable()  # idempotent
+    with enable_pruning(policy, keep=10):  # and can be enabled again
+        pass
+    assert torch.equal(sample(policy, batch), before)
+
+
+@pytest.mark.parametrize("impl", IMPLS, ids=["eager", "sdpa"])
+def test_drop_padding_is_lossless_and_shorter(policy, impl):
+    batch = batch_for(policy, seed=11)
+    reference = sample(policy, batch)
+    with enable_pruning(policy, ratio=0.0, drop_padding=True, attn_implementation=impl) as handle:
+        actions = sample(policy, batch)
+    torch.testing.assert_close(actions, reference, atol=1e-5, rtol=0)
+    tokens = tokens_per_view(policy)
+    full = CAMERAS * tokens + 24
+    dropped = (CAMERAS - len(MASKED)) * tokens + 15  # 2 views + the longest prompt ...
+    expected = min(-(-dropped // 32) * 32, full - tokens)  # ... rounded up to 32, at most all kept tokens
+    assert handle.last_lengths[0] == expected < full
+    # The masked slot is gone from the indices: they hold views 0 and 2 only.
+    assert bool(((handle.last_indices < tokens) | (handle.last_indices >= 2 * tokens)).all())
+
+
+def test_drop_padding_with_pruning_equals_pruning(policy):
+    """Dropping a dead camera slot and padding changes nothing about what the live tokens see."""
+    batch = batch_for(policy, seed=13)
+    tokens = tokens_per_view(policy)
+    with enable_pruning(policy, ratio=0.8, record=True) as handle:
+        plain = sample(policy, batch)
+        live = handle.last_indices[:, [i for i in range(handle.last_indices.shape[1])
+                                       if i // keep_count(tokens, 0.8) not in MASKED]]
+        attention, query_mask = handle.last_attention, handle.last_query_mask
+    with enable_pruning(policy, ratio=0.8, drop_padding=True, record=True) as handle:
+        dropped = sample(policy, batch)
+        assert torch.equal(handle.last_indices, live)
+        # Same [B, Tq, V*T] layout: the dropped slot's columns are zero, as its masked keys got exactly 0.
+        assert handle.last_attention.shape == attention.shape
+        assert torch.equal(handle.last_query_mask, query_mask)
+        rows = query_mask[:, :, None]
+        torch.testing.assert_close(handle.last_attention * rows, attention * rows, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(dropped, plain, atol=1e-4, rtol=0)
+
+
+def test_select_action_through_the_policy(policy):
+    """The policy-level entry (``select_action`` / ``predict_action_chunk``) prunes too."""
+    batch = batch_for(policy, seed=17, masked=())
+    observation = batch["observation"]
+    torch.manual_seed(0)
+    reference = policy.predict_action_chunk(observation)
+    with enable_pruning(policy, ratio=0.0) as handle:
+        torch.manual_seed(0)
+        actions = policy.predict_action_chunk(observation)
+        assert handle.last_indices is not None
+    torch.testing.assert_close(actions, reference, atol=1e-5, rtol=0)
+    policy.reset()
+    with enable_pruning(policy, ratio=0.9):
+        action = policy.select_action(observation)
+    policy.reset()
+    assert action.shape == (2, policy.config.output_features["action"].shape[0])
+    assert bool(torch.isfinite(action).all())
+
+
+def test_inner_model_and_batch_of_one():
+    policy = tiny_policy("pi05")
+    batch = batch_for(policy, seed=19, batch_size=1, prompts=(24,), masked=())
+    with enable_pruning(policy.model, keep=20, method="stride") as handle:
+        actions = sample(policy, batch)
+    assert handle.last_indices.shape == (1, CAMERAS * 20)
+    with masked_from_layer(policy, 2, pruned_mask(policy, handle.last_indices, CAMERAS * 256 + 24)):
+        reference = sample(policy, batch)
+    torch.testing.assert_close(actions, reference, atol=1e-4, rtol=0)
+
+
+def test_bfloat16():
+    policy = tiny_policy("pi05", "bfloat16")
+    batch = batch_for(policy, seed=23)
+    reference = sample(policy, batch)
+    with enable_pruning(policy, ratio=0.0) as handle:
+        keep_all = sample(policy, batch)
+    # The same bfloat16 ops on the same data: equal up to bfloat16 rounding of gathered copies (none).
+    torch.testing.assert_close(keep_all, reference, atol=1e-5, rtol=0)
+    with enable_pruning(policy, ratio=0.8, attn_implementation="sdpa") as handle:
+        pruned = sample(policy, batch)
+    with masked_from_layer(policy, 2, pruned_mask(policy, handle.last_indices, CAMERAS * 256 + 24)):
+        masked = sample(policy, batch)
+    assert bool(torch.isfinite(pruned).all())
+    torch.testing.assert_close(pruned, masked, atol=0.1, rtol=0.05)
+
+
+def test_save_and_reload_prunes_the_same(tmp_path):
+    from geoscaffold_kernels.integrations.lerobot.build import load_policy
+
+    policy = tiny_policy("pi05")
+    policy.save_pretrained(tmp_path)
+    reloaded = load_policy(tmp_path, "tiny")
+    batch = batch_for(policy, seed=29)
+    assert torch.equal(sample(reloaded, batch), sample(policy, batch))
+    with enable_pruning(policy, ratio=0.875) as a, enable_pruning(reloaded, ratio=0.875) as b:
+        torch.testing.assert_close(sample(reloaded, batch), sample(policy, batch), atol=0, rtol=0)
+        assert torch.equal(a.last_indices, b.last_indices)
+
+
+def test_compiled_sample_actions_has_no_graph_break(policy):
+    batch = batch_for(policy, seed=31)
+    with enable_pruning(policy, ratio=0.8, drop_padding=False):
+        explained = torch._dynamo.explain(policy.model.sample_actions)(**batch["model_inputs"], num_steps=2)
+    assert explained.graph_break_count == 0, [b.reason for b in explained.break_reasons]
+
+
+def test_compiled_no_recompile_across_observations_and_disable():
+    """A compiled ``sample_actions`` (as lerobot's compile_model does) traces once for new observations."""
+    from torch._dynamo.utils import counters
+
+    policy = tiny_policy("pi05")
+    torch._dynamo.reset()
+    compiled = torch.compile(policy.model.sample_actions, backend="eager")
+    with enable_pruning(policy, ratio=0.8):
+        counters.clear()
+        outs = []
+        for seed in (37, 41, 43):
+            batch = batch_for(policy, seed=seed)
+            outs.append((compiled(**batch["model_inputs"], num_steps=2),
+                         policy.model.sample_actions(**batch["model_inputs"], num_steps=2)))
+        assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
+    for got, want in outs:
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+    # After disable() the compiled function must not replay the pruned graph.
+    batch = batch_for(policy, seed=47)
+    torch.testing.assert_close(compiled(**batch["model_inputs"], num_steps=2),
+                               policy.model.sample_actions(**batch["model_inputs"], num_steps=2),
+                               atol=1e-5, rtol=0)
+    torch._dynamo.reset()
+
+
+def test_errors(policy, monkeypatch):
+    depth = len(layers_of(policy)[0])
+    with pytest.raises(ValueError, match="layer"):
+        enable_pruning(policy, ratio=0.5, layer=depth)
+    with pytest.raises(ValueError, match="layer"):
+        enable_pruning(policy, ratio=0.5, layer=0)
+    with pytest.raises(TypeError, match="layer"):
+        enable_pruning(policy, ratio=0.5, layer=2.0)
+    with pytest.raises(ValueError, match="ratio"):
+        enable_pruning(policy, ratio=1.0)
+    with pytest.raises(ValueError, match="exactly one"):
+        enable_pruning(policy)
+    with pytest.raises(ValueError, match="exactly one"):
+        enable_pruning(policy, ratio=0.5, keep=3)
+    with pytest.raises(ValueError, match="keep"):
+        enable_pruning(policy, keep=257)
+    with pytest.raises(ValueError, match="method"):
+        enable_pruning(policy, ratio=0.5, method="nope")
+    with pytest.raises(ValueError, match="attn_implementation"):
+        enable_pruning(policy, ratio=0.5, attn_implementation="flash_attention_2")
+    with pytest.raises(TypeError, match="policy"):
+        enable_pruning(torch.nn.Linear(2, 2), ratio=0.5)
+    handle = enable_pruning(policy, ratio=0.5)
+    try:
+        assert isinstance(handle, PruningHandle)
+        with pytest.raises(RuntimeError, match="already enabled"):
+            enable_pruning(policy, ratio=0.5)
+    finally:
+        handle.disable()
+    import importlib.metadata
+
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.5.2")
+    with pytest.raises(RuntimeError, match="lerobot"):
+        enable_pruning(policy, ratio=0.5)
+
+
+@pytest.mark.parametrize(("cameras", "masked"), [(1, ()), (2, (0,))], ids=["V1", "V2-slot0-masked"])
+def test_other_camera_counts(cameras, masked):
+    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+
+    policy = tiny_policy("pi05")
+    batch = make_batch(policy, 2, cameras, masked, (4, 20), seed=53, max_length=24)
+    reference = sample(policy, batch)
+    with enable_pruning(policy, ratio=0.0):
+        torch.testing.assert_close(sample(policy, batch), reference, atol=1e-5, rtol=0)
+    with enable_pruning(policy, ratio=0.85) as handle:
+        actions = sample(policy, batch)
+    assert handle.last_indices.shape == (2, cameras * keep_count(256, 0.85))
+    pruned = torch.zeros(2, cameras * 256 + 24, dtype=torch.bool)
+    pruned[:, : cameras * 256] = True
+    pruned = pruned.scatter(1, handle.last_indices, False)
+    with masked_from_layer(policy, 2, pruned):
+        torch.testing.assert_close(actions, sample(policy, batch), atol=1e-4, rtol=0)
+
+
+def test_grid_mismatch_is_a_clear_error():
+    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+
+    policy = tiny_policy("pi05")
+    batch = make_batch(policy, 1, 1, (), (5,), seed=59, max_length=24)
+    with enable_pruning(policy, ratio=0.5) as handle, pytest.raises(ValueError, match="grid"):
+        handle.grid = (8, 8)  # a vision config that disagrees with the prefix the images produced
+        sample(policy, batch)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_pruned_prefill_replays_in_a_cuda_graph():
+    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner
+
+    policy = build_pi05("tiny", device="cuda")
+    batch = make_batch(policy, 2, 3, (1,), (7, 15), seed=61, max_length=24)
+    with enable_pruning(policy, ratio=0.8):
+        runner = StageRunner(policy, batch["model_inputs"], num_steps=3)
+        eager = runner.total()
+        prefix = runner.encode()
+        kwargs = runner.prefill_inputs(prefix)
+        forward = policy.model.paligemma_with_expert.forward
+        stream = torch.cuda.Stream()
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):
+            for _ in range(3):
+                forward(**kwargs)
+        torch.cuda.current_stream().wait_stream(stream)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            _, cache = forward(**kwargs)
+        graph.replay()
+        replayed = runner.denoise(prefix[1], cache)
+    torch.testing.assert_close(replayed, eager, atol=1e-4, rtol=0)
+
+
+def test_stage_runner_prunes_every_prefill_and_denoise():
+    """The timing harness (and CUDA-graph capture) call the prefill repeatedly after one embed_prefix."""
+    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner, time_stages
+
+    policy = tiny_policy("pi05")
+    batch = batch_for(policy, seed=67)
+    with enable_pruning(policy, ratio=0.9) as handle:
+        runner = StageRunner(policy, batch["model_inputs"], num_steps=3)
+        total = runner.total()
+        prefix = runner.encode()
+        caches = [runner.prefill(prefix) for _ in range(2)]
+        depth = len(layers_of(policy)[0])
+        for cache in caches:
+            assert [layer.keys.shape[-2] for layer in cache.layers] == handle.last_lengths
+            assert handle.last_lengths[-1] < handle.last_lengths[0]
+        torch.testing.assert_close(runner.denoise(prefix[1], caches[-1]), total, atol=1e-6, rtol=0)
+        stages = time_stages(policy, batch["model_inputs"], num_steps=2, warmup=0, iters=1)
+    assert len(handle.last_lengths) == depth
+    assert set(stages) == {"encode_ms", "prefill_ms", "denoise_ms", "total_ms"}
+    assert all(v > 0 for v in stages.values())
+
+
+def test_lerobots_compile_model_path(monkeypatch):
+    """``compile_model=True``: lerobot wraps the bound ``sample_actions`` in ``torch.compile`` at construction.
+
+    Inductor on a CPU box takes minutes for the first call, so lerobot's ``torch.compile`` call is routed to
+    dynamo's "eager" backend: the tracing (graph breaks, guards, recompiles) is the same.
+    """
+    from torch._dynamo.utils import counters
+
+    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+
+    real_compile = torch.compile
+    requested = []
+
+    def compile_eagerly(fn, *, mode=None, **kwargs):
+        requested.append(mode)
+        return real_compile(fn, backend="eager")
+
+    monkeypatch.setattr(torch, "compile", compile_eagerly)
+    torch._dynamo.reset()
+    compiled = build_pi05("tiny", compile_model=True, compile_mode="max-autotune")
+    eager = tiny_policy("pi05")
+    assert requested == ["max-autotune"] * 2  # sample_actions and forward
+    with enable_pruning(compiled, ratio=0.875) as a, enable_pruning(eager, ratio=0.875) as b:
+        counters.clear()
+        for seed in (71, 73, 79):
+            batch = batch_for(compiled, seed=seed)
+            torch.testing.assert_close(sample(compiled, batch), sample(eager, batch), atol=1e-5, rtol=0)
+            assert torch.equal(a.last_indices, b.last_indices)
+        assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
+        assert not counters["graph_break"], dict(counters["graph_break"])
+    batch = batch_for(compiled, seed=83)
+    torch.testing.assert_close(sample(compiled, batch), sample(eager, batch), atol=1e-5, rtol=0)
+    torch._dynamo.reset()
