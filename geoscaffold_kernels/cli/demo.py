@@ -1,0 +1,491 @@
+"""The main job: a pi0.5 policy unpruned, with GeoScaffold and with FastV, side by side.
+
+Builds a pi0.5 policy through lerobot with random weights (--size: full on a GPU, small on CPU so the demo
+takes a few minutes at most; tiny for CI) or loads a real pi0 / pi0.5 checkpoint from a local folder
+(--policy). Runs it unpruned, then with each --methods at each --ratios (default GeoScaffold and FastV at
+R = 0.8, 0.875, 0.9), on the same observation and the same denoising noise, and prints:
+
+- latency per stage (image encode = lerobot's embed_prefix, prefill, denoise, total = sample_actions end to
+  end; see integrations.lerobot.timing), over --repeats round-robin rounds: the median on a GPU, the
+  fastest run on a CPU (a shared CPU's other load only ever adds time), and the speedups over the unpruned
+  run (numbers from this machine and this run only; random weights time like real ones);
+- the action difference to the unpruned policy (relative L2 and max |da| over the action chunk);
+- the coverage radius of the kept tokens (patches; mean over views).
+
+Writes kept_R<ratio>.png (kept tokens over each camera image, the anchor-layer attention on the left) and
+demo.json (every number, with device, dtype, versions and the command) to --out.
+Camera images: --image FILE [FILE ...] (one per camera), else a drawn tabletop scene per camera.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import shlex
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from geoscaffold_kernels.cli._common import (
+    CLIError,
+    checkpoint_dir,
+    existing_file,
+    format_table,
+    out_dir,
+    presets_arg,
+    ratios_arg,
+    resolve_device,
+    resolve_dtype,
+    write_json,
+)
+
+STAGES = ("image_encode", "prefill", "denoise", "total")
+STAGE_LABELS = {"image_encode": "image enc", "prefill": "prefill", "denoise": "denoise", "total": "total"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--size",
+        choices=("auto", "tiny", "small", "full"),
+        default="auto",
+        help="random-weight model size: full = real pi0.5 (gemma_2b + gemma_300m), small / tiny = "
+        "reduced for CPU / CI (default auto: full on a GPU, small on CPU)",
+    )
+    p.add_argument(
+        "--policy",
+        type=checkpoint_dir,
+        default=None,
+        metavar="CHECKPOINT",
+        help="local pi0 / pi0.5 checkpoint folder to load instead of random weights",
+    )
+    p.add_argument(
+        "--ratios",
+        type=ratios_arg,
+        default=[0.8, 0.875, 0.9],
+        metavar="R[,R..]",
+        help="pruning ratios (default 0.8,0.875,0.9)",
+    )
+    p.add_argument(
+        "--methods",
+        type=presets_arg,
+        default=None,
+        metavar="NAME[,NAME..]",
+        help="presets to compare (default geoscaffold,fastv)",
+    )
+    p.add_argument(
+        "--layer", type=int, default=2, metavar="N", help="anchor layer K: layers >= K run pruned (default 2)"
+    )
+    p.add_argument(
+        "--image",
+        type=existing_file,
+        nargs="+",
+        default=None,
+        metavar="FILE",
+        help="camera images, one per camera slot (default: a drawn tabletop scene per camera)",
+    )
+    p.add_argument(
+        "--task",
+        default="pick up the red cube",
+        help="language prompt (tokenized for --policy; random-weight models get random tokens)",
+    )
+    p.add_argument(
+        "--prompt-tokens",
+        type=int,
+        default=60,
+        metavar="N",
+        help="valid prompt tokens of a random-weight model (default 60 of its 200 slots)",
+    )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        metavar="N",
+        help="timed runs per configuration (default 10 GPU, 3 CPU)",
+    )
+    p.add_argument(
+        "--warmup", type=int, default=None, metavar="N", help="untimed runs first (default 3 GPU, 1 CPU)"
+    )
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto)")
+    p.add_argument(
+        "--dtype",
+        choices=("auto", "float32", "bfloat16"),
+        default="auto",
+        help="model dtype (default bfloat16 on GPU, float32 on CPU)",
+    )
+    p.add_argument(
+        "--attn", choices=("eager", "sdpa"), default="eager", help="attention implementation (default eager)"
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, metavar="N", help="seed of the weights, the observation and the noise"
+    )
+    p.add_argument("--out", default="geoscaffold-out", help="output folder (default ./geoscaffold-out)")
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+
+def time_configs(
+    policy,
+    model_inputs: dict,
+    configs: list[tuple[str, float]],
+    *,
+    layer: int,
+    repeats: int,
+    warmup: int,
+    integ,
+) -> list[dict[str, list[float]]]:
+    """Every timed sample (ms) per stage for every (method, ratio) configuration ("unpruned" = none).
+
+    Each sample is one ``integrations.lerobot.timing.time_stages(..., warmup=0, iters=1)`` call (CUDA
+    events on a GPU). Round robin: every round times each configuration once, so a machine whose load
+    drifts (a shared CPU, GPU clocks) affects all configurations alike; the first ``warmup`` rounds are
+    discarded."""
+    import contextlib
+
+    from geoscaffold_kernels.cli.progress import Progress
+    from geoscaffold_kernels.integrations.lerobot.timing import time_stages
+
+    keys = {
+        "image_encode": "encode_ms",
+        "prefill": "prefill_ms",
+        "denoise": "denoise_ms",
+        "total": "total_ms",
+    }
+    samples: list[dict[str, list[float]]] = [{k: [] for k in STAGES} for _ in configs]
+    with Progress("timing", total=(warmup + repeats) * len(configs)) as bar:
+        for rep in range(warmup + repeats):
+            for i, (method, ratio) in enumerate(configs):
+                ctx = (
+                    contextlib.nullcontext()
+                    if method == "unpruned"
+                    else integ.enable_pruning(policy, ratio=ratio, layer=layer, method=method)
+                )
+                with ctx:
+                    ms = time_stages(policy, model_inputs, warmup=0, iters=1)
+                if rep >= warmup:
+                    for k in STAGES:
+                        samples[i][k].append(float(ms[keys[k]]))
+                bar.update()
+    return samples
+
+
+def latency_statistic(device: str) -> str:
+    """How the samples of one configuration become its latency: the median on a GPU; on a CPU the
+    minimum, since other processes' load only ever adds time there (one busy neighbour can triple a
+    median of a few runs on a small shared box, the fastest run stays close to the quiet-machine time)."""
+    return "median" if device.startswith("cuda") else "min"
+
+
+def _actions(policy, model_inputs: dict):
+    import torch
+
+    with torch.no_grad():
+        return policy.model.sample_actions(**model_inputs).float().cpu()
+
+
+def _action_diff(a, ref) -> dict[str, float]:
+    diff = (a - ref).abs()
+    rel = (a - ref).norm() / ref.norm().clamp_min(1e-12)
+    return {"rel_l2": float(rel), "max_abs": float(diff.max()), "mean_abs": float(diff.mean())}
+
+
+def _camera_images(paths: list[Path] | None, num: int, size: tuple[int, int], seed: int):
+    """The camera images as ``[1, 3, H, W]`` float tensors in [0, 1]: the files given (at most ``num``, the
+    policy's camera slots), else one drawn tabletop scene per slot."""
+    from PIL import Image, UnidentifiedImageError
+
+    from geoscaffold_kernels.cli._policy import images_to_tensors
+    from geoscaffold_kernels.viz import synthetic_scene
+
+    if paths is None:
+        return images_to_tensors([synthetic_scene(v, size=size[0], seed=seed) for v in range(num)], size)
+    if len(paths) > num:
+        raise CLIError(f"--image got {len(paths)} file(s) but the policy has {num} camera slot(s)")
+    pils = []
+    for p in paths:
+        try:
+            with Image.open(p) as im:
+                pils.append(im.convert("RGB"))
+        except (UnidentifiedImageError, OSError):
+            raise CLIError(f"cannot read {p} as an image") from None
+    return images_to_tensors(pils, size)
+
+
+def _anchor_map(attention, query_mask, views: int, T: int) -> list[list[float]]:
+    """Per view, mean over valid text queries of the head-averaged anchor-layer attention [T]."""
+    a = attention[0].float()  # [Tq, V*T]
+    if query_mask is not None and query_mask.shape[-1] == a.shape[0]:
+        m = query_mask[0].to(a.dtype).to(a.device)[:, None]
+        row = (a * m).sum(0) / m.sum().clamp_min(1)
+    else:
+        row = a.mean(0)
+    return [row[v * T : (v + 1) * T].tolist() for v in range(views)]
+
+
+def _versions() -> dict[str, str | None]:
+    import torch
+
+    v: dict[str, str | None] = {"python": platform.python_version(), "torch": torch.__version__}
+    for mod in ("lerobot", "transformers", "triton"):
+        try:
+            from importlib.metadata import version
+
+            v[mod] = version(mod)
+        except Exception:  # noqa: BLE001
+            v[mod] = None
+    return v
+
+
+def _device_name(device: str) -> str:
+    if device.startswith("cuda"):
+        import torch
+
+        return torch.cuda.get_device_name(torch.device(device))
+    import os
+
+    return f"CPU ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
+# -------------------------------------------------------------------------------------------------- run
+
+
+def run(args: argparse.Namespace) -> int:
+    from geoscaffold_kernels.cli._policy import integration, load_checkpoint, policy_inputs
+
+    integ = integration()
+    import torch
+
+    from geoscaffold_kernels import coverage_radius
+    from geoscaffold_kernels.cli.progress import Progress, track
+    from geoscaffold_kernels.cli.viz import draw_layouts
+
+    methods = args.methods or ["geoscaffold", "fastv"]
+    if args.layer < 1:
+        raise CLIError("--layer must be at least 1 (layer K-1's attention chooses the tokens)")
+    if args.prompt_tokens < 1:
+        raise CLIError("--prompt-tokens must be at least 1")
+    device = resolve_device(args.device)
+    dtype = resolve_dtype(args.dtype, device)
+    gpu = device.startswith("cuda")
+    repeats = args.repeats if args.repeats is not None else (10 if gpu else 3)
+    warmup = args.warmup if args.warmup is not None else (3 if gpu else 1)
+    if repeats < 1 or warmup < 0:
+        raise CLIError("--repeats must be >= 1 and --warmup >= 0")
+    out = out_dir(args.out)
+    torch.manual_seed(args.seed)
+
+    # ---- the policy
+    if args.policy is not None:
+        print(f"policy: {args.policy} (checkpoint)")
+        print(f"device: {device} [{_device_name(device)}], dtype: {dtype}", flush=True)
+        with Progress("loading checkpoint"):
+            policy, ckpt_size = load_checkpoint(args.policy, device=device, dtype=dtype)
+        size = ckpt_size
+    else:
+        size = args.size if args.size != "auto" else ("full" if gpu else "small")
+        if size == "full" and not gpu:
+            print("note: --size full on CPU takes many minutes per run (3B parameters)", file=sys.stderr)
+        print(f"policy: pi0.5, random weights, size {size}")
+        print(f"device: {device} [{_device_name(device)}], dtype: {dtype}", flush=True)
+        with Progress(f"building pi0.5 ({size})"):
+            policy = integ.build.build_pi05(
+                size, dtype=dtype, device=device, seed=args.seed, attn_implementation=args.attn
+            )
+    model = policy.model
+    cfg = policy.config
+    kind = getattr(cfg, "type", "pi05")
+    depth = len(model.paligemma_with_expert.paligemma.model.language_model.layers)
+    if args.layer >= depth:
+        raise CLIError(f"--layer {args.layer} must be below the model's {depth} decoder layers")
+
+    # ---- one observation, one noise: every configuration sees the same inputs
+    n_cams = len(cfg.image_features)
+    max_len = cfg.tokenizer_max_length
+    cams = _camera_images(args.image, n_cams, tuple(cfg.image_resolution), args.seed)
+    if args.policy is not None:
+        mi = policy_inputs(policy, cams, task=args.task, path=args.policy, size=ckpt_size, seed=args.seed)
+    else:
+        batch = integ.inputs.make_batch(
+            policy, 1, prompt_lengths=[min(args.prompt_tokens, max_len)], seed=args.seed
+        )
+        mi = batch["model_inputs"]
+        for v in range(n_cams):  # the given images, then masked slots (pixels -1, as lerobot fills them)
+            valid = v < len(cams)
+            mi["images"][v] = cams[v].to(device) * 2 - 1 if valid else -torch.ones_like(mi["images"][v])
+            mi["img_masks"][v] = torch.full((1,), valid, dtype=torch.bool, device=device)
+    text_mask = mi.get("masks", mi.get("lang_masks"))
+
+    # ---- unpruned
+    runs: list[dict[str, Any]] = []
+    print(
+        f"{len(cams)} of {n_cams} camera slot(s) valid, {int(text_mask.sum())} prompt tokens; "
+        f"timing: {repeats} round-robin run(s) per configuration after {warmup} warm-up round(s), "
+        f"{'median' if gpu else 'fastest'} reported",
+        flush=True,
+    )
+    configs = [("unpruned", 0.0)] + [(m, r) for r in args.ratios for m in methods]
+    grid: tuple[int, int] | None = None
+    with Progress("unpruned"):
+        ref = _actions(policy, mi)
+        again = _actions(policy, mi)
+    noise_floor = _action_diff(again, ref)
+    runs.append(
+        {
+            "method": "unpruned",
+            "ratio": 0.0,
+            "keep": None,
+            "action_diff": noise_floor,
+            "coverage_radius": None,
+        }
+    )
+
+    pictures: dict[float, dict[str, Any]] = {}
+    for method, ratio in track(configs[1:], "pruned runs (actions, kept tokens)"):
+        with integ.enable_pruning(policy, ratio=ratio, layer=args.layer, method=method, record=True) as h:
+            acts = _actions(policy, mi)
+            idx = h.last_indices.detach().cpu()
+            att = h.last_attention.detach().float().cpu() if h.last_attention is not None else None
+            qmask = (
+                h.last_query_mask.detach().cpu() if getattr(h, "last_query_mask", None) is not None else None
+            )
+            grid = tuple(h.grid)
+        keep = idx.shape[-1] // n_cams
+        views = len(cams)  # the valid camera slots come first; masked slots are not reported
+        T = grid[0] * grid[1]
+        rad = coverage_radius(idx, grid=grid, num_views=n_cams)[0, :views].tolist()
+        runs.append(
+            {
+                "method": method,
+                "ratio": ratio,
+                "keep": keep,
+                "action_diff": _action_diff(acts, ref),
+                "coverage_radius": [round(r, 4) for r in rad],
+                "kept": [
+                    [t - v * T for t in idx[0, v * keep : (v + 1) * keep].tolist()] for v in range(views)
+                ],
+            }
+        )
+        pic = pictures.setdefault(ratio, {"kept": {}, "radius": {}, "attention": None, "keep": keep})
+        pic["kept"][method] = runs[-1]["kept"]
+        pic["radius"][method] = runs[-1]["coverage_radius"]
+        if att is not None and pic["attention"] is None:
+            pic["attention"] = _anchor_map(att, qmask, views, T)
+
+    # ---- latency (without record=True: keeping the attention around costs nothing there)
+    samples = time_configs(policy, mi, configs, layer=args.layer, repeats=repeats, warmup=warmup, integ=integ)
+    stat = latency_statistic(device)
+    reduce = statistics.median if stat == "median" else min
+    lats = [{k: reduce(v) for k, v in smp.items()} for smp in samples]
+    base = lats[0]
+    for r, lat, smp in zip(runs, lats, samples, strict=True):
+        r["latency_ms"] = lat
+        r["latency_samples_ms"] = smp
+        r["speedup"] = {k: base[k] / lat[k] if lat[k] > 0 else None for k in STAGES}
+
+    # ---- report
+    _print_table(runs, stat)
+    files = []
+    label = f"pi0.5 {size}" if args.policy is None else f"{kind} {args.policy.name}"
+    for ratio, pic in pictures.items():
+        fig = draw_layouts(
+            pic["kept"],
+            grid,
+            ratio=ratio,
+            keep=pic["keep"],
+            images=cams,
+            attention=pic["attention"],
+            attention_label=f"layer {args.layer - 1} attention",
+            radius=pic["radius"],
+            regions=(4, 4),
+            row_titles=[k.split(".")[-1] for k in cfg.image_features][: len(cams)],
+            title=f"{label}: kept tokens at R = {ratio:g} ({pic['keep']} of {grid[0] * grid[1]} per camera)",
+            footer=(
+                "random weights: the attention is untrained, so which tokens score high means little; "
+                "load a real checkpoint with --policy"
+                if args.policy is None
+                else f"task: {args.task!r}"
+            )
+            + "; blue lines: 4x4 regions",
+        )
+        path = out / f"kept_R{ratio:g}.png"
+        fig.save(path)
+        files.append(path.name)
+    data = {
+        "command": "geoscaffold " + shlex.join(getattr(args, "_argv", [])),
+        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "device": device,
+        "device_name": _device_name(device),
+        "dtype": dtype,
+        "attn_implementation": args.attn,
+        "policy": {
+            "type": kind,
+            "size": size,
+            "checkpoint": str(args.policy) if args.policy else None,
+            "decoder_layers": depth,
+            "denoise_steps": cfg.num_inference_steps,
+            "chunk_size": cfg.chunk_size,
+        },
+        "versions": _versions(),
+        "cameras": n_cams,
+        "valid_cameras": len(cams),
+        "grid": list(grid) if grid else None,
+        "tokens_per_view": grid[0] * grid[1] if grid else None,
+        "prompt_tokens": int(text_mask.sum()),
+        "layer": args.layer,
+        "latency_statistic": stat,
+        "repeats": repeats,
+        "warmup": warmup,
+        "seed": args.seed,
+        "images": [str(p) for p in args.image] if args.image else "synthetic",
+        "runs": runs,
+        "pictures": files,
+    }
+    write_json(out / "demo.json", data)
+    for f in files:
+        print(f"wrote {out / f}")
+    print(f"wrote {out / 'demo.json'}")
+    return 0
+
+
+def _print_table(runs: list[dict[str, Any]], stat: str) -> None:
+    cols = [
+        "method",
+        "R",
+        "keep",
+        *(f"{STAGE_LABELS[s]} ms" for s in STAGES),
+        "prefill x",
+        "total x",
+        "action rel.diff",
+        "max |da|",
+        "radius",
+    ]
+    rows = []
+    for r in runs:
+        lat, sp = r["latency_ms"], r["speedup"]
+        rad = r["coverage_radius"]
+        rows.append(
+            [
+                r["method"],
+                f"{r['ratio']:g}",
+                r["keep"] if r["keep"] is not None else "all",
+                *(round(lat[s], 2) for s in STAGES),
+                f"{sp['prefill']:.2f}x",
+                f"{sp['total']:.2f}x",
+                f"{r['action_diff']['rel_l2']:.3g}",
+                f"{r['action_diff']['max_abs']:.3g}",
+                f"{sum(rad) / len(rad):.2f}" if rad else "-",
+            ]
+        )
+    print()
+    print(format_table(cols, rows, floatfmt=".2f"))
+    how = "median" if stat == "median" else "fastest"
+    n = len(runs[0].get("latency_samples_ms", {}).get("total", [])) or "?"
+    print(
+        f"latency: {how} of {n} round-robin run(s) per row; x: speedup over unpruned; action diffs: against"
+    )
+    print(
+        "the unpruned actions (same observation, same noise); the unpruned row's diff is a second unpruned run"
+    )
+    print("(the noise floor); radius: coverage radius in patches, mean over cameras")

@@ -1,0 +1,156 @@
+"""Markdown tables from benchmark results files, and the README section generated from them.
+
+A results file (``benchmarks/results/*.json``) is one table, or several under ``"tables"``::
+
+    {"title": "...", "card": "NVIDIA H200", "torch": "2.11.0", "triton": "3.5.0", "cuda": "13.0",
+     "date": "2026-12-14", "command": "python benchmarks/bench_kernel.py --out benchmarks/results",
+     "columns": ["shape", "torch ms", "triton ms"], "rows": [["B1 V3", 0.41, 0.05], ...],
+     "tables": [{"title": ..., "columns": ..., "rows": ...}, ...]}   # optional
+
+Keys of a file that a sub-table lacks (card, versions, date, command) are inherited from the file. Every
+table is headed by its card, versions, date and command, so no number appears without where it came from.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+BEGIN = "<!-- results:begin -->"
+END = "<!-- results:end -->"
+META_KEYS = ("card", "torch", "triton", "cuda", "date", "command")
+
+__all__ = ["BEGIN", "END", "ResultsError", "load_results", "render_markdown", "render_table", "update_readme"]
+
+
+class ResultsError(ValueError):
+    """A results file or the README is not in the expected form (message names the file)."""
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
+        if v.is_integer() and abs(v) < 1e15:
+            return str(int(v))
+        if abs(v) >= 1000:
+            return f"{v:.0f}"
+        return f"{v:.4g}" if abs(v) >= 1 else f"{v:.3g}"
+    return str(v).replace("|", "\\|").replace("\n", " ")
+
+
+def _numeric_column(values: list[Any]) -> bool:
+    """Right-align a column whose cells are all numbers (missing cells allowed)."""
+    present = [v for v in values if v is not None]
+    return bool(present) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in present)
+
+
+def _tables_of(data: dict, source: str) -> list[dict]:
+    if not isinstance(data, dict):
+        raise ResultsError(f"{source}: expected a JSON object")
+    base = {k: data[k] for k in (*META_KEYS, "title") if k in data}
+    subs = data.get("tables")
+    if subs is None:
+        tables = [data]
+    elif isinstance(subs, list):
+        # the file's own columns/rows are a table too, unless they repeat one of "tables" (a summary copy)
+        own = "columns" in data and not any(
+            isinstance(t, dict) and t.get("columns") == data["columns"] and t.get("rows") == data.get("rows")
+            for t in subs
+        )
+        tables = ([data] if own else []) + [{**base, **t} if isinstance(t, dict) else t for t in subs]
+    else:
+        raise ResultsError(f"{source}: 'tables' must be a list")
+    out = []
+    for i, t in enumerate(tables):
+        where = source if subs is None else f"{source} table {i}"
+        if not isinstance(t, dict):
+            raise ResultsError(f"{where}: expected a JSON object")
+        cols, rows = t.get("columns"), t.get("rows")
+        if not isinstance(cols, list) or not cols:
+            raise ResultsError(f"{where}: 'columns' must be a non-empty list")
+        if not isinstance(rows, list) or not all(isinstance(r, list) for r in rows):
+            raise ResultsError(f"{where}: 'rows' must be a list of lists")
+        for j, r in enumerate(rows):
+            if len(r) != len(cols):
+                raise ResultsError(f"{where}: row {j} has {len(r)} cells for {len(cols)} columns")
+        out.append({**t, "_source": source})
+    return out
+
+
+def load_results(results_dir: str | Path) -> list[dict]:
+    """Every table of every ``*.json`` in ``results_dir`` (sorted by file name)."""
+    d = Path(results_dir)
+    if not d.is_dir():
+        return []
+    tables = []
+    for f in sorted(d.glob("*.json")):
+        try:
+            data = json.loads(f.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ResultsError(f"{f}: not valid JSON ({e})") from None
+        tables += _tables_of(data, f.name)
+    return tables
+
+
+def render_table(t: dict, *, level: int = 3) -> str:
+    """One table as markdown: a heading, a provenance line, the command, the grid."""
+    lines = []
+    title = t.get("title") or t.get("_source", "results")
+    lines.append(f"{'#' * level} {title}")
+    meta = []
+    if t.get("card"):
+        meta.append(str(t["card"]))
+    for k, label in (("torch", "torch"), ("triton", "triton"), ("cuda", "CUDA")):
+        if t.get(k):
+            meta.append(f"{label} {t[k]}")
+    if t.get("date"):
+        meta.append(str(t["date"]))
+    lines.append("")
+    if meta:
+        lines.append(", ".join(meta))
+    if t.get("command"):
+        lines.append("")
+        lines.append(f"`{t['command']}`")
+    lines.append("")
+    cols = [_fmt(c) for c in t["columns"]]
+    lines.append("| " + " | ".join(cols) + " |")
+    numeric = [_numeric_column([r[i] for r in t["rows"]]) for i in range(len(cols))]
+    lines.append("|" + "|".join("---:" if n else "---" for n in numeric) + "|")
+    for r in t["rows"]:
+        lines.append("| " + " | ".join(_fmt(v) for v in r) + " |")
+    return "\n".join(lines)
+
+
+def render_markdown(tables: Iterable[dict], *, level: int = 3) -> str:
+    """All tables, or a note saying how to produce them when there are none."""
+    tables = list(tables)
+    if not tables:
+        return (
+            "No benchmark results yet: run `geoscaffold bench` on a machine with a CUDA GPU "
+            "(results go to `benchmarks/results/`)."
+        )
+    return "\n\n".join(render_table(t, level=level) for t in tables)
+
+
+def update_readme(readme: str | Path, markdown: str) -> bool:
+    """Replace the text between the results markers of ``readme``; returns whether the file changed."""
+    p = Path(readme)
+    if not p.is_file():
+        raise ResultsError(f"{p}: no such file")
+    text = p.read_text()
+    b, e = text.find(BEGIN), text.find(END)
+    if b < 0 or e < 0 or e < b:
+        raise ResultsError(f"{p} has no '{BEGIN}' ... '{END}' section to fill")
+    new = text[: b + len(BEGIN)] + "\n" + markdown.strip() + "\n" + text[e:]
+    if new == text:
+        return False
+    p.write_text(new)
+    return True
