@@ -96,11 +96,11 @@ def main() -> None:
         fastv = lambda: fastv_torch(attn, keep, V)  # noqa: E731
         assert torch.equal(fused(), torch_path()), "kernel and PyTorch path disagree"
         t = {}
-        t["fused"] = do_bench(fused, warmup=25, rep=200, return_mode="median")
-        t["fused_graph"] = do_bench_cudagraph(fused, rep=200, return_mode="median")
-        t["torch_path"] = do_bench(torch_path, warmup=5, rep=100, return_mode="median")
-        t["fastv_torch"] = do_bench(fastv, warmup=25, rep=200, return_mode="median")
-        t["fastv_graph"] = do_bench_cudagraph(fastv, rep=200, return_mode="median")
+        t["fused"] = do_bench(fused, warmup=25, rep=100, return_mode="median")
+        t["fused_graph"] = do_bench_cudagraph(fused, rep=100, return_mode="median")
+        t["torch_path"] = do_bench(torch_path, warmup=5, rep=50, return_mode="median")
+        t["fastv_torch"] = do_bench(fastv, warmup=25, rep=100, return_mode="median")
+        t["fastv_graph"] = do_bench_cudagraph(fastv, rep=100, return_mode="median")
         if B == 1 and Tq == 200 and grid == (16, 16):
             cpu_attn, cpu_mask = attn.cpu(), qmask.cpu()
             start = time.perf_counter()

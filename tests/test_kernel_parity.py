@@ -1,7 +1,7 @@
 """Fused Triton kernel == oracle == PyTorch path, exact indices.
 
-Without a GPU the kernel runs in Triton's interpreter (``TRITON_INTERPRET=1``, set by conftest) on a
-deterministic subset of the covering sweep; with a GPU the whole CI covering sweep runs on CUDA.
+Without a GPU the kernel runs in Triton's interpreter (``TRITON_INTERPRET=1``, set by conftest); with a
+GPU it runs on CUDA. Both take a deterministic subset of the covering sweep (see ``_kernel_cases``).
 The output buffer is poisoned with -1 before every call and every slot is checked.
 """
 
@@ -20,12 +20,10 @@ DEVICE = "cuda" if CUDA else "cpu"
 
 
 def _kernel_cases() -> list:
-    if CUDA:
-        chosen = cases(KERNEL_METHODS, budget="ci")
-    else:
-        # the interpreter runs each program in Python: every 4th case of the CI design still covers every
-        # preset, grid, region split and keep regime (the stride 4 is co-prime with the keep-list length)
-        chosen = cases(KERNEL_METHODS, budget="ci")[::4]
+    # the loop oracle dominates the run time: every 3rd (GPU) or 4th (interpreter, where each program runs in
+    # Python) case of the CI design still covers every preset, grid, region split and keep regime (both
+    # strides are co-prime with the keep-list length)
+    chosen = cases(KERNEL_METHODS, budget="ci")[:: 3 if CUDA else 4]
     return [pytest.param(c, id=c.id) for c in chosen]
 
 
