@@ -37,6 +37,12 @@ def check_ratio(ratio: object) -> float:
     return float(ratio)
 
 
+def check_rho(rho: object) -> float:
+    if not isinstance(rho, (int, float)) or isinstance(rho, bool) or not 0.0 < float(rho) <= 1.0:
+        raise ValueError(f"rho must be a float in (0, 1], got {rho!r}")
+    return float(rho)
+
+
 def check_method(method: object) -> str:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -82,8 +88,7 @@ def check_select_args(
     nr, nc = check_pair("regions", regions)
     if nr > h or nc > w:
         raise ValueError(f"regions {nr}x{nc} is larger than the grid {h}x{w}")
-    if not isinstance(rho, (int, float)) or isinstance(rho, bool) or not 0.0 < float(rho) <= 1.0:
-        raise ValueError(f"rho must be a float in (0, 1], got {rho!r}")
+    check_rho(rho)
     if query_mask is not None:
         if not isinstance(query_mask, torch.Tensor):
             raise TypeError(f"query_mask must be a bool tensor [B, Tq] or None, got {type(query_mask).__name__}")

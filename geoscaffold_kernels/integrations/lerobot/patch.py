@@ -218,7 +218,7 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
         ValueError: an argument is out of range (``layer`` outside the backbone, ``ratio``, ``keep``, ...).
         RuntimeError: pruning is already enabled on this model, or the lerobot version is unsupported.
     """
-    from geoscaffold_kernels import METHODS
+    from geoscaffold_kernels.validation import check_method, check_pair, check_ratio, check_rho
 
     _check_lerobot_version()
     load_dependencies()
@@ -228,10 +228,7 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
     if (ratio is None) == (keep is None):
         raise ValueError("give exactly one of ratio= or keep=")
     if ratio is not None:
-        if isinstance(ratio, bool) or not isinstance(ratio, int | float):
-            raise TypeError(f"ratio must be a float, got {type(ratio).__name__}")
-        if not 0.0 <= ratio < 1.0:
-            raise ValueError(f"ratio must lie in [0, 1), got {ratio}")
+        check_ratio(ratio)
     if keep is not None:
         if isinstance(keep, bool) or not isinstance(keep, int):
             raise TypeError(f"keep must be an int, got {type(keep).__name__}")
@@ -243,13 +240,9 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
         raise TypeError(f"layer must be an int, got {type(layer).__name__}")
     if not 1 <= layer < depth:
         raise ValueError(f"layer must lie in 1..{depth - 1} (the backbone has {depth} decoder layers), got {layer}")
-    if not isinstance(method, str) or method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if (not isinstance(regions, tuple | list) or len(regions) != 2
-            or not all(isinstance(r, int) and r >= 1 for r in regions)):
-        raise ValueError(f"regions must be two positive ints (rows, cols), got {regions!r}")
-    if not 0.0 < rho <= 1.0:
-        raise ValueError(f"rho must lie in (0, 1], got {rho}")
+    check_method(method)
+    regions = check_pair("regions", regions)
+    check_rho(rho)
     if attn_implementation not in (None, "eager", "sdpa"):
         raise ValueError(f"attn_implementation must be None, 'eager' or 'sdpa', got {attn_implementation!r}")
     config = PruningConfig(layer=layer, keep=keep, ratio=None if ratio is None else float(ratio), method=method,
