@@ -22,8 +22,8 @@ import triton
 from triton.testing import do_bench, do_bench_cudagraph
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-import reference  # noqa: E402
-from geoscaffold_kernels import keep_count, select  # noqa: E402
+import reference
+from geoscaffold_kernels import keep_count, select
 
 SHAPES = [  # (B, V, Tq, grid)
     (1, 3, 200, (16, 16)), (1, 2, 48, (16, 16)), (1, 3, 200, (24, 24)),
@@ -60,7 +60,7 @@ def sweep_warps() -> None:
             times = {}
             for warps in (1, 2, 4, 8):
                 launch.NUM_WARPS = warps
-                fn = lambda: select(attn, keep=keep_count(T, 0.8), grid=grid, num_views=V,  # noqa: E731
+                fn = lambda: select(attn, keep=keep_count(T, 0.8), grid=grid, num_views=V,
                                     method=method, backend="triton", check_finite=False)
                 fn()
                 times[warps] = round(do_bench_cudagraph(fn, rep=100, return_mode="median") * 1e3, 2)
@@ -91,9 +91,9 @@ def main() -> None:
         qmask = torch.ones(B, Tq, dtype=torch.bool, device="cuda")
         qmask[:, Tq * 3 // 4:] = False  # padded prompts
         kw = dict(keep=keep, grid=grid, num_views=V, query_mask=qmask, check_finite=False)
-        fused = lambda: select(attn, backend="triton", **kw)  # noqa: E731
-        torch_path = lambda: select(attn, backend="torch", **kw)  # noqa: E731
-        fastv = lambda: fastv_torch(attn, keep, V)  # noqa: E731
+        fused = lambda: select(attn, backend="triton", **kw)
+        torch_path = lambda: select(attn, backend="torch", **kw)
+        fastv = lambda: fastv_torch(attn, keep, V)
         assert torch.equal(fused(), torch_path()), "kernel and PyTorch path disagree"
         t = {}
         t["fused"] = do_bench(fused, warmup=25, rep=100, return_mode="median")

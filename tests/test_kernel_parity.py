@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import pytest
 import torch
+from sweep import cases, make_inputs
 
 import reference
 from geoscaffold_kernels import select
 from geoscaffold_kernels.presets import KERNEL_METHODS
-from sweep import cases, make_inputs
 
 CUDA = torch.cuda.is_available()
 DEVICE = "cuda" if CUDA else "cpu"

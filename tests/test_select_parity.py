@@ -6,13 +6,26 @@ import itertools
 
 import pytest
 import torch
+from sweep import (
+    BATCHES,
+    DTYPES,
+    GRIDS,
+    HEADS,
+    MASKS,
+    QUERIES,
+    REGIONS,
+    RHOS,
+    VIEWS,
+    Case,
+    cases,
+    combinations,
+    make_inputs,
+    random_keys,
+    sweep_cases,
+)
 
 import reference
 from geoscaffold_kernels import METHODS, select
-from sweep import (
-    BATCHES, DTYPES, GRIDS, HEADS, MASKS, QUERIES, REGIONS, RHOS, VIEWS, Case, cases, combinations,
-    make_inputs, random_keys, sweep_cases,
-)
 
 SEED = 1234
 

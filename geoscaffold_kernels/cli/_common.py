@@ -86,6 +86,16 @@ def grid_arg(text: str) -> tuple[int, int]:
     return dims  # type: ignore[return-value]
 
 
+def add_layout_arguments(p, *, grid_default: tuple[int, int] | None, grid_help: str) -> None:
+    """``--grid``, ``--regions``, ``--rho`` and ``--seed``, shared by the drawing subcommands."""
+    p.add_argument("--grid", type=grid_arg, default=grid_default, metavar="HxW", help=grid_help)
+    p.add_argument("--regions", type=grid_arg, default=(4, 4), metavar="RxC", help="region grid (default 4x4)")
+    p.add_argument("--rho", type=float, default=0.2, metavar="F",
+                   help="query fraction of semantic aggregation (default 0.2)")
+    p.add_argument("--seed", type=int, default=0, metavar="N",
+                   help="seed of the synthetic attention and the random presets")
+
+
 def methods() -> tuple[str, ...]:
     from geoscaffold_kernels import METHODS
 

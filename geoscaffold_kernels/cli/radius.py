@@ -22,9 +22,9 @@ from pathlib import Path
 
 from geoscaffold_kernels.cli._common import (
     CLIError,
+    add_layout_arguments,
     check_regions,
     format_table,
-    grid_arg,
     out_dir,
     presets_arg,
     ratios_arg,
@@ -53,26 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--seeds", type=int, default=32, metavar="N", help="samples per preset and ratio (default 32)"
     )
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        metavar="N",
-        help="seed of the synthetic attention and the random presets",
-    )
-    p.add_argument(
-        "--grid", type=grid_arg, default=(16, 16), metavar="HxW", help="patch grid of a view (default 16x16)"
-    )
-    p.add_argument(
-        "--regions", type=grid_arg, default=(4, 4), metavar="RxC", help="region grid (default 4x4)"
-    )
-    p.add_argument(
-        "--rho",
-        type=float,
-        default=0.2,
-        metavar="F",
-        help="query fraction of semantic aggregation (default 0.2)",
-    )
+    add_layout_arguments(p, grid_default=(16, 16), grid_help="patch grid of a view (default 16x16)")
     p.add_argument(
         "--attention",
         choices=("blobs", "uniform"),

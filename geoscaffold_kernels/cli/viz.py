@@ -17,10 +17,10 @@ from pathlib import Path
 
 from geoscaffold_kernels.cli._common import (
     CLIError,
+    add_layout_arguments,
     check_regions,
     checkpoint_dir,
     existing_file,
-    grid_arg,
     out_dir,
     presets_arg,
     ratio_arg,
@@ -66,30 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--layer", type=int, default=2, metavar="N", help="anchor layer K for --policy (default 2)"
     )
-    p.add_argument(
-        "--grid",
-        type=grid_arg,
-        default=None,
-        metavar="HxW",
-        help="patch grid of a view (default 16x16, or the checkpoint's)",
-    )
-    p.add_argument(
-        "--regions", type=grid_arg, default=(4, 4), metavar="RxC", help="region grid (default 4x4)"
-    )
-    p.add_argument(
-        "--rho",
-        type=float,
-        default=0.2,
-        metavar="F",
-        help="query fraction of semantic aggregation (default 0.2)",
-    )
-    p.add_argument(
-        "--seed",
-        type=int,
-        default=0,
-        metavar="N",
-        help="seed of the synthetic attention and the random presets",
-    )
+    add_layout_arguments(p, grid_default=None, grid_help="patch grid of a view (default 16x16, or the checkpoint's)")
     p.add_argument(
         "--cell", type=int, default=22, metavar="N", help="pixels per patch in the picture (default 22)"
     )

@@ -225,7 +225,7 @@ def geoscaffold_select_kernel(
 
         if METHOD == FASTV:
             total = tl.zeros((BLOCK_T,), dtype=tl.float32)
-            for c in range(0, S):
+            for c in range(S):
                 total += tl.load(part_ptr + (pid.to(tl.int64) * S + c) * T + t, mask=t_ok, other=0.0,
                                  cache_modifier=".cg")
             score = tl.where(t_ok, _finite_or_zero(total / tl.maximum(n_valid, 1).to(tl.float32)), 0.0)

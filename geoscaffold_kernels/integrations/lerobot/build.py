@@ -209,7 +209,7 @@ def build_pi0(size: Size = "tiny", *, dtype: str = "float32", device: str = "cpu
 
 def load_policy(path: str | Path, size: Size = "tiny") -> Any:
     """Reload a policy saved with ``save_pretrained`` from a local folder (pi0 or pi0.5, by its config)."""
-    import lerobot.policies.pi0.configuration_pi0  # noqa: F401  (registers config type "pi0")
+    import lerobot.policies.pi0.configuration_pi0
     import lerobot.policies.pi05.configuration_pi05  # noqa: F401  (registers config type "pi05")
     from lerobot.configs import PreTrainedConfig
 
