@@ -7,6 +7,8 @@ The output buffer is poisoned with -1 before every call and every slot is checke
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 from sweep import cases, make_inputs
@@ -108,3 +110,25 @@ def test_counters_are_reset_between_launches():
         attn = torch.rand(2, 3, 40, 300, generator=g).softmax(-1)
         expected = reference.select(attn, **kw)
         assert torch.equal(select(attn.to(DEVICE), backend="triton", **kw).cpu(), expected)
+
+
+@pytest.mark.parametrize("method", ["geoscaffold", "fastv", "region_semantic"])
+def test_kernel_at_its_limits_32x32_grid_4_views_64_regions(method):
+    """The issue's largest shapes: grids up to 32x32, up to 4 views (and the kernel's 64-region limit)."""
+    g = torch.Generator().manual_seed(21)
+    grid, V, regions = (32, 32), 4, (8, 8)
+    attn = torch.randn(1, 2, 6, V * 1024, generator=g).softmax(-1)
+    kw = dict(keep=205, grid=grid, num_views=V, method=method, regions=regions)
+    expected = reference.select(attn, **kw)
+    assert torch.equal(select(attn.to(DEVICE), backend="triton", **kw).cpu(), expected)
+
+
+def test_auto_backend_falls_back_beyond_kernel_limits():
+    """More than 64 regions: "auto" takes the PyTorch path, "triton" says why it cannot."""
+    attn = torch.rand(1, 3, 2 * 100).to(DEVICE)
+    kw = dict(keep=90, grid=(10, 10), num_views=2, regions=(9, 9))
+    expected = reference.select(attn.cpu(), **kw)
+    assert torch.equal(select(attn, backend="auto", **kw).cpu(), expected)
+    if CUDA or os.environ.get("TRITON_INTERPRET") == "1":
+        with pytest.raises(ValueError, match="64 regions"):
+            select(attn, backend="triton", **kw)
