@@ -25,11 +25,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import reference
 from geoscaffold_kernels import keep_count, select
 
-SHAPES = [  # (B, V, Tq, grid)
-    (1, 3, 200, (16, 16)), (1, 2, 48, (16, 16)), (1, 3, 200, (24, 24)),
-    (8, 3, 200, (16, 16)), (8, 2, 48, (24, 24)),
-    (64, 3, 200, (16, 16)), (64, 2, 48, (16, 16)), (64, 3, 200, (24, 24)),
-]
+# (B, V, Tq, grid): the grid of shapes, the headline shape (pi0.5 at B = 1) first
+SHAPES = [(B, V, Tq, grid) for B in (1, 8, 64) for V in (3, 2) for Tq in (200, 48) for grid in ((16, 16), (24, 24))]
 H = 8
 
 
@@ -81,8 +78,13 @@ def main() -> None:
     print(f"{card}: device-to-device copy {copy_gbs:.0f} GB/s (read + write)", flush=True)
     if args.sweep_warps:
         sweep_warps()
-    rows = []
+    rows: list[dict] = []
     shapes = SHAPES[:3] if args.quick else SHAPES
+    columns = ["B", "V", "Tq", "grid", "keep", "parity", "fused", "fused_graph", "torch_path", "torch_path_graph",
+               "fastv_torch", "fastv_graph", "oracle_cpu", "fused_GBps", "copy_frac", "speedup_vs_torch_path"]
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / ("kernel_" + card.replace(" ", "_").replace("/", "_") + ".json")
     for B, V, Tq, grid in shapes:
         T = grid[0] * grid[1]
         keep = keep_count(T, 0.8)
@@ -94,48 +96,51 @@ def main() -> None:
         fused = lambda: select(attn, backend="triton", **kw)
         torch_path = lambda: select(attn, backend="torch", **kw)
         fastv = lambda: fastv_torch(attn, keep, V)
-        assert torch.equal(fused(), torch_path()), "kernel and PyTorch path disagree"
+        parity = bool(torch.equal(fused(), torch_path()))  # recorded, not asserted: timings still come back
         t = {}
         t["fused"] = do_bench(fused, warmup=25, rep=100, return_mode="median")
         t["fused_graph"] = do_bench_cudagraph(fused, rep=100, return_mode="median")
         t["torch_path"] = do_bench(torch_path, warmup=5, rep=50, return_mode="median")
+        try:
+            t["torch_path_graph"] = do_bench_cudagraph(torch_path, rep=50, return_mode="median")
+        except Exception as exc:  # noqa: BLE001  (a capture failure of the fallback path must not lose the row)
+            print(f"torch path graph capture failed: {type(exc).__name__}: {exc}", flush=True)
         t["fastv_torch"] = do_bench(fastv, warmup=25, rep=100, return_mode="median")
         t["fastv_graph"] = do_bench_cudagraph(fastv, rep=100, return_mode="median")
         if B == 1 and Tq == 200 and grid == (16, 16):
             cpu_attn, cpu_mask = attn.cpu(), qmask.cpu()
             start = time.perf_counter()
-            reference.select(cpu_attn, query_mask=cpu_mask, keep=keep, grid=grid, num_views=V)
+            expected = reference.select(cpu_attn, query_mask=cpu_mask, keep=keep, grid=grid, num_views=V)
             t["oracle_cpu"] = (time.perf_counter() - start) * 1e3
+            parity = parity and bool(torch.equal(fused().cpu(), expected))
         gbs = attn.numel() * attn.element_size() / (t["fused"] * 1e-3) / 1e9
-        row = dict(B=B, V=V, Tq=Tq, grid=f"{grid[0]}x{grid[1]}", keep=keep,
+        row = dict(B=B, V=V, Tq=Tq, grid=f"{grid[0]}x{grid[1]}", keep=keep, parity=parity,
                    **{k: round(v * 1e3, 2) for k, v in t.items()},  # microseconds
                    fused_GBps=round(gbs, 1), copy_frac=round(gbs / copy_gbs, 3),
                    speedup_vs_torch_path=round(t["torch_path"] / t["fused_graph"], 1))
         rows.append(row)
         print(row, flush=True)
-    columns = ["B", "V", "Tq", "grid", "keep", "fused", "fused_graph", "torch_path", "fastv_torch",
-               "fastv_graph", "oracle_cpu", "fused_GBps", "copy_frac", "speedup_vs_torch_path"]
-    result = {
-        "title": "Selection latency, microseconds (median), bf16 attention, H=8, keep 20%",
-        "card": card,
-        "torch": torch.__version__,
-        "triton": triton.__version__,
-        "cuda": torch.version.cuda,
-        "date": datetime.date.today().isoformat(),
-        "command": "python benchmarks/bench_kernel.py --out benchmarks/results",
-        "notes": f"device-to-device copy {copy_gbs:.0f} GB/s; fused_GBps = attention bytes / fused time; "
-                 "*_graph = CUDA-graph replay; oracle_cpu = loop oracle on the host CPU",
-        "columns": columns,
-        "rows": [[r.get(c, "") for c in columns] for r in rows],
-    }
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    name = "kernel_" + card.replace(" ", "_").replace("/", "_") + ".json"
-    (out / name).write_text(json.dumps(result, indent=1))
+        result = {
+            "title": "Selection latency, microseconds (median), bf16 attention, H=8, keep 20%",
+            "card": card,
+            "torch": torch.__version__,
+            "triton": triton.__version__,
+            "cuda": torch.version.cuda,
+            "date": datetime.date.today().isoformat(),
+            "command": "python benchmarks/bench_kernel.py --out benchmarks/results",
+            "notes": f"device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
+                     "oracle where oracle_cpu is timed); fused_GBps = attention bytes / fused time; *_graph = "
+                     "CUDA-graph replay; oracle_cpu = loop oracle on the host CPU; speedup_vs_torch_path = "
+                     "torch_path / fused_graph",
+            "columns": columns,
+            "rows": [[r.get(c, "") for c in columns] for r in rows],
+        }
+        path.write_text(json.dumps(result, indent=1))  # after every shape: a killed run keeps what it measured
     print("\n" + " | ".join(columns))
-    for r in result["rows"]:
-        print(" | ".join(str(x) for x in r))
-
+    for r in rows:
+        print(" | ".join(str(r.get(c, "")) for c in columns))
+    if not all(r["parity"] for r in rows):
+        raise SystemExit("kernel and PyTorch path disagree on some shape (parity column)")
 
 if __name__ == "__main__":
     main()

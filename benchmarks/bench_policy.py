@@ -265,24 +265,12 @@ def main(argv: list[str] | None = None) -> int:
     device = torch.device(args.device)
     card = _card(device)
     print(f"card: {card}  size: {args.size}  dtype: {args.dtype}  {_versions()}", flush=True)
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
-
-    policy = _section("build pi0.5", build_pi05, args.size, dtype=args.dtype, device=str(device), seed=0)
-    policy_rows: list[list] = []
-    ideal_rows: list[list] = []
-    select_rows: list[list] = []
-    if policy is not None:
-        for batch_size in args.batch_sizes:
-            policy_rows += _section(f"policy stages B={batch_size}", bench_policy, policy, batch_size, args,
-                                    device) or []
-            ideal_rows += _section(f"ideal loop B={batch_size}", bench_ideal, policy, batch_size, args,
-                                   device) or []
-    for batch_size in args.batch_sizes:
-        select_rows += _section(f"selection op B={batch_size}", bench_select, batch_size, args, device) or []
-
     title = (f"pi0.5 ({args.size}, {args.dtype}, random weights) per-stage latency, 3 camera slots (1 masked), "
              f"200 text tokens (60 valid), 10 denoise steps, anchor layer K=2. eager rows: total = sample_actions "
              f"end to end; cuda_graph rows: prefill = CUDA-graph replay, total = encode + prefill + denoise medians")
+    policy_rows: list[list] = []
+    ideal_rows: list[list] = []
+    select_rows: list[list] = []
     result = {
         "title": title, "card": card, **_versions(),
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -298,7 +286,24 @@ def main(argv: list[str] | None = None) -> int:
     }
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"policy_{_slug(card)}.json"
-    path.write_text(json.dumps(result, indent=1))
+
+    def save() -> None:  # after every section, so a run stopped at its time limit keeps what it measured
+        path.write_text(json.dumps(result, indent=1))
+
+    for batch_size in args.batch_sizes:
+        select_rows += _section(f"selection op B={batch_size}", bench_select, batch_size, args, device) or []
+    save()
+    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+
+    policy = _section("build pi0.5", build_pi05, args.size, dtype=args.dtype, device=str(device), seed=0)
+    if policy is not None:
+        for batch_size in args.batch_sizes:
+            ideal_rows += _section(f"ideal loop B={batch_size}", bench_ideal, policy, batch_size, args,
+                                   device) or []
+            save()
+            policy_rows += _section(f"policy stages B={batch_size}", bench_policy, policy, batch_size, args,
+                                    device) or []
+            save()
     for table in result["tables"]:
         _print_table(table["title"], table["columns"], table["rows"])
     print(f"\nwrote {path} in {time.perf_counter() - started:.0f}s")

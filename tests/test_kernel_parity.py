@@ -1,7 +1,8 @@
 """Fused Triton kernel == oracle == PyTorch path, exact indices.
 
 Without a GPU the kernel runs in Triton's interpreter (``TRITON_INTERPRET=1``, set by conftest); with a
-GPU it runs on CUDA. Both take a deterministic subset of the covering sweep (see ``_kernel_cases``).
+GPU it runs on CUDA over the whole covering sweep; the interpreter takes a deterministic subset of it
+(see ``_kernel_cases``).
 The output buffer is poisoned with -1 before every call and every slot is checked.
 """
 
@@ -22,10 +23,11 @@ DEVICE = "cuda" if CUDA else "cpu"
 
 
 def _kernel_cases() -> list:
-    # the loop oracle dominates the run time: every 3rd (GPU) or 4th (interpreter, where each program runs in
-    # Python) case of the CI design still covers every preset, grid, region split and keep regime (both
-    # strides are co-prime with the keep-list length)
-    chosen = cases(KERNEL_METHODS, budget="ci")[:: 3 if CUDA else 4]
+    # On the GPU the whole design runs (~530 distinct kernel specializations: run it with pytest-xdist,
+    # ``-n 12``, as benchmarks/gpu_session.sh does). In the interpreter, where each program runs in Python,
+    # every 4th case still covers every preset, grid, region split and keep regime (4 is co-prime with the
+    # keep-list length).
+    chosen = cases(KERNEL_METHODS, budget="ci")[:: 1 if CUDA else 4]
     return [pytest.param(c, id=c.id) for c in chosen]
 
 
