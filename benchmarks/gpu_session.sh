@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
-# The whole GPU check of this repo in one device-machine call, in order of value. Each step runs under its own
-# time limit, clipped to what is left of the call's budget, so one failure or hang never costs the rest:
-#   1. CUDA-graph / torch.compile tests of the op      2. kernel benchmark (writes kernel_<card>.json)
-#   3. kernel == oracle parity on CUDA, full sweep     4. lerobot integration's GPU tests
-#   5. policy benchmark (writes policy_<card>.json after every section)
+# The whole GPU check of this repo in one device-machine call. Each step runs under its own time limit, clipped
+# to what is left of the call's budget, so one failure or hang never costs the rest. Timings first, alone on
+# the machine; then the GPU tests, three pytest processes at once on disjoint cores (they time nothing):
+#   kernel  kernel benchmark (writes kernel_<card>.json after every shape)
+#   policy  policy benchmark (writes policy_<card>.json after every section)
+#   tests   CUDA-graph / torch.compile tests of the op, kernel == oracle parity on CUDA over the full sweep
+#           (pytest-xdist), and the lerobot integration's GPU tests
 # Usage on the GPU machine, from the repo root, with lerobot's wheels carried in .whl (../shared/gpu/fetch-wheels.sh):
-#   bash benchmarks/gpu_session.sh "$OUT" [STEP...]      # STEP in graphs kernel parity lerobot policy (default: all)
+#   bash benchmarks/gpu_session.sh "$OUT" [STEP...]      # STEP in kernel policy tests (default: all, in that order)
 # GEOSCAFFOLD_SESSION_BUDGET: seconds the whole script may take (default 570, under the device tool's 600).
 set -uo pipefail
 out="${1:-benchmarks/results}"
 shift || true
-steps="${*:-graphs kernel parity lerobot policy}"
+steps="${*:-kernel policy tests}"
 deadline=$((SECONDS + ${GEOSCAFFOLD_SESSION_BUDGET:-570}))
 mkdir -p "$out"
 if ls .whl/*.whl >/dev/null 2>&1; then
@@ -32,8 +34,25 @@ step() {
   echo "   rc=$? after $((SECONDS - t0))s"
   tail -25 "$out/$name.log"
 }
-step graphs 120 python -m pytest -q -p no:cacheprovider tests/test_gpu_graphs.py tests/test_op_registration.py
-step kernel 150 python benchmarks/bench_kernel.py --out "$out"
-step parity 180 python -m pytest -q -n 12 -p no:cacheprovider tests/test_kernel_parity.py
-step lerobot 90 python -m pytest -q -p no:cacheprovider -m gpu tests/test_lerobot_integration.py
-step policy 480 python benchmarks/bench_policy.py --out "$out"
+pin() {  # pin <cores> <command...>: on the 16-core GPU machine keep the three test runs off each other's cores
+  if (($(nproc) >= 16)); then taskset -c "$@"; else shift; "$@"; fi
+}
+gpu_tests() {  # the three test runs at once; rc is the first failure
+  pin 0-1 python -m pytest -q -p no:cacheprovider tests/test_gpu_graphs.py tests/test_op_registration.py \
+    >"$out/tests_graphs.log" 2>&1 & local graphs=$!
+  pin 2-3 python -m pytest -q -p no:cacheprovider -m gpu tests/test_lerobot_integration.py \
+    >"$out/tests_lerobot.log" 2>&1 & local lerobot=$!
+  pin 4-15 python -m pytest -q -n 12 -p no:cacheprovider tests/test_kernel_parity.py \
+    >"$out/tests_parity.log" 2>&1 & local parity=$!
+  local rc=0 pid
+  for pid in $graphs $lerobot $parity; do
+    wait "$pid"; local status=$?
+    ((rc == 0)) && rc=$status
+  done
+  for log in graphs lerobot parity; do echo "-- $log"; tail -15 "$out/tests_$log.log"; done
+  return $rc
+}
+step kernel 130 python benchmarks/bench_kernel.py --out "$out"
+step policy 300 python benchmarks/bench_policy.py --out "$out"
+export -f pin gpu_tests; export out
+step tests 140 bash -c gpu_tests
