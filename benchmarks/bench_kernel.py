@@ -23,7 +23,7 @@ from triton.testing import do_bench, do_bench_cudagraph
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import reference
-from geoscaffold_kernels import keep_count, select
+from geoscaffold_kernels import keep_count, launch, select
 
 # (B, V, Tq, grid): the issue's grid of shapes, the headline shape (pi0.5 at B = 1) first
 SHAPES = [(B, V, Tq, grid) for B in (1, 8, 64) for V in (3, 2) for Tq in (200, 48) for grid in ((16, 16), (24, 24))]
@@ -45,39 +45,16 @@ def copy_bandwidth() -> float:
     return 2 * src.numel() * 4 / (ms * 1e-3) / 1e9
 
 
-def sweep_warps() -> None:
-    """Graph-replayed fused-kernel medians for several warps per program (picks launch.NUM_WARPS)."""
-    from geoscaffold_kernels import launch
-
-    default = launch.NUM_WARPS
-    for B, V, Tq, grid in [(1, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (8, 2, 48, (24, 24))]:
-        T = grid[0] * grid[1]
-        attn = torch.randn(B, H, Tq, V * T, device="cuda").softmax(-1).to(torch.bfloat16)
-        for method in ("geoscaffold", "fastv", "region_semantic"):
-            times = {}
-            for warps in (1, 2, 4, 8):
-                launch.NUM_WARPS = warps
-                fn = lambda: select(attn, keep=keep_count(T, 0.8), grid=grid, num_views=V,
-                                    method=method, backend="triton", check_finite=False)
-                fn()
-                times[warps] = round(do_bench_cudagraph(fn, rep=100, return_mode="median") * 1e3, 2)
-            print(f"warps sweep B={B} V={V} Tq={Tq} grid={grid} {method}: {times} us", flush=True)
-    launch.NUM_WARPS = default
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--quick", action="store_true", help="fewer shapes and repetitions")
-    parser.add_argument("--sweep-warps", action="store_true", help="also time num_warps 1/2/4/8 (tuning)")
     args = parser.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("bench_kernel.py needs a CUDA GPU")
     card = torch.cuda.get_device_name()
     copy_gbs = copy_bandwidth()
     print(f"{card}: device-to-device copy {copy_gbs:.0f} GB/s (read + write)", flush=True)
-    if args.sweep_warps:
-        sweep_warps()
     rows: list[dict] = []
     shapes = SHAPES[:3] if args.quick else SHAPES
     columns = ["B", "V", "Tq", "grid", "keep", "parity", "fused", "fused_graph", "torch_path", "torch_path_graph",
@@ -128,7 +105,8 @@ def main() -> None:
             "cuda": torch.version.cuda,
             "date": datetime.date.today().isoformat(),
             "command": "python benchmarks/bench_kernel.py --out benchmarks/results",
-            "notes": f"device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
+            "notes": f"launch knobs num_warps={launch.NUM_WARPS}, tile_elements={launch.TILE_ELEMENTS}, "
+                     f"programs_per_sm={launch.PROGRAMS_PER_SM}; device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
                      "oracle where oracle_cpu is timed); fused_GBps = attention bytes / fused time; *_graph = "
                      "CUDA-graph replay; oracle_cpu = loop oracle on the host CPU; speedup_vs_torch_path = "
                      "torch_path / fused_graph",

@@ -2,12 +2,15 @@
 # The whole GPU check of this repo in one device-machine call. Each step runs under its own time limit, clipped
 # to what is left of the call's budget, so one failure or hang never costs the rest. Timings first, alone on
 # the machine; then the GPU tests, three pytest processes at once on disjoint cores (they time nothing):
+#   tune    sweep of the kernel's launch knobs (tune.json, best.env); later steps run with the winner
 #   kernel  kernel benchmark (writes kernel_<card>.json after every shape)
 #   policy  policy benchmark (writes policy_<card>.json after every section)
 #   tests   CUDA-graph / torch.compile tests of the op, kernel == oracle parity on CUDA over the full sweep
 #           (pytest-xdist), and the lerobot integration's GPU tests
+#   parity  only the kernel == oracle parity run (all cores)
+#   breakdown  where the pruned prefill spends time beyond the ideal loop (diagnostic)
 # Usage on the GPU machine, from the repo root, with lerobot's wheels carried in .whl (../shared/gpu/fetch-wheels.sh):
-#   bash benchmarks/gpu_session.sh "$OUT" [STEP...]      # STEP in kernel policy tests (default: all, in that order)
+#   bash benchmarks/gpu_session.sh "$OUT" [STEP...]   # STEPs run in the order below (default: kernel policy tests)
 # GEOSCAFFOLD_SESSION_BUDGET: seconds the whole script may take (default 570, under the device tool's 600).
 set -uo pipefail
 out="${1:-benchmarks/results}"
@@ -52,7 +55,11 @@ gpu_tests() {  # the three test runs at once; rc is the first failure
   for log in graphs lerobot parity; do echo "-- $log"; tail -15 "$out/tests_$log.log"; done
   return $rc
 }
+step tune 120 python benchmarks/tune_kernel.py --out "$out" --budget-s 100
+if [[ " $steps " == *" tune "* && -f "$out/best.env" ]]; then source "$out/best.env"; echo "   tuned: $(cat "$out/best.env")"; fi
 step kernel 130 python benchmarks/bench_kernel.py --out "$out"
 step policy 300 python benchmarks/bench_policy.py --out "$out"
 export -f pin gpu_tests; export out
 step tests 140 bash -c gpu_tests
+step parity 120 python -m pytest -q -n 14 -p no:cacheprovider tests/test_kernel_parity.py
+step breakdown 120 python benchmarks/prefill_breakdown.py

@@ -21,8 +21,16 @@ MAX_TOKENS = 1024  # grids up to 32x32
 MAX_REGIONS = 64
 MAX_QUERIES = 4096
 
-# GEOSCAFFOLD_NUM_WARPS: warps per program of the fused kernel (default 4); a tuning knob for benchmarks.
+# Tuning knobs, read at every launch (benchmarks/tune_kernel.py sweeps them); each has an environment
+# override for experiments:
+# GEOSCAFFOLD_NUM_WARPS: warps per program (default 4).
 NUM_WARPS = int(os.environ.get("GEOSCAFFOLD_NUM_WARPS", "4"))
+# GEOSCAFFOLD_TILE_ELEMENTS: elements per [BLOCK_H, BLOCK_Q, BLOCK_T] attention load and per phase-2 work
+# tile (default 8192: enough bytes in flight per program without register spills).
+TILE_ELEMENTS = int(os.environ.get("GEOSCAFFOLD_TILE_ELEMENTS", "8192"))
+# GEOSCAFFOLD_PROGRAMS_PER_SM: phase-1 programs aimed at per SM when splitting each view's queries into
+# chunks (default 4).
+PROGRAMS_PER_SM = int(os.environ.get("GEOSCAFFOLD_PROGRAMS_PER_SM", "4"))
 
 _TABLE_ROWS = ("region", "center_rank", "corner_rank", "local", "capacity", "seed_local", "global_rank")
 
@@ -90,15 +98,13 @@ def _multiprocessors(device: torch.device) -> int:
     return 4  # interpreter: still split queries over a few programs so CI exercises the arrival logic
 
 
-TILE_ELEMENTS = 8192  # elements per [BLOCK_H, BLOCK_Q, BLOCK_T] load: enough bytes in flight, no spills
-
-
 def _launch_shape(H: int, T: int, Tq: int, programs: int, device: torch.device) -> tuple[int, int, int, int]:
-    """(BLOCK_H, BLOCK_Q, queries per chunk QC, chunks S): ~4 programs per SM, tiles of ~8K elements."""
+    """(BLOCK_H, BLOCK_Q, queries per chunk QC, chunks S): ~PROGRAMS_PER_SM programs per SM, tiles of
+    ~TILE_ELEMENTS elements."""
     block_t = triton.next_power_of_2(T)
     block_h = max(1, min(triton.next_power_of_2(H), TILE_ELEMENTS // block_t))
     block_q = max(1, min(TILE_ELEMENTS // (block_t * block_h), triton.next_power_of_2(Tq)))
-    want_chunks = max(1, -(-4 * _multiprocessors(device) // programs))
+    want_chunks = max(1, -(-PROGRAMS_PER_SM * _multiprocessors(device) // programs))
     qc = max(block_q, -(-triton.cdiv(Tq, want_chunks) // block_q) * block_q)
     return block_h, block_q, qc, triton.cdiv(Tq, qc)
 

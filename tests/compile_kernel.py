@@ -21,9 +21,16 @@ POINTERS = {
 }
 
 
-def compile_one(method: str, arch: int) -> str:
+# Triton turns every int argument equal to 1 into a constant (stride_t is 1 for contiguous attention);
+# "ones" compiles the corner where all the sizes that can be 1 at once are (keep = M = 1, one query, ...).
+SPECIALIZED = {"generic": {"stride_t": 1},
+               "ones": {"stride_t": 1, "H": 1, "Tq": 1, "V": 1, "keep": 1, "M": 1, "S": 1, "QC": 1}}
+
+
+def compile_one(method: str, arch: int, variant: str = "generic") -> str:
     constexprs = dict(METHOD=method_id(method), HAS_MASK=True, BLOCK_T=256, BLOCK_H=8, BLOCK_Q=4, BLOCK_TQ=256,
                       BLOCK_M=16, BLOCK_SEL=32, CHUNK=32, RADIX_BITS_Q=5, RADIX_BITS_T=5)
+    constexprs.update(SPECIALIZED[variant])
     names = kernel.arg_names
     signature = {n: "constexpr" if n in constexprs else POINTERS.get(n, "i32") for n in names}
     source = ASTSource(fn=kernel, signature=signature,
@@ -36,9 +43,13 @@ if __name__ == "__main__":
     arch = int(sys.argv[1])
     report = {}
     for method in KERNEL_METHODS:
-        try:
-            ptx = compile_one(method, arch)
-            report[method] = "ok" if f".target sm_{arch}" in ptx else "wrong target"
-        except Exception as exc:  # report every failing preset, not just the first
-            report[method] = f"{type(exc).__name__}: {str(exc).splitlines()[-1] if str(exc) else ''}"
+        results = []
+        for variant in SPECIALIZED:
+            try:
+                ptx = compile_one(method, arch, variant)
+                results.append("ok" if f".target sm_{arch}" in ptx else f"{variant}: wrong target")
+            except Exception as exc:  # report every failing preset and variant, not just the first
+                lines = [line for line in str(exc).splitlines() if line.strip().strip("^")]
+                results.append(f"{variant}: {type(exc).__name__}: {lines[-1] if lines else ''}")
+        report[method] = "ok" if all(r == "ok" for r in results) else "; ".join(r for r in results if r != "ok")
     print(json.dumps(report))

@@ -95,6 +95,9 @@ def _rank_descending(key, valid, BLOCK: tl.constexpr):
 @triton.jit
 def _proportional_split(w, cap, budget, open_, BLOCK_M: tl.constexpr):
     """``allocation.proportional_split`` for one view: floor of shares, then largest fractional parts."""
+    # Triton specializes an int argument equal to 1 as a constant, so ``keep - M`` can arrive here as a
+    # plain Python 0 (keep = M = 1): make it a tensor before calling tensor methods on it.
+    budget = budget + tl.zeros((), dtype=tl.int32)
     wo = tl.where(open_, w, 0.0)
     total = tl.sum(wo, axis=0)
     use_w = (total > 0) & (total < float("inf"))
