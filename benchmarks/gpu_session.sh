@@ -10,8 +10,9 @@
 #   parity  only the kernel == oracle parity run (all cores)
 #   breakdown  where the pruned prefill spends time beyond the ideal loop (diagnostic)
 # Usage on the GPU machine, from the repo root, with lerobot's wheels carried in .whl (../shared/gpu/fetch-wheels.sh):
-#   bash benchmarks/gpu_session.sh "$OUT" [STEP...]   # STEPs run in the order below (default: kernel policy tests)
+#   bash benchmarks/gpu_session.sh "$OUT" [STEP...]   # STEPs run in the order given (default: kernel policy tests)
 # GEOSCAFFOLD_SESSION_BUDGET: seconds the whole script may take (default 570, under the device tool's 600).
+# GEOSCAFFOLD_TUNE_S: seconds the tune step may sweep (default 100).
 set -uo pipefail
 out="${1:-benchmarks/results}"
 shift || true
@@ -27,7 +28,6 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
 python3 -c "import torch, triton; print('torch', torch.__version__, 'cuda', torch.version.cuda, 'triton', triton.__version__)"
 step() {
   local name=$1 limit=$2; shift 2
-  [[ " $steps " == *" $name "* ]] || return 0
   local left=$((deadline - SECONDS))
   ((left < limit)) && limit=$left
   ((limit < 10)) && { echo "== $name: skipped, no time left"; return 0; }
@@ -55,11 +55,16 @@ gpu_tests() {  # the three test runs at once; rc is the first failure
   for log in graphs lerobot parity; do echo "-- $log"; tail -15 "$out/tests_$log.log"; done
   return $rc
 }
-step tune 120 python benchmarks/tune_kernel.py --out "$out" --budget-s 100
-if [[ " $steps " == *" tune "* && -f "$out/best.env" ]]; then source "$out/best.env"; echo "   tuned: $(cat "$out/best.env")"; fi
-step kernel 130 python benchmarks/bench_kernel.py --out "$out"
-step policy 300 python benchmarks/bench_policy.py --out "$out"
-export -f pin gpu_tests; export out
-step tests 140 bash -c gpu_tests
-step parity 120 python -m pytest -q -n 14 -p no:cacheprovider tests/test_kernel_parity.py
-step breakdown 120 python benchmarks/prefill_breakdown.py
+run_step() {
+  case $1 in
+    tune) step tune 120 python benchmarks/tune_kernel.py --out "$out" --budget-s "${GEOSCAFFOLD_TUNE_S:-100}"
+          if [[ -f "$out/best.env" ]]; then source "$out/best.env"; echo "   tuned: $(cat "$out/best.env")"; fi ;;
+    kernel) step kernel 130 python benchmarks/bench_kernel.py --out "$out" ;;
+    policy) step policy 300 python benchmarks/bench_policy.py --out "$out" ;;
+    tests) export -f pin gpu_tests; export out; step tests 140 bash -c gpu_tests ;;
+    parity) step parity 120 python -m pytest -q -n 14 -p no:cacheprovider tests/test_kernel_parity.py ;;
+    breakdown) step breakdown 120 python benchmarks/prefill_breakdown.py ;;
+    *) echo "unknown step $1" ;;
+  esac
+}
+for name in $steps; do run_step "$name"; done

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from . import ops  # noqa: F401  (registers torch.ops.geoscaffold.select)
+from . import ops  # registers torch.ops.geoscaffold.select
 from .presets import RANDOM_METHODS
 from .validation import check_finite_attention, check_ratio, check_select_args, sync_checks_allowed
 
@@ -63,6 +63,7 @@ def select(
         random_keys = torch.rand(
             attn.shape[0], num_views, h * w, generator=generator, device=attn.device, dtype=torch.float32
         )
-    return torch.ops.geoscaffold.select(
-        attn, query_mask, random_keys, keep, h, w, num_views, method, nr, nc, float(rho), backend
-    )
+    args = (attn, query_mask, random_keys, keep, h, w, num_views, method, nr, nc, float(rho), backend)
+    if ops.dispatcher_can_be_skipped(attn, query_mask, random_keys):
+        return ops._run(*args)  # eager: the op's own implementation, without the dispatcher's overhead
+    return torch.ops.geoscaffold.select(*args)

@@ -10,7 +10,6 @@ import functools
 import os
 
 import torch
-import triton
 
 from .kernels.select_kernel import geoscaffold_select_kernel
 from .layout import query_keep_table, view_layout
@@ -98,20 +97,62 @@ def _multiprocessors(device: torch.device) -> int:
     return 4  # interpreter: still split queries over a few programs so CI exercises the arrival logic
 
 
-def _launch_shape(H: int, T: int, Tq: int, programs: int, device: torch.device) -> tuple[int, int, int, int]:
+def _pow2(n: int) -> int:
+    """Next power of two >= n (plain Python: triton.next_power_of_2 is a constexpr function, ~4 us a call)."""
+    return 1 << max(n - 1, 0).bit_length()
+
+
+def _cdiv(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def _launch_shape(H: int, T: int, Tq: int, programs: int, sms: int) -> tuple[int, int, int, int]:
     """(BLOCK_H, BLOCK_Q, queries per chunk QC, chunks S): ~PROGRAMS_PER_SM programs per SM, tiles of
     ~TILE_ELEMENTS elements."""
-    block_t = triton.next_power_of_2(T)
-    block_h = max(1, min(triton.next_power_of_2(H), TILE_ELEMENTS // block_t))
-    block_q = max(1, min(TILE_ELEMENTS // (block_t * block_h), triton.next_power_of_2(Tq)))
-    want_chunks = max(1, -(-PROGRAMS_PER_SM * _multiprocessors(device) // programs))
-    qc = max(block_q, -(-triton.cdiv(Tq, want_chunks) // block_q) * block_q)
-    return block_h, block_q, qc, triton.cdiv(Tq, qc)
+    block_t = _pow2(T)
+    block_h = max(1, min(_pow2(H), TILE_ELEMENTS // block_t))
+    block_q = max(1, min(TILE_ELEMENTS // (block_t * block_h), _pow2(Tq)))
+    want_chunks = max(1, _cdiv(PROGRAMS_PER_SM * sms, programs))
+    qc = max(block_q, _cdiv(_cdiv(Tq, want_chunks), block_q) * block_q)
+    return block_h, block_q, qc, _cdiv(Tq, qc)
 
 
 def _radix_bits(n: int) -> int:
-    """Bits per radix-select pass over ``n`` keys: a [2^bits, n] count tile of at most ~8K elements."""
+    """Bits per radix-select pass over ``n`` keys: a [2^bits, n] count tile of at most ~TILE_ELEMENTS."""
     return max(1, min(5, (TILE_ELEMENTS // n).bit_length() - 1))
+
+
+@functools.lru_cache(maxsize=512)
+def _launch_plan(method: str, B: int, H: int, Tq: int, T: int, V: int, M: int, has_mask: bool, sms: int,
+                 knobs: tuple[int, int, int]) -> tuple[int, int, dict]:
+    """(chunks S, queries per chunk QC, the kernel's constexpr keywords) for one configuration.
+
+    Cached: this arithmetic was most of the launch path's host time. ``knobs`` (NUM_WARPS, TILE_ELEMENTS,
+    PROGRAMS_PER_SM) is part of the key, so changing a knob takes effect at the next launch.
+    """
+    reads_attn = method in SEMANTIC_ALLOCATION or method == "fastv"
+    block_h, block_q, qc, S = _launch_shape(H, T, Tq, B * V, sms) if reads_attn else (1, 1, Tq, 1)
+    block_t, block_tq = _pow2(T), _pow2(Tq)
+    constexprs = dict(
+        METHOD=method_id(method), HAS_MASK=has_mask,
+        BLOCK_T=block_t, BLOCK_H=block_h, BLOCK_Q=block_q, BLOCK_TQ=block_tq, BLOCK_M=max(2, _pow2(M)),
+        BLOCK_SEL=max(1, min(block_tq, TILE_ELEMENTS // block_t)),
+        CHUNK=max(1, min(64, TILE_ELEMENTS // block_t)),
+        RADIX_BITS_Q=_radix_bits(block_tq), RADIX_BITS_T=_radix_bits(block_t),
+        num_warps=knobs[0],
+    )
+    return S, qc, constexprs
+
+
+_dummies: dict[torch.device, torch.Tensor] = {}
+
+
+def _dummy(device: torch.device) -> torch.Tensor:
+    """A 1-element float32 tensor passed for the workspaces a preset does not use (never read)."""
+    buf = _dummies.get(device)
+    if buf is None:
+        buf = _dummies[device] = torch.empty(1, dtype=torch.float32, device=device)
+    return buf
 
 
 def select_triton(
@@ -151,16 +192,16 @@ def select_triton(
     M = region_split[0] * region_split[1]
     tables = _on_device(("tables", grid, region_split), lambda: _tables_cpu(grid, region_split), device)
     qkeep = _on_device(("qkeep", rho, Tq), lambda: query_keep_table(rho, Tq).to(torch.int32), device)
-    reads_attn = method in SEMANTIC_ALLOCATION or method == "fastv"
-    block_h, block_q, qc, S = _launch_shape(H, T, Tq, B * V, device) if reads_attn else (1, 1, Tq, 1)
-    f32 = dict(dtype=torch.float32, device=device)
-    dummy = torch.empty(1, **f32)
+    S, qc, constexprs = _launch_plan(method, B, H, Tq, T, V, M, query_mask is not None, _multiprocessors(device),
+                                     (NUM_WARPS, TILE_ELEMENTS, PROGRAMS_PER_SM))
+    dummy = _dummy(device)
     semantic = method in SEMANTIC_ALLOCATION
-    nu = torch.empty(B * V * Tq, **f32) if semantic else dummy
+    f32 = torch.float32
+    nu = torch.empty(B * V * Tq, dtype=f32, device=device) if semantic else dummy
     chosen = torch.empty(B * V * Tq, dtype=torch.int32, device=device) if semantic else dummy
-    rows = torch.empty(B * V * Tq * T, **f32) if semantic else dummy
-    part = torch.empty(B * V * S * T, **f32) if method == "fastv" else dummy
-    scores = torch.empty(B * V * T, **f32) if method == "region_semantic" else dummy
+    rows = torch.empty(B * V * Tq * T, dtype=f32, device=device) if semantic else dummy
+    part = torch.empty(B * V * S * T, dtype=f32, device=device) if method == "fastv" else dummy
+    scores = torch.empty(B * V * T, dtype=f32, device=device) if method == "region_semantic" else dummy
     ranks = torch.empty(B * V * T, dtype=torch.int32, device=device) if method == "region_semantic" else dummy
     counters = _arrival_counters(device, B * V)
     if out is None:
@@ -174,12 +215,6 @@ def select_triton(
         attn, *strides, mask, *mask_strides,
         tables, qkeep, nu, chosen, rows, part, scores, ranks, counters, out,
         H, Tq, T, V, keep, M, S, qc,
-        METHOD=method_id(method), HAS_MASK=query_mask is not None,
-        BLOCK_T=triton.next_power_of_2(T), BLOCK_H=block_h, BLOCK_Q=block_q,
-        BLOCK_TQ=triton.next_power_of_2(Tq), BLOCK_M=max(2, triton.next_power_of_2(M)),
-        BLOCK_SEL=max(1, min(triton.next_power_of_2(Tq), TILE_ELEMENTS // triton.next_power_of_2(T))),
-        CHUNK=max(1, min(64, TILE_ELEMENTS // triton.next_power_of_2(T))),
-        RADIX_BITS_Q=_radix_bits(triton.next_power_of_2(Tq)), RADIX_BITS_T=_radix_bits(triton.next_power_of_2(T)),
-        num_warps=NUM_WARPS,
+        **constexprs,
     )
     return out

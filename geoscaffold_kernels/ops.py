@@ -42,6 +42,24 @@ def _run(
                         method=method, regions=regions, rho=rho)
 
 
+def dispatcher_can_be_skipped(*tensors: torch.Tensor | None) -> bool:
+    """Whether calling ``_run`` directly is indistinguishable from calling the op (saves ~30 us of host time).
+
+    True only for plain tensors in eager mode: not while ``torch.compile`` traces, not under a Python
+    dispatch mode (FakeTensorMode, ...) or a functorch transform, where the op and its fake must be seen.
+    """
+    if torch.compiler.is_compiling():
+        return False
+    try:
+        from torch.utils._python_dispatch import _get_current_dispatch_mode
+
+        if _get_current_dispatch_mode() is not None or torch._C._functorch.peek_interpreter_stack() is not None:
+            return False
+    except (ImportError, AttributeError):  # private hooks moved: always take the op
+        return False
+    return all(t is None or type(t) is torch.Tensor for t in tensors)
+
+
 @torch.library.custom_op("geoscaffold::select", mutates_args=())
 def select_op(
     attn: torch.Tensor,
