@@ -69,10 +69,17 @@ def main() -> None:
         attn = torch.randn(B, H, Tq, V * T, device="cuda", generator=g).softmax(-1).to(torch.bfloat16)
         qmask = torch.ones(B, Tq, dtype=torch.bool, device="cuda")
         qmask[:, Tq * 3 // 4:] = False  # padded prompts
-        kw = dict(keep=keep, grid=grid, num_views=V, query_mask=qmask, check_finite=False)
-        fused = lambda: select(attn, backend="triton", **kw)
-        torch_path = lambda: select(attn, backend="torch", **kw)
-        fastv = lambda: fastv_torch(attn, keep, V)
+        kw = {"keep": keep, "grid": grid, "num_views": V, "query_mask": qmask, "check_finite": False}
+
+        def fused(attn=attn, kw=kw):
+            return select(attn, backend="triton", **kw)
+
+        def torch_path(attn=attn, kw=kw):
+            return select(attn, backend="torch", **kw)
+
+        def fastv(attn=attn, keep=keep, V=V):
+            return fastv_torch(attn, keep, V)
+
         parity = bool(torch.equal(fused(), torch_path()))  # recorded, not asserted: timings still come back
         t = {}
         t["fused"] = do_bench(fused, warmup=25, rep=100, return_mode="median")

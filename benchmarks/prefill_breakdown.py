@@ -19,7 +19,7 @@ import torch
 
 HERE = pathlib.Path(__file__).resolve().parent
 sys.path[:0] = [str(HERE.parent), str(HERE)]
-from bench_policy import _graph  # noqa: E402
+from bench_policy import _graph
 
 
 def main() -> None:

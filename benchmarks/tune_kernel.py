@@ -8,6 +8,11 @@ CUDA-graph-replayed median of GeoScaffold's selection on the shapes that matter 
 24x24 grid at B = 64). The winner minimizes the geometric mean over those shapes. Writes
 ``OUT/tune.json`` (every measurement, registers and spills of each compiled variant) and ``OUT/best.env``
 (``export GEOSCAFFOLD_...`` lines, to run bench_kernel.py with the winner before adopting it as the default).
+
+First, at the default knobs, it decomposes the kernel's time by preset on the same shapes: ``stride`` reads
+no attention (launch + a trivial finish: the floor), ``fastv`` streams the attention without writing the
+head-averaged rows, ``region_stride`` adds those rows, the query top-m and the allocation, and ``geoscaffold``
+differs from it only by the order-table lookup.
 """
 
 from __future__ import annotations
@@ -31,6 +36,11 @@ SHAPES = [(1, 3, 200, (16, 16)), (8, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), 
 WARPS = (4, 8, 2)
 TILES = (8192, 4096, 16384, 2048)
 PROGRAMS_PER_SM = (4, 2, 8, 1)
+
+
+def graph_us(fn) -> float:
+    """CUDA-graph-replayed median of ``fn()`` in microseconds."""
+    return round(do_bench_cudagraph(fn, rep=20, return_mode="median") * 1e3, 2)
 
 
 def compiled_variants() -> list[dict]:
@@ -63,6 +73,12 @@ def main() -> None:
         qmask[:, Tq * 3 // 4:] = False
         kw = {"keep": keep_count(T, 0.8), "grid": grid, "num_views": V, "query_mask": qmask, "check_finite": False}
         inputs.append((attn, kw, select(attn, backend="torch", **kw)))
+    decomposition = {}
+    for method in ("stride", "fastv", "region_stride", "geoscaffold"):
+        decomposition[method] = [
+            graph_us(lambda attn=attn, kw=kw, method=method: select(attn, backend="triton", method=method, **kw))
+            for attn, kw, _ in inputs]
+        print(f"decomposition {method:14s} {decomposition[method]} us", flush=True)
     results = []
     default = (launch.NUM_WARPS, launch.TILE_ELEMENTS, launch.PROGRAMS_PER_SM)
     settings = [default] + [s for s in itertools.product(WARPS, TILES, PROGRAMS_PER_SM) if s != default]
@@ -74,9 +90,9 @@ def main() -> None:
         row = {"num_warps": warps, "tile_elements": tile, "programs_per_sm": pps, "us": [], "exact": True}
         try:
             for attn, kw, expected in inputs:
-                fn = lambda attn=attn, kw=kw: select(attn, backend="triton", **kw)  # noqa: E731
+                fn = lambda attn=attn, kw=kw: select(attn, backend="triton", **kw)
                 row["exact"] &= bool(torch.equal(fn(), expected))
-                row["us"].append(round(do_bench_cudagraph(fn, rep=20, return_mode="median") * 1e3, 2))
+                row["us"].append(graph_us(fn))
         except Exception as exc:  # noqa: BLE001  (a setting that fails to compile or launch is skipped)
             row["error"] = f"{type(exc).__name__}: {str(exc)[:200]}"
         results.append(row)
@@ -90,7 +106,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     report = {"card": torch.cuda.get_device_name(), "torch": torch.__version__, "shapes": [list(s) for s in SHAPES],
               "default": dict(zip(("num_warps", "tile_elements", "programs_per_sm"), default)), "best": best,
-              "results": results, "compiled": compiled_variants()}
+              "decomposition_us": decomposition, "results": results, "compiled": compiled_variants()}
     (out / "tune.json").write_text(json.dumps(report, indent=1))
     if best is not None:
         (out / "best.env").write_text(f"export GEOSCAFFOLD_NUM_WARPS={best['num_warps']} "
