@@ -134,3 +134,24 @@ def test_compile_skips_the_finite_check_and_stays_valid() -> None:
 def test_package_imports_without_a_gpu_query() -> None:
     assert hasattr(torch.ops.geoscaffold, "select")
     assert geoscaffold_kernels.__all__ == ["METHODS", "coverage_radius", "keep_count", "select"]
+
+
+def test_eager_select_skips_the_dispatcher_only_where_it_is_invisible(monkeypatch) -> None:
+    """Eager ``select`` on plain tensors calls the op's implementation directly; fake tensors still get the op."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    from geoscaffold_kernels import ops
+
+    attn = torch.rand(2, 3, 7, 2 * 20).softmax(-1)
+    kwargs = {"keep": 5, "grid": (4, 5), "num_views": 2}
+    assert ops.dispatcher_can_be_skipped(attn, None)
+    direct = select(attn, **kwargs)
+    through_op = torch.ops.geoscaffold.select(attn, None, None, 5, 4, 5, 2, "geoscaffold", 4, 4, 0.2, "auto")
+    assert torch.equal(direct, through_op)
+    with FakeTensorMode() as mode:
+        fake = mode.from_tensor(attn)
+        assert not ops.dispatcher_can_be_skipped(fake, None)
+        assert select(fake, check_finite=False, **kwargs).shape == (2, 10)  # the fake implementation answered
+    # with the shortcut forced off, the op path gives the same answer
+    monkeypatch.setattr(ops, "dispatcher_can_be_skipped", lambda *tensors: False)
+    assert torch.equal(select(attn, **kwargs), direct)
