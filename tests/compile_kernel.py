@@ -7,19 +7,8 @@ setting on CPU) kernels are interpreter objects that the compiler cannot take. P
 import json
 import sys
 
-import triton
-from triton.backends.compiler import GPUTarget
-from triton.compiler import ASTSource
-
-from geoscaffold_kernels.kernels.select_kernel import geoscaffold_select_kernel as kernel
+from geoscaffold_kernels.kernels.offline import compile_ptx
 from geoscaffold_kernels.presets import KERNEL_METHODS, method_id
-
-POINTERS = {
-    "attn_ptr": "*bf16", "mask_ptr": "*u8", "tables_ptr": "*i32", "qkeep_ptr": "*i32", "nu_ptr": "*fp32",
-    "sel_ptr": "*i32", "a_ptr": "*fp32", "part_ptr": "*fp32", "score_ptr": "*fp32", "rank_ptr": "*i32",
-    "counter_ptr": "*i32", "out_ptr": "*i64",
-}
-
 
 # Triton turns every int argument equal to 1 into a constant (stride_t is 1 for contiguous attention);
 # "ones" compiles the corner where all the sizes that can be 1 at once are (keep = M = 1, one query, ...).
@@ -31,12 +20,7 @@ def compile_one(method: str, arch: int, variant: str = "generic") -> str:
     constexprs = dict(METHOD=method_id(method), HAS_MASK=True, BLOCK_T=256, BLOCK_H=8, BLOCK_Q=4, BLOCK_TQ=256,
                       BLOCK_M=16, BLOCK_SEL=32, CHUNK=32, RADIX_BITS_Q=5, RADIX_BITS_T=5)
     constexprs.update(SPECIALIZED[variant])
-    names = kernel.arg_names
-    signature = {n: "constexpr" if n in constexprs else POINTERS.get(n, "i32") for n in names}
-    source = ASTSource(fn=kernel, signature=signature,
-                       constexprs={(names.index(n),): v for n, v in constexprs.items()})
-    compiled = triton.compile(source, target=GPUTarget("cuda", arch, 32), options=dict(num_warps=4))
-    return compiled.asm["ptx"]
+    return compile_ptx(constexprs, arch=arch, num_warps=4)
 
 
 if __name__ == "__main__":

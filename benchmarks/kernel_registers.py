@@ -1,0 +1,54 @@
+"""Registers and spills of the fused kernel per preset, shape and launch setting, on a CPU (no GPU needed).
+
+    python benchmarks/kernel_registers.py [--arch 90] [--methods geoscaffold fastv]
+
+The constexprs come from the launcher's own plan (``launch._launch_plan``) for each shape, so the kernel
+compiled here is the one a launch on a 132-SM card would run. Registers per thread decide how many
+programs an SM holds (65536 registers per SM), which is what the memory-streaming phase 1 lives on;
+occupancy below is that bound alone (programs of ``num_warps`` warps per SM, at most 64 warps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
+os.environ.pop("TRITON_INTERPRET", None)  # the compiler cannot take interpreter kernels
+
+from geoscaffold_kernels import launch  # noqa: E402
+from geoscaffold_kernels.kernels.offline import compile_ptx, register_report  # noqa: E402
+
+SHAPES = [(1, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
+SETTINGS = [(4, 8192), (8, 8192), (4, 4096), (8, 4096), (4, 2048), (8, 2048)]  # (num_warps, tile elements)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--arch", type=int, default=90)
+    parser.add_argument("--methods", nargs="+", default=["geoscaffold", "fastv", "stride"])
+    parser.add_argument("--sms", type=int, default=132, help="SM count the launch plan assumes")
+    args = parser.parse_args()
+    print("method        B  V   Tq  grid   warps  tile   S  BLOCK_H/Q  regs  spill st/ld  programs/SM")
+    for method in args.methods:
+        for B, V, Tq, grid in SHAPES:
+            T = grid[0] * grid[1]
+            M = 16 if method in launch.REGION_METHODS else 1
+            for warps, tile in SETTINGS:
+                launch.TILE_ELEMENTS = tile
+                S, _, constexprs = launch._launch_plan(method, B, 8, Tq, T, V, M, True, args.sms,
+                                                       (warps, tile, launch.PROGRAMS_PER_SM))
+                constexprs = dict(constexprs)
+                num_warps = constexprs.pop("num_warps")
+                report = register_report(compile_ptx({**constexprs, "stride_t": 1}, arch=args.arch,
+                                                     num_warps=num_warps))
+                per_sm = min(65536 // max(1, report["registers"] * 32 * num_warps), 64 // num_warps)
+                print(f"{method:12s} {B:3d} {V:2d} {Tq:4d}  {grid[0]}x{grid[1]}  {num_warps:5d} {tile:5d} {S:3d}  "
+                      f"{constexprs['BLOCK_H']:3d}/{constexprs['BLOCK_Q']:<3d}  {report['registers']:5d}  "
+                      f"{report['spill_stores']:5d}/{report['spill_loads']:<5d}  {per_sm:5d}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

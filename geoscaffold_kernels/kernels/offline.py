@@ -1,0 +1,55 @@
+"""Compile the fused kernel without a GPU: PTX for any architecture, and ptxas's register report.
+
+Used by ``tests/compile_kernel.py`` (every preset compiles for sm_80 / sm_89 / sm_90 in CI) and by
+``benchmarks/kernel_registers.py`` (registers and spills per preset and launch setting, the first thing
+that decides occupancy, checked on a CPU box before spending GPU time). Must run with
+``TRITON_INTERPRET`` unset: under the interpreter kernels are not compilable objects.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import re
+import subprocess
+import tempfile
+
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.compiler import ASTSource
+
+from .select_kernel import geoscaffold_select_kernel as kernel
+
+POINTER_TYPES = {
+    "attn_ptr": "*bf16", "mask_ptr": "*u8", "tables_ptr": "*i32", "qkeep_ptr": "*i32", "nu_ptr": "*fp32",
+    "sel_ptr": "*i32", "a_ptr": "*fp32", "part_ptr": "*fp32", "score_ptr": "*fp32", "rank_ptr": "*i32",
+    "counter_ptr": "*i32", "out_ptr": "*i64",
+}
+
+
+def compile_ptx(constexprs: dict[str, int | bool], *, arch: int, num_warps: int = 4) -> str:
+    """PTX of the kernel with ``constexprs`` fixed (constexpr parameters, and any int argument Triton would
+    specialize, e.g. ``stride_t=1``); every other int argument is an i32, pointers as ``POINTER_TYPES``."""
+    names = kernel.arg_names
+    signature = {n: "constexpr" if n in constexprs else POINTER_TYPES.get(n, "i32") for n in names}
+    source = ASTSource(fn=kernel, signature=signature,
+                       constexprs={(names.index(n),): v for n, v in constexprs.items()})
+    compiled = triton.compile(source, target=GPUTarget("cuda", arch, 32), options={"num_warps": num_warps})
+    return compiled.asm["ptx"]
+
+
+def register_report(ptx: str) -> dict[str, int]:
+    """Registers per thread and spill bytes of ``ptx``, from the ptxas that ships with Triton (``-v``)."""
+    target = re.search(r"\.target (sm_\w+)", ptx).group(1)
+    ptxas = pathlib.Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "ptxas"
+    with tempfile.TemporaryDirectory() as tmp:
+        source = pathlib.Path(tmp) / "kernel.ptx"
+        source.write_text(ptx)
+        done = subprocess.run([str(ptxas), "-v", f"-arch={target}", str(source), "-o", str(source.with_suffix(".o"))],
+                              capture_output=True, text=True, check=True)
+    text = done.stdout + done.stderr
+    registers = re.search(r"Used (\d+) registers", text)
+    stores = re.search(r"(\d+) bytes spill stores", text)
+    loads = re.search(r"(\d+) bytes spill loads", text)
+    return {"registers": int(registers.group(1)) if registers else -1,
+            "spill_stores": int(stores.group(1)) if stores else 0,
+            "spill_loads": int(loads.group(1)) if loads else 0}
