@@ -30,6 +30,8 @@ TILE_ELEMENTS = int(os.environ.get("GEOSCAFFOLD_TILE_ELEMENTS", "8192"))
 # GEOSCAFFOLD_PROGRAMS_PER_SM: phase-1 programs aimed at per SM when splitting each view's queries into
 # chunks (default 4).
 PROGRAMS_PER_SM = int(os.environ.get("GEOSCAFFOLD_PROGRAMS_PER_SM", "4"))
+# Elements of the [BLOCK_M, REGION_CHUNK] region-sum tile: small on purpose (register pressure, see the kernel).
+REGION_TILE_ELEMENTS = 2048
 
 _TABLE_ROWS = ("region", "center_rank", "corner_rank", "local", "capacity", "seed_local", "global_rank")
 
@@ -138,6 +140,7 @@ def _launch_plan(method: str, B: int, H: int, Tq: int, T: int, V: int, M: int, h
         BLOCK_T=block_t, BLOCK_H=block_h, BLOCK_Q=block_q, BLOCK_TQ=block_tq, BLOCK_M=max(2, _pow2(M)),
         BLOCK_SEL=max(1, min(block_tq, TILE_ELEMENTS // block_t)),
         CHUNK=max(1, min(64, TILE_ELEMENTS // block_t)),
+        REGION_CHUNK=max(1, min(block_t, REGION_TILE_ELEMENTS // max(2, _pow2(M)))),
         RADIX_BITS_Q=_radix_bits(block_tq), RADIX_BITS_T=_radix_bits(block_t),
         num_warps=knobs[0],
     )
@@ -201,8 +204,10 @@ def select_triton(
     chosen = torch.empty(B * V * Tq, dtype=torch.int32, device=device) if semantic else dummy
     rows = torch.empty(B * V * Tq * T, dtype=f32, device=device) if semantic else dummy
     part = torch.empty(B * V * S * T, dtype=f32, device=device) if method == "fastv" else dummy
-    scores = torch.empty(B * V * T, dtype=f32, device=device) if method == "region_semantic" else dummy
+    regional = method in REGION_METHODS
+    scores = torch.empty(B * V * T, dtype=f32, device=device) if regional else dummy
     ranks = torch.empty(B * V * T, dtype=torch.int32, device=device) if method == "region_semantic" else dummy
+    budgets = torch.empty(B * V * M, dtype=torch.int32, device=device) if regional else dummy
     counters = _arrival_counters(device, B * V)
     if out is None:
         out = torch.empty(B, V * keep, dtype=torch.long, device=device)
@@ -213,7 +218,7 @@ def select_triton(
         mask, mask_strides = dummy, (0, 0)
     geoscaffold_select_kernel[(B * V, S)](
         attn, *strides, mask, *mask_strides,
-        tables, qkeep, nu, chosen, rows, part, scores, ranks, counters, out,
+        tables, qkeep, nu, chosen, rows, part, scores, ranks, budgets, counters, out,
         H, Tq, T, V, keep, M, S, qc,
         **constexprs,
     )

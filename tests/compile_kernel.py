@@ -18,7 +18,7 @@ SPECIALIZED = {"generic": {"stride_t": 1},
 
 def compile_one(method: str, arch: int, variant: str = "generic") -> str:
     constexprs = dict(METHOD=method_id(method), HAS_MASK=True, BLOCK_T=256, BLOCK_H=8, BLOCK_Q=4, BLOCK_TQ=256,
-                      BLOCK_M=16, BLOCK_SEL=32, CHUNK=32, RADIX_BITS_Q=5, RADIX_BITS_T=5)
+                      BLOCK_M=16, BLOCK_SEL=32, CHUNK=32, REGION_CHUNK=128, RADIX_BITS_Q=5, RADIX_BITS_T=5)
     constexprs.update(SPECIALIZED[variant])
     return compile_ptx(constexprs, arch=arch, num_warps=4)
 

@@ -22,7 +22,7 @@ from .select_kernel import geoscaffold_select_kernel as kernel
 POINTER_TYPES = {
     "attn_ptr": "*bf16", "mask_ptr": "*u8", "tables_ptr": "*i32", "qkeep_ptr": "*i32", "nu_ptr": "*fp32",
     "sel_ptr": "*i32", "a_ptr": "*fp32", "part_ptr": "*fp32", "score_ptr": "*fp32", "rank_ptr": "*i32",
-    "counter_ptr": "*i32", "out_ptr": "*i64",
+    "budget_ptr": "*i32", "counter_ptr": "*i32", "out_ptr": "*i64",
 }
 
 

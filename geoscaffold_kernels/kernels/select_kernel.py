@@ -21,15 +21,16 @@ Pointers / arguments:
   sel_ptr             int32 [B*V, Tq] ids of the chosen queries, compacted (semantic presets)
   a_ptr               float32 [B*V, Tq, T] head-averaged rows (semantic presets)
   part_ptr            float32 [B*V, S, T] FastV partial column sums
-  score_ptr           float32 [B*V, T] token-score scratch (region_semantic)
+  score_ptr           float32 [B*V, T] token-score scratch (region presets)
   rank_ptr            int32 [B*V, T] rank scratch (region_semantic)
+  budget_ptr          int32 [B*V, M] per-region budget scratch (region presets)
   counter_ptr         int32 [>= B*V], zero between launches
   out_ptr             int64 [B, V*keep] output
   H, Tq, T, V, keep, M, S, QC   sizes; QC queries per chunk (a multiple of BLOCK_Q)
 Constexprs: METHOD (preset id, see ``presets.METHODS``), HAS_MASK, BLOCK_T >= T, BLOCK_H (heads per
 tile), BLOCK_Q (query rows per tile), BLOCK_TQ >= Tq, BLOCK_M >= M, BLOCK_SEL (chosen rows per gather
-tile), CHUNK (tokens per rank tile of region_semantic), RADIX_BITS_Q / RADIX_BITS_T (bits per radix-select
-pass over queries / tokens).
+tile), CHUNK (tokens per rank tile of region_semantic), REGION_CHUNK (tokens per region-sum tile),
+RADIX_BITS_Q / RADIX_BITS_T (bits per radix-select pass over queries / tokens).
 """
 
 from __future__ import annotations
@@ -127,11 +128,11 @@ def _linspace_hit(local, cap, count):
 def geoscaffold_select_kernel(
     attn_ptr, stride_b, stride_h, stride_q, stride_t,
     mask_ptr, stride_mb, stride_mq,
-    tables_ptr, qkeep_ptr, nu_ptr, sel_ptr, a_ptr, part_ptr, score_ptr, rank_ptr, counter_ptr, out_ptr,
+    tables_ptr, qkeep_ptr, nu_ptr, sel_ptr, a_ptr, part_ptr, score_ptr, rank_ptr, budget_ptr, counter_ptr, out_ptr,
     H, Tq, T, V, keep, M, S, QC,
     METHOD: tl.constexpr, HAS_MASK: tl.constexpr,
     BLOCK_T: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_TQ: tl.constexpr,
-    BLOCK_M: tl.constexpr, BLOCK_SEL: tl.constexpr, CHUNK: tl.constexpr,
+    BLOCK_M: tl.constexpr, BLOCK_SEL: tl.constexpr, CHUNK: tl.constexpr, REGION_CHUNK: tl.constexpr,
     RADIX_BITS_Q: tl.constexpr, RADIX_BITS_T: tl.constexpr,
 ):
     pid = tl.program_id(0)
@@ -247,9 +248,21 @@ def geoscaffold_select_kernel(
             region = tl.load(tables_ptr + t, mask=t_ok, other=-1)
             r = tl.arange(0, BLOCK_M)
             r_ok = r < M
-            member = region[None, :] == r[:, None]  # [BLOCK_M, BLOCK_T]
-            cap = tl.sum(member.to(tl.int32), axis=1)
-            w = tl.sum(tl.where(member, score[None, :], 0.0), axis=1)
+            base = pid.to(tl.int64) * T
+            # Region sums over [BLOCK_M, REGION_CHUNK] tiles of tokens re-read from scratch: a whole
+            # [BLOCK_M, BLOCK_T] membership tile would hold ~100 registers a thread for the program's whole
+            # life, and cap the occupancy of the attention-streaming phase 1 that shares the kernel.
+            tl.store(score_ptr + base + t, score, mask=t_ok)
+            tl.debug_barrier()
+            cap = tl.zeros((BLOCK_M,), dtype=tl.int32)
+            w = tl.zeros((BLOCK_M,), dtype=tl.float32)
+            for i0 in range(0, T, REGION_CHUNK):
+                i = i0 + tl.arange(0, REGION_CHUNK)
+                i_ok = i < T
+                s_i = tl.load(score_ptr + base + i, mask=i_ok, other=0.0, cache_modifier=".cg")
+                member = tl.load(tables_ptr + i, mask=i_ok, other=-1)[None, :] == r[:, None]
+                cap += tl.sum(member.to(tl.int32), axis=1)
+                w += tl.sum(tl.where(member, s_i[None, :], 0.0), axis=1)
             w = tl.where((w == w) & (w > 0) & (w < float("inf")), w, 0.0)
             if keep < M:
                 n = (r_ok & (_rank_descending(tl.where(r_ok, w, -1.0), r_ok, BLOCK_M) < keep)).to(tl.int32)
@@ -263,16 +276,17 @@ def geoscaffold_select_kernel(
                     n += _proportional_split(w, cap, excess, r_ok & (n < cap), BLOCK_M)
                     excess = tl.sum(tl.maximum(n - cap, 0), axis=0)
                     rounds += 1
-            per_token = tl.sum(tl.where(member, n[:, None], 0), axis=0)  # [BLOCK_T]
+            # per-token budget n[region[t]]: a gather from a register vector goes through scratch memory
+            tl.store(budget_ptr + pid.to(tl.int64) * M + r, n, mask=r_ok)
+            tl.debug_barrier()
+            per_token = tl.load(budget_ptr + pid.to(tl.int64) * M + region, mask=t_ok, other=0, cache_modifier=".cg")
             if METHOD == GEOSCAFFOLD:
                 keep_mask = t_ok & (tl.load(tables_ptr + T + t, mask=t_ok, other=0) < per_token)
             elif METHOD == REGION_FPS_CORNER:
                 keep_mask = t_ok & (tl.load(tables_ptr + 2 * T + t, mask=t_ok, other=0) < per_token)
             elif METHOD == REGION_SEMANTIC:
-                # rank of each token inside its region by score (ties: lower token), CHUNK rows at a time
-                base = pid.to(tl.int64) * T
-                tl.store(score_ptr + base + t, score, mask=t_ok)
-                tl.debug_barrier()
+                # rank of each token inside its region by score (ties: lower token), CHUNK rows at a time;
+                # the scores are in score_ptr already (region sums above)
                 for i0 in range(0, T, CHUNK):
                     i = i0 + tl.arange(0, CHUNK)
                     i_ok = i < T
