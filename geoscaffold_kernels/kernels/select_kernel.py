@@ -55,32 +55,40 @@ def _finite_or_zero(x):
 
 
 @triton.jit
-def _order_key(x, valid):
-    """Monotone map float32 -> int64 in [1, 2^32] (0 for invalid entries), so radix select can count."""
+def _order_key(x):
+    """Monotone map float32 -> uint32 (float order becomes unsigned integer order), so radix select can count.
+
+    32-bit keys, not 64: the ``[2^bits, N]`` count tiles of the radix passes are the widest live values of
+    the finishing program, and they hold half the registers this way.
+    """
     bits = (x + 0.0).to(tl.int32, bitcast=True)  # + 0.0 folds -0.0 onto +0.0, as float compares do
-    low32 = tl.full((), 0xFFFFFFFF, tl.int64)  # int64 constants: a bare literal this wide is uint32
-    sign = tl.full((), 0x80000000, tl.int64)
-    u = bits.to(tl.int64) & low32
-    ordered = tl.where(bits < 0, low32 - u, u + sign)
-    return tl.where(valid, ordered + 1, tl.zeros_like(ordered))
+    u = bits.to(tl.uint32, bitcast=True)
+    all_ones = tl.full((), 0xFFFFFFFF, tl.uint32)
+    sign = tl.full((), 0x80000000, tl.uint32)
+    return tl.where(bits < 0, u ^ all_ones, u | sign)
 
 
 @triton.jit
-def _kth_largest_key(key, k, RADIX_BITS: tl.constexpr):
-    """Largest ``thr`` with ``count(key >= thr) >= k`` (= the k-th largest key; keys < 2^33, k >= 1).
+def _kth_largest_key(key, valid, k, RADIX_BITS: tl.constexpr):
+    """Largest ``thr`` with ``count(valid & key >= thr) >= k``: the k-th largest valid key (1 <= k <= valid).
 
-    Radix search, ``RADIX_BITS`` bits a pass: each pass counts all ``2^RADIX_BITS`` candidate digits at
-    once in one [digits, N] reduction, so the search costs ``ceil(33 / RADIX_BITS)`` reductions, not 33.
+    Radix search from the top bit, ``RADIX_BITS`` bits a pass: each pass counts all ``2^RADIX_BITS``
+    candidate digits at once in one [digits, N] reduction, so the search costs ``ceil(32 / RADIX_BITS)``
+    reductions, not 32. The top pass covers only the bits left over (its wider digits would overflow).
     """
     DIGITS: tl.constexpr = 1 << RADIX_BITS
-    PASSES: tl.constexpr = (33 + RADIX_BITS - 1) // RADIX_BITS
-    digit = tl.arange(0, DIGITS).to(tl.int64)
-    prefix = tl.zeros((), dtype=tl.int64)
+    PASSES: tl.constexpr = (32 + RADIX_BITS - 1) // RADIX_BITS
+    TOP_WIDTH: tl.constexpr = 32 - (PASSES - 1) * RADIX_BITS
+    digit = tl.arange(0, DIGITS).to(tl.uint32)
+    prefix = tl.zeros((), dtype=tl.uint32)
     for p in tl.static_range(PASSES):
         shift = (PASSES - 1 - p) * RADIX_BITS
         cand = prefix | (digit << shift)  # digit 0 is prefix itself, whose count is >= k by induction
-        count = tl.sum((key[None, :] >= cand[:, None]).to(tl.int32), axis=1)
-        best = tl.max(tl.where(count >= k, digit, 0), axis=0)
+        count = tl.sum((valid[None, :] & (key[None, :] >= cand[:, None])).to(tl.int32), axis=1)
+        hit = count >= k
+        if p == 0:
+            hit = hit & (digit < (1 << TOP_WIDTH))
+        best = tl.max(tl.where(hit, digit, 0), axis=0)
         prefix = prefix | (best << shift)
     return prefix
 
@@ -206,11 +214,12 @@ def geoscaffold_select_kernel(
             m = tl.load(qkeep_ptr + n_valid)
             row0 = pid.to(tl.int64) * Tq
             nu = tl.load(nu_ptr + row0 + qq, mask=qq < Tq, other=0.0, cache_modifier=".cg")
-            key = _order_key(nu, q_valid_all)
-            thr = _kth_largest_key(key, m, RADIX_BITS_Q)
-            tie = (key == thr) & q_valid_all  # invalid queries sit at key 0: never ties, even when n = 0
-            ties_needed = m - tl.sum((key > thr).to(tl.int32), axis=0)
-            chosen = (key > thr) | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
+            key = _order_key(nu)
+            thr = _kth_largest_key(key, q_valid_all, m, RADIX_BITS_Q)
+            above = (key > thr) & q_valid_all
+            tie = (key == thr) & q_valid_all
+            ties_needed = m - tl.sum(above.to(tl.int32), axis=0)
+            chosen = above | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
             # list the chosen queries compactly (reusing the variance slots), then gather their A rows
             slot = tl.cumsum(chosen.to(tl.int32), axis=0) - 1
             tl.debug_barrier()
@@ -233,11 +242,12 @@ def geoscaffold_select_kernel(
                 total += tl.load(part_ptr + (pid.to(tl.int64) * S + c) * T + t, mask=t_ok, other=0.0,
                                  cache_modifier=".cg")
             score = tl.where(t_ok, _finite_or_zero(total / tl.maximum(n_valid, 1).to(tl.float32)), 0.0)
-            key_t = _order_key(score, t_ok)
-            thr = _kth_largest_key(key_t, keep, RADIX_BITS_T)
-            ties_needed = keep - tl.sum((key_t > thr).to(tl.int32), axis=0)
+            key_t = _order_key(score)
+            thr = _kth_largest_key(key_t, t_ok, keep, RADIX_BITS_T)
+            above = (key_t > thr) & t_ok
             tie = (key_t == thr) & t_ok
-            keep_mask = (key_t > thr) | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
+            ties_needed = keep - tl.sum(above.to(tl.int32), axis=0)
+            keep_mask = above | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
         elif METHOD == STRIDE:
             keep_mask = t_ok & _linspace_hit(t, T, keep)
         elif METHOD == GLOBAL_FPS:
