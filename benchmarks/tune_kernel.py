@@ -34,8 +34,18 @@ from geoscaffold_kernels.kernels.select_kernel import geoscaffold_select_kernel
 
 SHAPES = [(1, 3, 200, (16, 16)), (8, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
 WARPS = (4, 8, 2)
-TILES = (8192, 4096, 16384, 2048)
+TILES = (2048, 4096, 8192, 16384)
 PROGRAMS_PER_SM = (4, 2, 8, 1)
+
+
+def sweep_order(default: tuple[int, int, int]) -> list[tuple[int, int, int]]:
+    """(warps, tile, programs per SM) settings, the default first, then every warps x tile pair at the
+    default programs per SM (the knobs registers and tile shapes depend on), then the rest: a sweep cut
+    short by its budget has still covered the settings most likely to matter."""
+    first = [(w, t, default[2]) for t in TILES for w in WARPS]
+    rest = list(itertools.product(WARPS, TILES, PROGRAMS_PER_SM))
+    ordered = [default] + first + rest
+    return list(dict.fromkeys(ordered))
 
 
 def graph_us(fn) -> float:
@@ -81,7 +91,7 @@ def main() -> None:
         print(f"decomposition {method:14s} {decomposition[method]} us", flush=True)
     results = []
     default = (launch.NUM_WARPS, launch.TILE_ELEMENTS, launch.PROGRAMS_PER_SM)
-    settings = [default] + [s for s in itertools.product(WARPS, TILES, PROGRAMS_PER_SM) if s != default]
+    settings = sweep_order(default)
     for warps, tile, pps in settings:
         if time.perf_counter() - started > args.budget_s:
             print(f"budget reached after {len(results)} settings", flush=True)
