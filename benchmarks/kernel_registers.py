@@ -3,7 +3,8 @@
     python benchmarks/kernel_registers.py [--arch 90] [--methods geoscaffold fastv]
 
 The constexprs come from the launcher's own plan (``launch._launch_plan``) for each shape, so the kernel
-compiled here is the one a launch on a 132-SM card would run. Registers per thread decide how many
+compiled here is the one a launch on a 132-SM card would run, with the same
+int specializations (ones, multiples of 16) Triton makes for contiguous bf16 attention of that shape. Registers per thread decide how many
 programs an SM holds (65536 registers per SM), which is what the memory-streaming phase 1 lives on;
 occupancy below is that bound alone (programs of ``num_warps`` warps per SM, at most 64 warps).
 """
@@ -18,7 +19,7 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 os.environ.pop("TRITON_INTERPRET", None)  # the compiler cannot take interpreter kernels
 
-from geoscaffold_kernels import launch  # noqa: E402
+from geoscaffold_kernels import keep_count, launch  # noqa: E402
 from geoscaffold_kernels.kernels.offline import compile_ptx, register_report  # noqa: E402
 
 SHAPES = [(1, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
@@ -38,12 +39,15 @@ def main() -> None:
             M = 16 if method in launch.REGION_METHODS else 1
             for warps, tile in SETTINGS:
                 launch.TILE_ELEMENTS = tile
-                S, _, constexprs = launch._launch_plan(method, B, 8, Tq, T, V, M, True, args.sms,
+                S, qc, constexprs = launch._launch_plan(method, B, 8, Tq, T, V, M, True, args.sms,
                                                        (warps, tile, launch.PROGRAMS_PER_SM))
                 constexprs = dict(constexprs)
                 num_warps = constexprs.pop("num_warps")
-                report = register_report(compile_ptx({**constexprs, "stride_t": 1}, arch=args.arch,
-                                                     num_warps=num_warps))
+                ints = dict(stride_b=8 * Tq * V * T, stride_h=Tq * V * T, stride_q=V * T, stride_mb=Tq,
+                            H=8, Tq=Tq, T=T, V=V, keep=keep_count(T, 0.8), M=M, S=S, QC=qc)
+                report = register_report(compile_ptx(
+                    {**constexprs, "stride_t": 1, "stride_mq": 1}, arch=args.arch, num_warps=num_warps,
+                    divisible_by_16={name for name, value in ints.items() if value % 16 == 0}))
                 per_sm = min(65536 // max(1, report["registers"] * 32 * num_warps), 64 // num_warps)
                 print(f"{method:12s} {B:3d} {V:2d} {Tq:4d}  {grid[0]}x{grid[1]}  {num_warps:5d} {tile:5d} {S:3d}  "
                       f"{constexprs['BLOCK_H']:3d}/{constexprs['BLOCK_Q']:<3d}  {report['registers']:5d}  "

@@ -26,13 +26,21 @@ POINTER_TYPES = {
 }
 
 
-def compile_ptx(constexprs: dict[str, int | bool], *, arch: int, num_warps: int = 4) -> str:
+def compile_ptx(constexprs: dict[str, int | bool], *, arch: int, num_warps: int = 4,
+                divisible_by_16: frozenset[str] | set[str] = frozenset()) -> str:
     """PTX of the kernel with ``constexprs`` fixed (constexpr parameters, and any int argument Triton would
-    specialize, e.g. ``stride_t=1``); every other int argument is an i32, pointers as ``POINTER_TYPES``."""
+    specialize, e.g. ``stride_t=1``); every other int argument is an i32, pointers as ``POINTER_TYPES``.
+
+    ``divisible_by_16``: int arguments a real launch would mark as multiples of 16 (Triton does so for every
+    int and pointer argument that is one). Pointers are always marked (torch allocations are aligned). These
+    facts decide vector loads and thus registers: leave them out and the report is pessimistic.
+    """
     names = kernel.arg_names
     signature = {n: "constexpr" if n in constexprs else POINTER_TYPES.get(n, "i32") for n in names}
+    attrs = {(i,): [["tt.divisibility", 16]] for i, n in enumerate(names)
+             if n not in constexprs and (n in POINTER_TYPES or n in divisible_by_16)}
     source = ASTSource(fn=kernel, signature=signature,
-                       constexprs={(names.index(n),): v for n, v in constexprs.items()})
+                       constexprs={(names.index(n),): v for n, v in constexprs.items()}, attrs=attrs)
     compiled = triton.compile(source, target=GPUTarget("cuda", arch, 32), options={"num_warps": num_warps})
     return compiled.asm["ptx"]
 
