@@ -23,7 +23,7 @@ from geoscaffold_kernels import keep_count, launch  # noqa: E402
 from geoscaffold_kernels.kernels.offline import compile_ptx, register_report  # noqa: E402
 
 SHAPES = [(1, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
-SETTINGS = [(4, 8192), (8, 8192), (4, 4096), (8, 4096), (4, 2048), (8, 2048)]  # (num_warps, tile elements)
+SETTINGS = [(w, t, u) for t in (8192, 4096, 2048) for u in (False, True) for w in (4, 8)]  # (warps, tile, unrolled heads)
 
 
 def main() -> None:
@@ -32,15 +32,15 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=["geoscaffold", "fastv", "stride"])
     parser.add_argument("--sms", type=int, default=132, help="SM count the launch plan assumes")
     args = parser.parse_args()
-    print("method        B  V   Tq  grid   warps  tile   S  BLOCK_H/Q  regs  spill st/ld  programs/SM")
+    print("method        B  V   Tq  grid   warps  tile unroll   S  BLOCK_H/Q  regs  spill st/ld  programs/SM")
     for method in args.methods:
         for B, V, Tq, grid in SHAPES:
             T = grid[0] * grid[1]
             M = 16 if method in launch.REGION_METHODS else 1
-            for warps, tile in SETTINGS:
+            for warps, tile, unrolled in SETTINGS:
                 launch.TILE_ELEMENTS = tile
                 S, qc, constexprs = launch._launch_plan(method, B, 8, Tq, T, V, M, True, args.sms,
-                                                       (warps, tile, launch.PROGRAMS_PER_SM))
+                                                       (warps, tile, launch.PROGRAMS_PER_SM, unrolled))
                 constexprs = dict(constexprs)
                 num_warps = constexprs.pop("num_warps")
                 ints = dict(stride_b=8 * Tq * V * T, stride_h=Tq * V * T, stride_q=V * T, stride_mb=Tq,
@@ -49,7 +49,7 @@ def main() -> None:
                     {**constexprs, "stride_t": 1, "stride_mq": 1}, arch=args.arch, num_warps=num_warps,
                     divisible_by_16={name for name, value in ints.items() if value % 16 == 0}))
                 per_sm = min(65536 // max(1, report["registers"] * 32 * num_warps), 64 // num_warps)
-                print(f"{method:12s} {B:3d} {V:2d} {Tq:4d}  {grid[0]}x{grid[1]}  {num_warps:5d} {tile:5d} {S:3d}  "
+                print(f"{method:12s} {B:3d} {V:2d} {Tq:4d}  {grid[0]}x{grid[1]}  {num_warps:5d} {tile:5d} {int(unrolled):6d} {S:3d}  "
                       f"{constexprs['BLOCK_H']:3d}/{constexprs['BLOCK_Q']:<3d}  {report['registers']:5d}  "
                       f"{report['spill_stores']:5d}/{report['spill_loads']:<5d}  {per_sm:5d}", flush=True)
 

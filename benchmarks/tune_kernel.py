@@ -1,8 +1,8 @@
-"""Sweep the fused kernel's launch knobs (warps, tile size, programs per SM) on a GPU and pick one setting.
+"""Sweep the fused kernel's launch knobs (warps, tile size, programs per SM, head loop) on a GPU; pick one setting.
 
     python benchmarks/tune_kernel.py --out OUT [--budget-s 110]
 
-For every setting of ``launch.NUM_WARPS`` x ``launch.TILE_ELEMENTS`` x ``launch.PROGRAMS_PER_SM`` it checks
+For every setting of ``launch.NUM_WARPS`` x ``TILE_ELEMENTS`` x ``PROGRAMS_PER_SM`` x ``UNROLL_HEADS`` it checks
 the kernel against the PyTorch path (a setting that changes any index is discarded) and takes the
 CUDA-graph-replayed median of GeoScaffold's selection on the shapes that matter (pi0.5 at B = 1, 8, 64 and a
 24x24 grid at B = 64). The winner minimizes the geometric mean over those shapes. Writes
@@ -36,16 +36,34 @@ SHAPES = [(1, 3, 200, (16, 16)), (8, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), 
 WARPS = (4, 8, 2)
 TILES = (2048, 4096, 8192, 16384)
 PROGRAMS_PER_SM = (4, 2, 8, 1)
+UNROLL_HEADS = (False, True)
+# launch-module attribute -> its environment override (written to best.env); the order of a setting tuple
+KNOBS = {"NUM_WARPS": "GEOSCAFFOLD_NUM_WARPS", "TILE_ELEMENTS": "GEOSCAFFOLD_TILE_ELEMENTS",
+         "PROGRAMS_PER_SM": "GEOSCAFFOLD_PROGRAMS_PER_SM", "UNROLL_HEADS": "GEOSCAFFOLD_UNROLL_HEADS"}
+Setting = tuple[int, int, int, bool]
 
 
-def sweep_order(default: tuple[int, int, int]) -> list[tuple[int, int, int]]:
-    """(warps, tile, programs per SM) settings, the default first, then every warps x tile pair at the
-    default programs per SM (the knobs registers and tile shapes depend on), then the rest: a sweep cut
-    short by its budget has still covered the settings most likely to matter."""
-    first = [(w, t, default[2]) for t in TILES for w in WARPS]
-    rest = list(itertools.product(WARPS, TILES, PROGRAMS_PER_SM))
-    ordered = [default] + first + rest
-    return list(dict.fromkeys(ordered))
+def sweep_order(default: Setting) -> list[Setting]:
+    """Settings, the default first, then every tile x head loop x warps at the default programs per SM (the
+    knobs registers and tile shapes depend on), then the rest: a sweep cut short by its budget has still
+    covered the settings most likely to matter."""
+    first = [(w, t, default[2], u) for t in TILES for u in UNROLL_HEADS for w in WARPS[:2]]
+    rest = list(itertools.product(WARPS, TILES, PROGRAMS_PER_SM, UNROLL_HEADS))
+    return list(dict.fromkeys([default] + first + rest))
+
+
+def current_setting() -> Setting:
+    return tuple(getattr(launch, name) for name in KNOBS)
+
+
+def apply_setting(setting: Setting) -> None:
+    for name, value in zip(KNOBS, setting):
+        setattr(launch, name, value)
+
+
+def env_line(setting: Setting) -> str:
+    """``export GEOSCAFFOLD_...=...`` for ``setting`` (booleans as 0 / 1)."""
+    return "export " + " ".join(f"{env}={int(value)}" for env, value in zip(KNOBS.values(), setting)) + "\n"
 
 
 def graph_us(fn) -> float:
@@ -90,14 +108,14 @@ def main() -> None:
             for attn, kw, _ in inputs]
         print(f"decomposition {method:14s} {decomposition[method]} us", flush=True)
     results = []
-    default = (launch.NUM_WARPS, launch.TILE_ELEMENTS, launch.PROGRAMS_PER_SM)
-    settings = sweep_order(default)
-    for warps, tile, pps in settings:
+    default = current_setting()
+    names = [name.lower() for name in KNOBS]
+    for setting in sweep_order(default):
         if time.perf_counter() - started > args.budget_s:
             print(f"budget reached after {len(results)} settings", flush=True)
             break
-        launch.NUM_WARPS, launch.TILE_ELEMENTS, launch.PROGRAMS_PER_SM = warps, tile, pps
-        row = {"num_warps": warps, "tile_elements": tile, "programs_per_sm": pps, "us": [], "exact": True}
+        apply_setting(setting)
+        row = {**dict(zip(names, setting)), "us": [], "exact": True}
         try:
             for attn, kw, expected in inputs:
                 fn = lambda attn=attn, kw=kw: select(attn, backend="triton", **kw)
@@ -107,7 +125,7 @@ def main() -> None:
             row["error"] = f"{type(exc).__name__}: {str(exc)[:200]}"
         results.append(row)
         print(row, flush=True)
-    launch.NUM_WARPS, launch.TILE_ELEMENTS, launch.PROGRAMS_PER_SM = default
+    apply_setting(default)
     ok = [r for r in results if r["exact"] and "error" not in r and len(r["us"]) == len(SHAPES)]
     for r in ok:
         r["geomean_us"] = round(math.exp(sum(math.log(u) for u in r["us"]) / len(r["us"])), 2)
@@ -115,15 +133,12 @@ def main() -> None:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = {"card": torch.cuda.get_device_name(), "torch": torch.__version__, "shapes": [list(s) for s in SHAPES],
-              "default": dict(zip(("num_warps", "tile_elements", "programs_per_sm"), default)), "best": best,
+              "default": dict(zip(names, default)), "best": best,
               "decomposition_us": decomposition, "results": results, "compiled": compiled_variants()}
     (out / "tune.json").write_text(json.dumps(report, indent=1))
     if best is not None:
-        (out / "best.env").write_text(f"export GEOSCAFFOLD_NUM_WARPS={best['num_warps']} "
-                                      f"GEOSCAFFOLD_TILE_ELEMENTS={best['tile_elements']} "
-                                      f"GEOSCAFFOLD_PROGRAMS_PER_SM={best['programs_per_sm']}\n")
-    print("default:", next((r for r in results if (r["num_warps"], r["tile_elements"], r["programs_per_sm"])
-                            == default), None))
+        (out / "best.env").write_text(env_line(tuple(best[n] for n in names)))
+    print("default:", next((r for r in results if tuple(r[n] for n in names) == default), None))
     print("best:", best)
     for variant in report["compiled"]:
         print(variant)

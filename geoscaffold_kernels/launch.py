@@ -30,6 +30,8 @@ TILE_ELEMENTS = int(os.environ.get("GEOSCAFFOLD_TILE_ELEMENTS", "8192"))
 # GEOSCAFFOLD_PROGRAMS_PER_SM: phase-1 programs aimed at per SM when splitting each view's queries into
 # chunks (default 4).
 PROGRAMS_PER_SM = int(os.environ.get("GEOSCAFFOLD_PROGRAMS_PER_SM", "4"))
+# GEOSCAFFOLD_UNROLL_HEADS: 1 sums the heads of phase 1 as unrolled 2-D loads, 0 as one 3-D tile (default 0).
+UNROLL_HEADS = os.environ.get("GEOSCAFFOLD_UNROLL_HEADS", "0") == "1"
 # Elements of the [BLOCK_M, REGION_CHUNK] region-sum tile: small on purpose (register pressure, see the kernel).
 REGION_TILE_ELEMENTS = 2048
 
@@ -126,11 +128,11 @@ def _radix_bits(n: int) -> int:
 
 @functools.lru_cache(maxsize=512)
 def _launch_plan(method: str, B: int, H: int, Tq: int, T: int, V: int, M: int, has_mask: bool, sms: int,
-                 knobs: tuple[int, int, int]) -> tuple[int, int, dict]:
+                 knobs: tuple[int, int, int, bool]) -> tuple[int, int, dict]:
     """(chunks S, queries per chunk QC, the kernel's constexpr keywords) for one configuration.
 
     Cached: this arithmetic was most of the launch path's host time. ``knobs`` (NUM_WARPS, TILE_ELEMENTS,
-    PROGRAMS_PER_SM) is part of the key, so changing a knob takes effect at the next launch.
+    PROGRAMS_PER_SM, UNROLL_HEADS) is part of the key, so changing a knob takes effect at the next launch.
     """
     reads_attn = method in SEMANTIC_ALLOCATION or method == "fastv"
     block_h, block_q, qc, S = _launch_shape(H, T, Tq, B * V, sms) if reads_attn else (1, 1, Tq, 1)
@@ -141,7 +143,7 @@ def _launch_plan(method: str, B: int, H: int, Tq: int, T: int, V: int, M: int, h
         BLOCK_SEL=max(1, min(block_tq, TILE_ELEMENTS // block_t)),
         CHUNK=max(1, min(64, TILE_ELEMENTS // block_t)),
         REGION_CHUNK=max(1, min(block_t, REGION_TILE_ELEMENTS // max(2, _pow2(M)))),
-        RADIX_BITS_Q=_radix_bits(block_tq), RADIX_BITS_T=_radix_bits(block_t),
+        RADIX_BITS_Q=_radix_bits(block_tq), RADIX_BITS_T=_radix_bits(block_t), UNROLL_HEADS=knobs[3],
         num_warps=knobs[0],
     )
     return S, qc, constexprs
@@ -196,7 +198,7 @@ def select_triton(
     tables = _on_device(("tables", grid, region_split), lambda: _tables_cpu(grid, region_split), device)
     qkeep = _on_device(("qkeep", rho, Tq), lambda: query_keep_table(rho, Tq).to(torch.int32), device)
     S, qc, constexprs = _launch_plan(method, B, H, Tq, T, V, M, query_mask is not None, _multiprocessors(device),
-                                     (NUM_WARPS, TILE_ELEMENTS, PROGRAMS_PER_SM))
+                                     (NUM_WARPS, TILE_ELEMENTS, PROGRAMS_PER_SM, UNROLL_HEADS))
     dummy = _dummy(device)
     semantic = method in SEMANTIC_ALLOCATION
     f32 = torch.float32

@@ -12,13 +12,14 @@ from geoscaffold_kernels.presets import KERNEL_METHODS, method_id
 
 # Triton turns every int argument equal to 1 into a constant (stride_t is 1 for contiguous attention);
 # "ones" compiles the corner where all the sizes that can be 1 at once are (keep = M = 1, one query, ...).
-SPECIALIZED = {"generic": {"stride_t": 1},
+SPECIALIZED = {"generic": {"stride_t": 1}, "unrolled_heads": {"stride_t": 1, "UNROLL_HEADS": True},
                "ones": {"stride_t": 1, "H": 1, "Tq": 1, "V": 1, "keep": 1, "M": 1, "S": 1, "QC": 1}}
 
 
 def compile_one(method: str, arch: int, variant: str = "generic") -> str:
     constexprs = dict(METHOD=method_id(method), HAS_MASK=True, BLOCK_T=256, BLOCK_H=8, BLOCK_Q=4, BLOCK_TQ=256,
-                      BLOCK_M=16, BLOCK_SEL=32, CHUNK=32, REGION_CHUNK=128, RADIX_BITS_Q=5, RADIX_BITS_T=5)
+                      BLOCK_M=16, BLOCK_SEL=32, CHUNK=32, REGION_CHUNK=128, RADIX_BITS_Q=5, RADIX_BITS_T=5,
+                      UNROLL_HEADS=False)
     constexprs.update(SPECIALIZED[variant])
     return compile_ptx(constexprs, arch=arch, num_warps=4)
 

@@ -30,7 +30,9 @@ Pointers / arguments:
 Constexprs: METHOD (preset id, see ``presets.METHODS``), HAS_MASK, BLOCK_T >= T, BLOCK_H (heads per
 tile), BLOCK_Q (query rows per tile), BLOCK_TQ >= Tq, BLOCK_M >= M, BLOCK_SEL (chosen rows per gather
 tile), CHUNK (tokens per rank tile of region_semantic), REGION_CHUNK (tokens per region-sum tile),
-RADIX_BITS_Q / RADIX_BITS_T (bits per radix-select pass over queries / tokens).
+RADIX_BITS_Q / RADIX_BITS_T (bits per radix-select pass over queries / tokens), UNROLL_HEADS (phase 1 sums
+heads as BLOCK_H unrolled 2-D loads instead of one 3-D tile reduced over its head axis: same bytes in flight,
+but Triton puts warps on the head axis of the 3-D tile, so its reduction goes through shared memory).
 """
 
 from __future__ import annotations
@@ -141,7 +143,7 @@ def geoscaffold_select_kernel(
     METHOD: tl.constexpr, HAS_MASK: tl.constexpr,
     BLOCK_T: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_TQ: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_SEL: tl.constexpr, CHUNK: tl.constexpr, REGION_CHUNK: tl.constexpr,
-    RADIX_BITS_Q: tl.constexpr, RADIX_BITS_T: tl.constexpr,
+    RADIX_BITS_Q: tl.constexpr, RADIX_BITS_T: tl.constexpr, UNROLL_HEADS: tl.constexpr,
 ):
     pid = tl.program_id(0)
     chunk = tl.program_id(1)
@@ -167,14 +169,23 @@ def geoscaffold_select_kernel(
             q = q0 + tl.arange(0, BLOCK_Q)
             q_ok = q < q_hi
             ld = q_ok[:, None] & t_ok[None, :]
-            # [BLOCK_H, BLOCK_Q, BLOCK_T] tiles: every head of the rows is in flight at once
-            ptrs = (attn_view[None, None, :] + (q.to(tl.int64) * stride_q)[None, :, None]
-                    + (hh.to(tl.int64) * stride_h)[:, None, None])
             acc = tl.zeros((BLOCK_Q, BLOCK_T), dtype=tl.float32)
-            for h0 in range(0, H, BLOCK_H):
-                ld3 = ((h0 + hh) < H)[:, None, None] & ld[None, :, :]
-                tile = tl.load(ptrs + h0 * stride_h, mask=ld3, other=0.0).to(tl.float32)
-                acc += tl.sum(tile, axis=0)
+            if UNROLL_HEADS:
+                # BLOCK_H independent [BLOCK_Q, BLOCK_T] loads per step, summed in registers: the head sum
+                # needs no cross-warp reduction through shared memory
+                rows = attn_view[None, :] + (q.to(tl.int64) * stride_q)[:, None]
+                for h0 in range(0, H, BLOCK_H):
+                    for dh in tl.static_range(BLOCK_H):
+                        h = h0 + dh
+                        acc += tl.load(rows + h.to(tl.int64) * stride_h, mask=ld & (h < H), other=0.0).to(tl.float32)
+            else:
+                # [BLOCK_H, BLOCK_Q, BLOCK_T] tiles: every head of the rows is in flight at once
+                ptrs = (attn_view[None, None, :] + (q.to(tl.int64) * stride_q)[None, :, None]
+                        + (hh.to(tl.int64) * stride_h)[:, None, None])
+                for h0 in range(0, H, BLOCK_H):
+                    ld3 = ((h0 + hh) < H)[:, None, None] & ld[None, :, :]
+                    tile = tl.load(ptrs + h0 * stride_h, mask=ld3, other=0.0).to(tl.float32)
+                    acc += tl.sum(tile, axis=0)
             a = tl.where(ld, _finite_or_zero(acc / H), 0.0)
             if SEMANTIC:
                 mean = tl.sum(a, axis=1) / T
