@@ -3,7 +3,8 @@
 Full-size pi0.5 (gemma_2b + gemma_300m + SigLIP-so400m) with random weights in bfloat16, 3 camera slots
 (slot 2 masked) and 200 language tokens (60 valid), B = 1 and B = 8. For unpruned, FastV and GeoScaffold
 at R = 0.8 / 0.875 / 0.9 it reports image encode, prefill, denoise (10 steps) and total ms, with the
-prefill run eagerly and replayed from a CUDA graph, plus GeoScaffold with ``drop_padding``. In the same run
+prefill run eagerly and replayed from a CUDA graph, plus GeoScaffold with ``drop_padding`` (its graph is
+captured under the batch's pinned plan, ``PruningHandle.pin_drop_plan``). In the same run
 it rebuilds the "ideal" pruned loop of ``/work/shared/gpu/ANCHORS.md`` (a bare loop over the decoder layers
 with a fixed kept set: first ``keep`` tokens of each view + all text) eager and graph-captured, and times
 the selection op alone, so every comparison is on the same card and the same run.
@@ -112,7 +113,9 @@ def bench_policy(policy: Any, batch_size: int, args: argparse.Namespace, device:
             stages = time_stages(policy, inputs, warmup=warmup, iters=iters)
             after_k = handle.last_lengths[-1] if handle is not None else None
             modes = [("eager", stages, 0.0)]
-            if device.type == "cuda" and not kwargs.get("drop_padding"):
+            if device.type == "cuda":
+                if kwargs.get("drop_padding"):  # its per-batch plan is a host read: pin this batch's plan
+                    handle.pin_drop_plan(handle.last_drop_plan)
                 try:  # the prefill replayed from a CUDA graph; encode and denoise stay eager
                     prefix = runner.encode()
                     prefill_kwargs = runner.prefill_inputs(prefix)

@@ -159,6 +159,56 @@ def test_drop_padding_with_pruning_equals_pruning(policy):
     torch.testing.assert_close(dropped, plain, atol=1e-4, rtol=0)
 
 
+def test_pinned_drop_plan_is_the_same_prefill_without_a_host_read(policy, monkeypatch):
+    """A pinned plan gives the same actions as reading it, never calls the host-read planner, and its
+    device-side fit flag tells apart a batch that fits from one that does not."""
+    from geoscaffold_kernels.integrations.lerobot import DropPlan
+    from geoscaffold_kernels.integrations.lerobot import patch, prefill
+
+    batch = batch_for(policy, seed=19)
+    with enable_pruning(policy, ratio=0.8, drop_padding=True) as handle:
+        read = sample(policy, batch)
+        plan = handle.last_drop_plan
+        assert isinstance(plan, DropPlan) and handle.last_plan_fits is None
+        tokens = tokens_per_view(policy)
+        assert plan.views == tuple(v for v in range(CAMERAS) if v not in MASKED)
+        assert handle.last_lengths[0] == len(plan.views) * tokens + plan.text_keep
+        handle.pin_drop_plan(plan)
+
+        def no_host_read(*args, **kwargs):
+            raise AssertionError("the planner (a host read) ran under a pinned plan")
+
+        monkeypatch.setattr(prefill, "drop_padding_plan", no_host_read)
+        pinned = sample(policy, batch)
+        assert torch.equal(pinned, read) and bool(handle.last_plan_fits)
+        # a batch whose masked camera is live does not fit: eager calls refuse it ...
+        live = batch_for(policy, seed=19, masked=())
+        with pytest.raises(ValueError, match="does not fit the pinned drop_padding plan"):
+            sample(policy, live)
+        # ... and where host reads are off (capture, compile) the flag carries it
+        monkeypatch.setattr(patch, "sync_checks_allowed", lambda x: False)
+        sample(policy, live)
+        assert not bool(handle.last_plan_fits)
+        handle.pin_drop_plan(None)
+        monkeypatch.undo()
+        assert torch.equal(sample(policy, batch), read) and handle.last_plan_fits is None
+    with enable_pruning(policy, ratio=0.8) as handle, pytest.raises(RuntimeError, match="drop_padding=True"):
+        handle.pin_drop_plan(plan)
+
+
+def test_drop_plan_fits_checks_views_and_text():
+    from geoscaffold_kernels.integrations.lerobot import DropPlan
+
+    pad = torch.zeros(2, 3 * 4 + 6, dtype=torch.bool)
+    pad[:, :4] = True  # view 0 live, views 1 and 2 dead
+    pad[0, 12:15] = True  # 3 and 5 valid text tokens
+    pad[1, 12:17] = True
+    assert bool(DropPlan((0,), 5).fits(pad, 3, 4))
+    assert not bool(DropPlan((0,), 4).fits(pad, 3, 4))  # the longer prompt does not fit
+    assert not bool(DropPlan((1,), 5).fits(pad, 3, 4))  # drops the live view
+    assert bool(DropPlan((0, 2), 6).fits(pad, 3, 4))
+
+
 def test_select_action_through_the_policy(policy):
     """The policy-level entry (``select_action`` / ``predict_action_chunk``) prunes too."""
     batch = batch_for(policy, seed=17, masked=())
@@ -341,6 +391,37 @@ def test_pruned_prefill_replays_in_a_cuda_graph():
             _, cache = forward(**kwargs)
         graph.replay()
         replayed = runner.denoise(prefix[1], cache)
+    torch.testing.assert_close(replayed, eager, atol=1e-4, rtol=0)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_drop_padding_replays_in_a_cuda_graph_under_a_pinned_plan():
+    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner
+
+    policy = build_pi05("tiny", device="cuda")
+    batch = make_batch(policy, 2, 3, (1,), (7, 15), seed=63, max_length=24)
+    with enable_pruning(policy, ratio=0.8, drop_padding=True) as handle:
+        runner = StageRunner(policy, batch["model_inputs"], num_steps=3)
+        eager = runner.total()
+        handle.pin_drop_plan(handle.last_drop_plan)
+        prefix = runner.encode()
+        kwargs = runner.prefill_inputs(prefix)
+        forward = policy.model.paligemma_with_expert.forward
+        stream = torch.cuda.Stream()
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):
+            for _ in range(3):
+                forward(**kwargs)
+        torch.cuda.current_stream().wait_stream(stream)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            _, cache = forward(**kwargs)
+        graph.replay()
+        replayed = runner.denoise(prefix[1], cache)
+        assert bool(handle.last_plan_fits)
     torch.testing.assert_close(replayed, eager, atol=1e-4, rtol=0)
 
 

@@ -8,5 +8,6 @@ lerobot is imported lazily: importing this package does not import lerobot.
 """
 
 from .patch import PruningHandle, enable_pruning
+from .prefill import DropPlan
 
-__all__ = ["PruningHandle", "enable_pruning"]
+__all__ = ["DropPlan", "PruningHandle", "enable_pruning"]

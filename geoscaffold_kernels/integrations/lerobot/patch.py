@@ -24,8 +24,10 @@ from typing import Any, Self
 import torch
 from torch import Tensor
 
+from geoscaffold_kernels.validation import sync_checks_allowed
+
 from .denoise import pruned_denoise
-from .prefill import PrefillResult, PruningConfig, load_dependencies, pruned_prefill
+from .prefill import DropPlan, PrefillResult, PruningConfig, load_dependencies, pruned_prefill
 
 SUPPORTED_LEROBOT = ("0.6.",)
 _MISSING = object()
@@ -72,6 +74,15 @@ class PruningHandle:
             ``K-1`` (only with ``record=True``; else None). Rows are the text queries the prefill ran.
         last_query_mask: ``[B, Tq]`` bool, valid rows of ``last_attention`` (``record=True``).
         last_lengths: per decoder layer, the prefix length it ran on (python ints).
+        last_drop_plan: the ``drop_padding`` plan (camera slots run, text length kept) of the last call.
+        last_plan_fits: ``[]`` bool on the device, while a plan is pinned: whether the last batch fit it.
+
+    ``drop_padding`` reads its plan from each batch on the host, which a CUDA graph cannot contain. To
+    capture it, run one eager call, then ``handle.pin_drop_plan(handle.last_drop_plan)``: later prefills
+    use that plan without a host read (so their shapes are fixed), and a graph captured then stays valid
+    for every batch that fits the plan (same dead camera slots, no prompt longer than its text length).
+    Eager calls under a pinned plan still check the fit (one host read) and raise if a batch does not
+    fit; under capture / ``torch.compile`` the check is ``last_plan_fits``, to read when convenient.
     """
 
     def __init__(self, model: Any, config: PruningConfig) -> None:
@@ -82,6 +93,9 @@ class PruningHandle:
         self.last_attention: Tensor | None = None
         self.last_query_mask: Tensor | None = None
         self.last_lengths: list[int] = []
+        self.last_drop_plan: DropPlan | None = None
+        self.last_plan_fits: Tensor | None = None
+        self._pinned_plan: DropPlan | None = None
         self._prefix: tuple[int, int, Tensor, int | None] | None = None  # views, length, pad masks, L
         self._result: PrefillResult | None = None
         self._saved: list[tuple[Any, str, Any]] = []
@@ -135,8 +149,13 @@ class PruningHandle:
                  prefix: tuple[int, int, Tensor, int | None]):
         num_views, _, pad_masks, text_len = prefix
         backbone = self.model.paligemma_with_expert.paligemma.model.language_model
+        plan = self._pinned_plan if self.config.drop_padding else None
         result = pruned_prefill(backbone, embeds, attention_mask, position_ids, pad_masks, num_views=num_views,
-                                grid=self.grid, config=self.config, text_len=text_len)
+                                grid=self.grid, config=self.config, text_len=text_len, drop_plan=plan)
+        if result.plan_fits is not None and sync_checks_allowed(result.plan_fits) and not bool(result.plan_fits):
+            raise ValueError(f"this batch does not fit the pinned drop_padding plan {plan} (a camera slot it "
+                             "drops has valid images, or a prompt is longer than its text length); "
+                             "pin_drop_plan(None) to read the plan from each batch again")
         # self._prefix is kept (not consumed): a prefill replayed on the same prefix without a new
         # embed_prefix call (timing loops, CUDA-graph warm-up and capture) must prune the same way.
         self._result = result
@@ -144,7 +163,18 @@ class PruningHandle:
         self.last_attention = result.attention
         self.last_query_mask = result.query_mask
         self.last_lengths = result.lengths
+        self.last_drop_plan = result.drop_plan
+        self.last_plan_fits = result.plan_fits
         return [result.hidden, None], result.cache
+
+    def pin_drop_plan(self, plan: DropPlan | None) -> None:
+        """Use ``plan`` for every later ``drop_padding`` prefill instead of reading one per batch (no host
+        read: CUDA-graph capturable); None goes back to reading it from each batch."""
+        if not self.config.drop_padding:
+            raise RuntimeError("pin_drop_plan needs pruning enabled with drop_padding=True")
+        if plan is not None and not isinstance(plan, DropPlan):
+            raise TypeError(f"plan must be a DropPlan (handle.last_drop_plan) or None, got {type(plan).__name__}")
+        self._pinned_plan = plan
 
     def _owns(self, cache: Any) -> bool:
         """Whether ``cache`` (lerobot's clone of our last prefill's cache) has its per-layer lengths.
@@ -202,7 +232,8 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
         drop_padding: before layer 0, also remove tokens that are masked anyway (language padding, and
             camera slots whose image mask is False for the whole batch). Lossless. The remaining length is
             data-dependent, rounded up to a multiple of 32 tokens (bounding recompiles and graph variants);
-            it costs **one host read per call**, so that call is not CUDA-graph capturable.
+            it costs **one host read per call**, so that call is not CUDA-graph capturable, unless a plan
+            is pinned (``handle.pin_drop_plan(handle.last_drop_plan)``, see :class:`PruningHandle`).
         record: also keep ``handle.last_attention`` (the anchor layer's head-averaged text -> visual
             attention, ``[B, Tq, V*T]``) for visualisation.
         attn_implementation: "eager" or "sdpa" for the pruned prefill and the action expert; None keeps

@@ -9,7 +9,7 @@ which works under eager and SDPA alike), ``geoscaffold_kernels.select`` picks ``
 and layers ``K ..`` run on ``V*keep + L`` tokens: hidden states, both axes of the additive mask, the
 position ids (kept tokens keep their original positions) and the rotary ``cos``/``sin`` are gathered, so
 those layers' KV-cache entries are physically shorter. Nothing here syncs with the host except the
-optional ``drop_padding`` step.
+optional ``drop_padding`` step, and that one is skipped when the caller passes a ``DropPlan``.
 """
 
 from __future__ import annotations
@@ -78,6 +78,9 @@ class PrefillResult:
         indices: ``[B, V_run*keep]`` kept visual tokens as columns of the original visual axis ``v*T + t``.
         attention: ``[B, Tq, V*T]`` head-averaged anchor-layer text -> visual attention (``record=True``).
         query_mask: ``[B, Tq]`` valid text queries of ``attention``.
+        lengths: per decoder layer, the prefix length it ran on.
+        drop_plan: the ``drop_padding`` plan used (None without ``drop_padding``).
+        plan_fits: ``[]`` bool on the device when a given plan was used: whether the batch fit it.
     """
 
     hidden: Tensor
@@ -87,6 +90,8 @@ class PrefillResult:
     attention: Tensor | None = None
     query_mask: Tensor | None = None
     lengths: list[int] = field(default_factory=list)
+    drop_plan: DropPlan | None = None
+    plan_fits: Tensor | None = None
 
 
 @contextlib.contextmanager
@@ -153,13 +158,38 @@ def _text_queries(layer: Any, hidden: Tensor, cos: Tensor, sin: Tensor) -> Tenso
     return query
 
 
-def _drop_padding_cols(pad_masks: Tensor, num_views: int, tokens_per_view: int) -> tuple[Tensor, list[int], int]:
-    """Prefix columns left after removing masked-anyway tokens (one host read).
+@dataclass(frozen=True)
+class DropPlan:
+    """What ``drop_padding`` keeps before layer 0: the camera slots run, and the text length kept.
 
-    Removes camera slots whose tokens are masked in every sample and per-sample language padding, then
-    pads the length back up to a multiple of ``PAD_MULTIPLE`` with (still masked) language tokens.
+    The shapes of the whole pruned prefill follow from it, so a CUDA graph captured under one plan is valid
+    for every batch that fits it (see :meth:`fits` and ``PruningHandle.pin_drop_plan``).
+    """
 
-    Returns: ``cols [B, P0]`` ascending per sample, the kept view slots, the kept text length.
+    views: tuple[int, ...]
+    text_keep: int
+
+    def fits(self, pad_masks: Tensor, num_views: int, tokens_per_view: int) -> Tensor:
+        """``[]`` bool on the device, no host read: does dropping by this plan lose nothing of this batch?
+        (every camera slot it drops is masked for the whole batch, every sample's valid text fits)."""
+        batch = pad_masks.shape[0]
+        vis = num_views * tokens_per_view
+        fits = pad_masks.new_ones((), dtype=torch.bool)  # a fill, not a host-to-device copy: capturable
+        dropped = [v for v in range(num_views) if v not in self.views]
+        if dropped:
+            view_valid = pad_masks[:, :vis].reshape(batch, num_views, tokens_per_view).any(dim=2).any(dim=0)
+            fits = fits & ~torch.stack([view_valid[v] for v in dropped]).any()
+        if pad_masks.shape[1] > vis:
+            fits = fits & (pad_masks[:, vis:].sum(dim=1).max() <= self.text_keep)
+        return fits
+
+
+def drop_padding_plan(pad_masks: Tensor, num_views: int, tokens_per_view: int) -> DropPlan:
+    """The plan ``drop_padding`` uses for this batch (**one host read**).
+
+    Drops camera slots whose tokens are masked in every sample and per-sample language padding, keeping
+    the longest prompt's valid tokens and padding the kept length up to a multiple of ``PAD_MULTIPLE``
+    with (still masked) language tokens.
     """
     batch, length = pad_masks.shape
     vis = num_views * tokens_per_view
@@ -173,20 +203,30 @@ def _drop_padding_cols(pad_masks: Tensor, num_views: int, tokens_per_view: int) 
     run_vis = len(views) * tokens_per_view
     rounded = -(-(run_vis + max(int(flags[-1]), 1)) // PAD_MULTIPLE) * PAD_MULTIPLE
     text_keep = max(1, min(text_len, rounded - run_vis)) if text_len > 0 else 0
+    return DropPlan(tuple(views), text_keep)
+
+
+def drop_padding_cols(pad_masks: Tensor, plan: DropPlan, num_views: int, tokens_per_view: int) -> Tensor:
+    """``[B, P0]`` prefix columns kept by ``plan``, ascending per sample (device only, no host read):
+    the plan's camera slots, then each sample's valid text tokens in order, then its padding to fill
+    ``plan.text_keep``."""
+    batch = pad_masks.shape[0]
+    vis = num_views * tokens_per_view
     device = pad_masks.device
     view_cols = torch.cat([torch.arange(v * tokens_per_view, (v + 1) * tokens_per_view, device=device)
-                           for v in views])
+                           for v in plan.views])
     parts = [view_cols[None, :].expand(batch, -1)]
-    if text_keep > 0:
+    if plan.text_keep > 0:
         # Valid tokens first (stable, so in order), then padding to fill the rounded length.
-        order = torch.argsort((~text_valid).to(torch.int8), dim=1, stable=True)[:, :text_keep]
+        order = torch.argsort((~pad_masks[:, vis:]).to(torch.int8), dim=1, stable=True)[:, : plan.text_keep]
         parts.append(vis + order.sort(dim=1).values)
-    return torch.cat(parts, dim=1), views, text_keep
+    return torch.cat(parts, dim=1)
 
 
 def pruned_prefill(backbone: Any, inputs_embeds: Tensor, attention_mask: Tensor, position_ids: Tensor,
                    pad_masks: Tensor, *, num_views: int, grid: tuple[int, int],
-                   config: PruningConfig, text_len: int | None = None) -> PrefillResult:
+                   config: PruningConfig, text_len: int | None = None,
+                   drop_plan: DropPlan | None = None) -> PrefillResult:
     """Prefill the prefix through ``backbone``'s own layers, pruning visual tokens at ``config.layer``.
 
     Args:
@@ -200,6 +240,9 @@ def pruned_prefill(backbone: Any, inputs_embeds: Tensor, attention_mask: Tensor,
         config: the pruning settings.
         text_len: L, if known: checked against ``P - V*h*w`` so that a grid that does not match the
             images (another resolution or patch size) fails loudly instead of pruning the wrong tokens.
+        drop_plan: with ``config.drop_padding``, use this plan instead of reading one from the batch
+            (no host read: capturable). The caller vouches that the batch fits it; the result's
+            ``plan_fits`` says on the device whether it did.
 
     Returns: a :class:`PrefillResult` (its cache is what lerobot's denoising loop consumes).
     """
@@ -232,8 +275,14 @@ def pruned_prefill(backbone: Any, inputs_embeds: Tensor, attention_mask: Tensor,
 
     cols0: Tensor | None = None
     views = list(range(num_views))
+    plan_fits = None
     if config.drop_padding:
-        cols0, views, _ = _drop_padding_cols(pad_masks, num_views, tokens_per_view)
+        if drop_plan is None:
+            drop_plan = drop_padding_plan(pad_masks, num_views, tokens_per_view)
+        else:
+            plan_fits = drop_plan.fits(pad_masks, num_views, tokens_per_view)
+        views = list(drop_plan.views)
+        cols0 = drop_padding_cols(pad_masks, drop_plan, num_views, tokens_per_view)
         hidden, pos = _gather_tokens(hidden, cols0), torch.gather(pos, 1, cols0)
         cos, sin = _gather_tokens(cos, cols0), _gather_tokens(sin, cols0)
         mask = gather_mask(mask, cols0, cols0)
@@ -286,4 +335,4 @@ def pruned_prefill(backbone: Any, inputs_embeds: Tensor, attention_mask: Tensor,
     hidden = _norm(backbone.norm, hidden)
     return PrefillResult(hidden=hidden, cache=cache, layer_cols=layer_cols, indices=indices,
                          attention=attention, query_mask=query_mask if config.record else None,
-                         lengths=lengths)
+                         lengths=lengths, drop_plan=drop_plan, plan_fits=plan_fits)
