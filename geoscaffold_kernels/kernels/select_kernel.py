@@ -7,8 +7,8 @@ for ``p`` (so exactly one per view, whatever the scheduling) finishes the view: 
 radix threshold, token scores from the selected head-averaged rows (a gather of m rows, mostly from L2,
 instead of re-reading m*H rows of attention), region weights, the whole
 allocation of SPEC step 3, intra-region picks by lookup in the precomputed order tables, and the
-sorted compaction into the output. It resets its counter to 0, so the counter buffer is reusable by
-the next launch and by CUDA-graph replays without a memset.
+sorted compaction into the output. It resets its counter to 0 (a plain store), so the counter buffer is
+reusable by the next launch and by CUDA-graph replays without a memset.
 
 Pointers / arguments:
   attn_ptr            attention [B, H, Tq, V*T] (any float dtype, any strides; 3-D input has stride_h 0, H 1)
@@ -211,9 +211,17 @@ def geoscaffold_select_kernel(
 
     # ---- phase 2: the last program of the view finishes it ----------------------------------------
     if is_last:
+        # the static per-token tables of the final pick, loaded now so that their latency hides behind the
+        # selection instead of adding a round trip at its end
+        if METHOD == GEOSCAFFOLD:
+            pick_rank = tl.load(tables_ptr + T + t, mask=t_ok, other=0)
+        elif METHOD == REGION_FPS_CORNER:
+            pick_rank = tl.load(tables_ptr + 2 * T + t, mask=t_ok, other=0)
         if READS_ATTN:
-            tl.atomic_xchg(counter_ptr + pid, 0, sem="acq_rel")
-            tl.debug_barrier()
+            # reset for the next launch: a plain store (nothing in this launch reads the counter again, and
+            # the kernel boundary orders it before the next launch's atomics)
+            tl.store(counter_ptr + pid, 0)
+            tl.debug_barrier()  # the arrival's acquire (one thread) now covers the whole program's loads
             qq = tl.arange(0, BLOCK_TQ)
             if HAS_MASK:
                 q_valid_all = tl.load(mask_ptr + b * stride_mb + qq * stride_mq, mask=qq < Tq, other=0) != 0
@@ -301,10 +309,8 @@ def geoscaffold_select_kernel(
             tl.store(budget_ptr + pid.to(tl.int64) * M + r, n, mask=r_ok)
             tl.debug_barrier()
             per_token = tl.load(budget_ptr + pid.to(tl.int64) * M + region, mask=t_ok, other=0, cache_modifier=".cg")
-            if METHOD == GEOSCAFFOLD:
-                keep_mask = t_ok & (tl.load(tables_ptr + T + t, mask=t_ok, other=0) < per_token)
-            elif METHOD == REGION_FPS_CORNER:
-                keep_mask = t_ok & (tl.load(tables_ptr + 2 * T + t, mask=t_ok, other=0) < per_token)
+            if (METHOD == GEOSCAFFOLD) | (METHOD == REGION_FPS_CORNER):  # center- / corner-seeded FPS order
+                keep_mask = t_ok & (pick_rank < per_token)
             elif METHOD == REGION_SEMANTIC:
                 # rank of each token inside its region by score (ties: lower token), CHUNK rows at a time;
                 # the scores are in score_ptr already (region sums above)
