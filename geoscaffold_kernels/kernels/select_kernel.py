@@ -72,24 +72,29 @@ def _order_key(x):
 
 @triton.jit
 def _kth_largest_key(key, valid, k, RADIX_BITS: tl.constexpr):
-    """Largest ``thr`` with ``count(valid & key >= thr) >= k``: the k-th largest valid key (1 <= k <= valid).
+    """Largest ``thr`` with ``count(valid & key >= thr) >= k``: the k-th largest valid key (0 <= k <= valid).
 
     Radix search from the top bit, ``RADIX_BITS`` bits a pass: each pass counts all ``2^RADIX_BITS``
     candidate digits at once in one [digits, N] reduction, so the search costs ``ceil(32 / RADIX_BITS)``
     reductions, not 32. The top pass covers only the bits left over (its wider digits would overflow).
+
+    The passes are a loop the compiler must not unroll: the finishing program runs this code once per
+    view, so an unrolled search (7 copies of a [32, 256] count tile, ~40% of the kernel's instructions)
+    would be fetched from memory, instruction by instruction, on every launch.
     """
     DIGITS: tl.constexpr = 1 << RADIX_BITS
     PASSES: tl.constexpr = (32 + RADIX_BITS - 1) // RADIX_BITS
     TOP_WIDTH: tl.constexpr = 32 - (PASSES - 1) * RADIX_BITS
     digit = tl.arange(0, DIGITS).to(tl.uint32)
+    # Invalid entries counted as key 0 instead of masked in every pass: they can only reach a candidate
+    # equal to 0, whose count is >= k anyway (k <= valid), so no pass decides differently.
+    key0 = tl.where(valid, key, 0)
     prefix = tl.zeros((), dtype=tl.uint32)
-    for p in tl.static_range(PASSES):
-        shift = (PASSES - 1 - p) * RADIX_BITS
+    for p in tl.range(0, PASSES, loop_unroll_factor=1):
+        shift = ((PASSES - 1 - p) * RADIX_BITS + tl.zeros((), tl.int32)).to(tl.uint32)  # p: int in the interpreter
         cand = prefix | (digit << shift)  # digit 0 is prefix itself, whose count is >= k by induction
-        count = tl.sum((valid[None, :] & (key[None, :] >= cand[:, None])).to(tl.int32), axis=1)
-        hit = count >= k
-        if p == 0:
-            hit = hit & (digit < (1 << TOP_WIDTH))
+        count = tl.sum((key0[None, :] >= cand[:, None]).to(tl.int32), axis=1)
+        hit = (count >= k) & ((p > 0) | (digit < (1 << TOP_WIDTH)))
         best = tl.max(tl.where(hit, digit, 0), axis=0)
         prefix = prefix | (best << shift)
     return prefix
