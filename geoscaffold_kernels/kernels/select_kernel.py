@@ -301,14 +301,18 @@ def geoscaffold_select_kernel(
             if keep < M:
                 n = (r_ok & (_rank_descending(tl.where(r_ok, w, -1.0), r_ok, BLOCK_M) < keep)).to(tl.int32)
             else:
-                n = tl.where(r_ok, 1 + _proportional_split(w, cap, keep - M, r_ok, BLOCK_M), 0)
-                excess = tl.sum(tl.maximum(n - cap, 0), axis=0)
+                # the one-token floor, then the spare budget split; every later round re-splits what the
+                # clipped regions could not hold among those still open (each round closes every clipped
+                # region: M + 1 splits at most, usually 1). One split call site: it is a large inline body.
+                n = r_ok.to(tl.int32)
+                spare = (keep - M) + tl.zeros((), dtype=tl.int32)
+                open_ = r_ok
                 rounds = 0
-                # each round closes every clipped region: at most M rounds, usually none
-                while (excess > 0) & (rounds < M):
+                while (spare > 0) & (rounds <= M):
+                    n += _proportional_split(w, cap, spare, open_, BLOCK_M)
+                    spare = tl.sum(tl.maximum(n - cap, 0), axis=0)
                     n = tl.minimum(n, cap)
-                    n += _proportional_split(w, cap, excess, r_ok & (n < cap), BLOCK_M)
-                    excess = tl.sum(tl.maximum(n - cap, 0), axis=0)
+                    open_ = r_ok & (n < cap)
                     rounds += 1
             # per-token budget n[region[t]]: a gather from a register vector goes through scratch memory
             tl.store(budget_ptr + pid.to(tl.int64) * M + r, n, mask=r_ok)
