@@ -51,7 +51,8 @@ def kernel_supports(*, grid: tuple[int, int], regions: tuple[int, int], num_quer
 
 @functools.cache
 def _tables_cpu(grid: tuple[int, int], regions: tuple[int, int]) -> torch.Tensor:
-    """int32 [7, T] per-token layout tables in the order the kernel reads them (``_TABLE_ROWS``)."""
+    """int32 [8, T] layout tables in the order the kernel reads them: the per-token rows ``_TABLE_ROWS``,
+    then each region's capacity in the first M entries of row 7 (M <= T; the rest 0)."""
     layout = view_layout(grid, regions)
     per_region_as_token = {"capacity": layout.capacity, "seed_local": layout.seed_local}
     rows = []
@@ -60,6 +61,9 @@ def _tables_cpu(grid: tuple[int, int], regions: tuple[int, int]) -> torch.Tensor
             rows.append(per_region_as_token[name][layout.region])
         else:
             rows.append(getattr(layout, name))
+    region_capacity = torch.zeros_like(rows[0])
+    region_capacity[: layout.capacity.numel()] = layout.capacity
+    rows.append(region_capacity)
     return torch.stack(rows).to(torch.int32).contiguous()
 
 

@@ -14,8 +14,9 @@ Pointers / arguments:
   attn_ptr            attention [B, H, Tq, V*T] (any float dtype, any strides; 3-D input has stride_h 0, H 1)
   stride_b/h/q/t      its strides in elements
   mask_ptr            query mask [B, Tq] as uint8 (read only when HAS_MASK), strides stride_mb, stride_mq
-  tables_ptr          int32 [7, T] layout tables: region, center_rank, corner_rank, local, capacity of the
-                      token's region, seed local index of the token's region, global center-FPS rank
+  tables_ptr          int32 [8, T] layout tables: region, center_rank, corner_rank, local, capacity of the
+                      token's region, seed local index of the token's region, global center-FPS rank; then
+                      row 7: capacity of region r at entry r (r < M)
   qkeep_ptr           int32 [Tq + 1]: m(n), queries kept out of n valid
   nu_ptr              float32 [B*V, Tq] variance workspace (semantic presets)
   sel_ptr             int32 [B*V, Tq] ids of the chosen queries, compacted (semantic presets)
@@ -282,20 +283,19 @@ def geoscaffold_select_kernel(
             region = tl.load(tables_ptr + t, mask=t_ok, other=-1)
             r = tl.arange(0, BLOCK_M)
             r_ok = r < M
+            cap = tl.load(tables_ptr + 7 * T + r, mask=r_ok, other=0)
             base = pid.to(tl.int64) * T
             # Region sums over [BLOCK_M, REGION_CHUNK] tiles of tokens re-read from scratch: a whole
             # [BLOCK_M, BLOCK_T] membership tile would hold ~100 registers a thread for the program's whole
             # life, and cap the occupancy of the attention-streaming phase 1 that shares the kernel.
             tl.store(score_ptr + base + t, score, mask=t_ok)
             tl.debug_barrier()
-            cap = tl.zeros((BLOCK_M,), dtype=tl.int32)
             w = tl.zeros((BLOCK_M,), dtype=tl.float32)
             for i0 in range(0, T, REGION_CHUNK):
                 i = i0 + tl.arange(0, REGION_CHUNK)
                 i_ok = i < T
                 s_i = tl.load(score_ptr + base + i, mask=i_ok, other=0.0, cache_modifier=".cg")
                 member = tl.load(tables_ptr + i, mask=i_ok, other=-1)[None, :] == r[:, None]
-                cap += tl.sum(member.to(tl.int32), axis=1)
                 w += tl.sum(tl.where(member, s_i[None, :], 0.0), axis=1)
             w = tl.where((w == w) & (w > 0) & (w < float("inf")), w, 0.0)
             if keep < M:
