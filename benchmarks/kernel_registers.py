@@ -32,7 +32,7 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=["geoscaffold", "fastv", "stride"])
     parser.add_argument("--sms", type=int, default=132, help="SM count the launch plan assumes")
     args = parser.parse_args()
-    print("method        B  V   Tq  grid   warps  tile unroll   S  BLOCK_H/Q  regs  spill st/ld  programs/SM")
+    print("method        B  V   Tq  grid   warps  tile unroll   S  BLOCK_H/Q  regs  spill st/ld  programs/SM  SASS")
     for method in args.methods:
         for B, V, Tq, grid in SHAPES:
             T = grid[0] * grid[1]
@@ -51,7 +51,8 @@ def main() -> None:
                 per_sm = min(65536 // max(1, report["registers"] * 32 * num_warps), 64 // num_warps)
                 print(f"{method:12s} {B:3d} {V:2d} {Tq:4d}  {grid[0]}x{grid[1]}  {num_warps:5d} {tile:5d} {int(unrolled):6d} {S:3d}  "
                       f"{constexprs['BLOCK_H']:3d}/{constexprs['BLOCK_Q']:<3d}  {report['registers']:5d}  "
-                      f"{report['spill_stores']:5d}/{report['spill_loads']:<5d}  {per_sm:5d}", flush=True)
+                      f"{report['spill_stores']:5d}/{report['spill_loads']:<5d}  {per_sm:5d}  {report['sass_instructions']:6d}",
+                      flush=True)
 
 
 if __name__ == "__main__":

@@ -46,18 +46,24 @@ def compile_ptx(constexprs: dict[str, int | bool], *, arch: int, num_warps: int 
 
 
 def register_report(ptx: str) -> dict[str, int]:
-    """Registers per thread and spill bytes of ``ptx``, from the ptxas that ships with Triton (``-v``)."""
+    """Registers per thread, spill bytes and SASS instruction count of ``ptx``, from the ptxas and cuobjdump
+    that ship with Triton. The instruction count matters because the finishing program runs its code once
+    per launch: straight-line code there costs instruction fetches, not arithmetic."""
     target = re.search(r"\.target (sm_\w+)", ptx).group(1)
-    ptxas = pathlib.Path(triton.__file__).parent / "backends" / "nvidia" / "bin" / "ptxas"
+    tools = pathlib.Path(triton.__file__).parent / "backends" / "nvidia" / "bin"
     with tempfile.TemporaryDirectory() as tmp:
         source = pathlib.Path(tmp) / "kernel.ptx"
         source.write_text(ptx)
-        done = subprocess.run([str(ptxas), "-v", f"-arch={target}", str(source), "-o", str(source.with_suffix(".o"))],
+        cubin = source.with_suffix(".o")
+        done = subprocess.run([str(tools / "ptxas"), "-v", f"-arch={target}", str(source), "-o", str(cubin)],
                               capture_output=True, text=True, check=True)
+        sass = subprocess.run([str(tools / "cuobjdump"), "-sass", str(cubin)], capture_output=True, text=True)
     text = done.stdout + done.stderr
     registers = re.search(r"Used (\d+) registers", text)
     stores = re.search(r"(\d+) bytes spill stores", text)
     loads = re.search(r"(\d+) bytes spill loads", text)
+    instructions = len(re.findall(r"/\*[0-9a-f]{4,6}\*/\s+\S", sass.stdout)) if sass.returncode == 0 else -1
     return {"registers": int(registers.group(1)) if registers else -1,
             "spill_stores": int(stores.group(1)) if stores else 0,
-            "spill_loads": int(loads.group(1)) if loads else 0}
+            "spill_loads": int(loads.group(1)) if loads else 0,
+            "sass_instructions": instructions}
