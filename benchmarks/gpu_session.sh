@@ -48,7 +48,8 @@ gpu_tests() {  # the three test runs at once; rc is the first failure
     >"$logs/tests_graphs.log" 2>&1 & local graphs=$!
   pin 2-3 python -m pytest -q -p no:cacheprovider -m gpu tests/test_lerobot_integration.py \
     >"$logs/tests_lerobot.log" 2>&1 & local lerobot=$!
-  pin 4-15 python -m pytest -q -n 12 -p no:cacheprovider tests/test_kernel_parity.py \
+  local spread=""; python -c "import xdist" 2>/dev/null && spread="-n 12"  # without pytest-xdist: one process
+  pin 4-15 python -m pytest -q $spread -p no:cacheprovider tests/test_kernel_parity.py \
     >"$logs/tests_parity.log" 2>&1 & local parity=$!
   local rc=0 pid
   for pid in $graphs $lerobot $parity; do
@@ -65,7 +66,8 @@ run_step() {
     kernel) step kernel 130 python benchmarks/bench_kernel.py --out "$out" ;;
     policy) step policy 300 python benchmarks/bench_policy.py --out "$out" ;;
     tests) export -f pin gpu_tests; export out logs; step tests 140 bash -c gpu_tests ;;
-    parity) step parity 120 python -m pytest -q -n 14 -p no:cacheprovider tests/test_kernel_parity.py ;;
+    parity) spread=""; python -c "import xdist" 2>/dev/null && spread="-n 14"
+            step parity 120 python -m pytest -q $spread -p no:cacheprovider tests/test_kernel_parity.py ;;
     breakdown) step breakdown 120 python benchmarks/prefill_breakdown.py ;;
     pybench) step pybench 90 python -m pytest -q -p no:cacheprovider benchmarks/test_bench_select.py --benchmark-enable \
                --benchmark-json "$out/pytest_benchmark.json" ;;
