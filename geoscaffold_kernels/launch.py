@@ -24,7 +24,7 @@ MAX_QUERIES = 4096
 # override for experiments:
 # GEOSCAFFOLD_NUM_WARPS: warps per program (default 4).
 NUM_WARPS = int(os.environ.get("GEOSCAFFOLD_NUM_WARPS", "4"))
-# GEOSCAFFOLD_TILE_ELEMENTS: elements per [BLOCK_H, BLOCK_Q, BLOCK_T] attention load and per phase-2 work
+# GEOSCAFFOLD_TILE_ELEMENTS: elements per [BLOCK_Q, BLOCK_H, BLOCK_T] attention load and per phase-2 work
 # tile (default 8192: enough bytes in flight per program without register spills).
 TILE_ELEMENTS = int(os.environ.get("GEOSCAFFOLD_TILE_ELEMENTS", "8192"))
 # GEOSCAFFOLD_PROGRAMS_PER_SM: phase-1 programs aimed at per SM when splitting each view's queries into

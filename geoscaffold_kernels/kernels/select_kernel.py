@@ -32,8 +32,8 @@ Constexprs: METHOD (preset id, see ``presets.METHODS``), HAS_MASK, BLOCK_T >= T,
 tile), BLOCK_Q (query rows per tile), BLOCK_TQ >= Tq, BLOCK_M >= M, BLOCK_SEL (chosen rows per gather
 tile), CHUNK (tokens per rank tile of region_semantic), REGION_CHUNK (tokens per region-sum tile),
 RADIX_BITS_Q / RADIX_BITS_T (bits per radix-select pass over queries / tokens), UNROLL_HEADS (phase 1 sums
-heads as BLOCK_H unrolled 2-D loads instead of one 3-D tile reduced over its head axis: same bytes in flight,
-but Triton puts warps on the head axis of the 3-D tile, so its reduction goes through shared memory).
+heads as BLOCK_H unrolled 2-D loads instead of one [BLOCK_Q, BLOCK_H, BLOCK_T] tile reduced over its head
+axis: the same bytes in flight, other register allocation; the tune step measures which is faster).
 """
 
 from __future__ import annotations
@@ -185,13 +185,16 @@ def geoscaffold_select_kernel(
                         h = h0 + dh
                         acc += tl.load(rows + h.to(tl.int64) * stride_h, mask=ld & (h < H), other=0.0).to(tl.float32)
             else:
-                # [BLOCK_H, BLOCK_Q, BLOCK_T] tiles: every head of the rows is in flight at once
-                ptrs = (attn_view[None, None, :] + (q.to(tl.int64) * stride_q)[None, :, None]
-                        + (hh.to(tl.int64) * stride_h)[:, None, None])
+                # [BLOCK_Q, BLOCK_H, BLOCK_T] tiles: every head of the rows is in flight at once. Query axis
+                # first on purpose: Triton orders the non-contiguous axes by position, and gives the warps the
+                # first one that has room, so they land on queries and the head sum stays inside each thread
+                # (heads first put the warps on heads: a shared-memory reduction and barriers every tile).
+                ptrs = (attn_view[None, None, :] + (q.to(tl.int64) * stride_q)[:, None, None]
+                        + (hh.to(tl.int64) * stride_h)[None, :, None])
                 for h0 in range(0, H, BLOCK_H):
-                    ld3 = ((h0 + hh) < H)[:, None, None] & ld[None, :, :]
+                    ld3 = ld[:, None, :] & ((h0 + hh) < H)[None, :, None]
                     tile = tl.load(ptrs + h0 * stride_h, mask=ld3, other=0.0).to(tl.float32)
-                    acc += tl.sum(tile, axis=0)
+                    acc += tl.sum(tile, axis=1)
             a = tl.where(ld, _finite_or_zero(acc / H), 0.0)
             if SEMANTIC:
                 mean = tl.sum(a, axis=1) / T
