@@ -32,8 +32,15 @@ TILE_ELEMENTS = int(os.environ.get("GEOSCAFFOLD_TILE_ELEMENTS", "8192"))
 PROGRAMS_PER_SM = int(os.environ.get("GEOSCAFFOLD_PROGRAMS_PER_SM", "4"))
 # GEOSCAFFOLD_UNROLL_HEADS: 1 sums the heads of phase 1 as unrolled 2-D loads, 0 as one 3-D tile (default 0).
 UNROLL_HEADS = os.environ.get("GEOSCAFFOLD_UNROLL_HEADS", "0") == "1"
-# Elements of the [BLOCK_M, REGION_CHUNK] region-sum tile: small on purpose (register pressure, see the kernel).
-REGION_TILE_ELEMENTS = 2048
+# Elements of the [BLOCK_M, REGION_CHUNK] region-sum tile: small on purpose (register pressure, see the kernel);
+# 4096 sums 16 regions of a 16x16 grid in one tile.
+REGION_TILE_ELEMENTS = 4096
+
+# Elements of a radix-select count tile [2^bits, n]. The finishing program runs the search once per view, on
+# its critical path: each pass costs ~8 instructions per tile element and thread plus a cross-warp reduction,
+# so 4096 (4 bits a pass over 256 queries: 8 passes of 32 elements a thread) issues ~30% fewer instructions
+# than 8192 (5 bits: 7 passes of 64), per the SASS of the pi0.5 shape.
+RADIX_TILE_ELEMENTS = 4096
 
 _TABLE_ROWS = ("region", "center_rank", "corner_rank", "local", "capacity", "seed_local", "global_rank")
 
@@ -126,8 +133,8 @@ def _launch_shape(H: int, T: int, Tq: int, programs: int, sms: int) -> tuple[int
 
 
 def _radix_bits(n: int) -> int:
-    """Bits per radix-select pass over ``n`` keys: a [2^bits, n] count tile of at most ~TILE_ELEMENTS."""
-    return max(1, min(5, (TILE_ELEMENTS // n).bit_length() - 1))
+    """Bits per radix-select pass over ``n`` keys: a [2^bits, n] count tile of at most RADIX_TILE_ELEMENTS."""
+    return max(1, min(5, (RADIX_TILE_ELEMENTS // n).bit_length() - 1))
 
 
 @functools.lru_cache(maxsize=512)

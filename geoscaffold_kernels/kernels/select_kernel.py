@@ -200,9 +200,10 @@ def geoscaffold_select_kernel(
                 mean = tl.sum(a, axis=1) / T
                 dev = tl.where(ld, a - mean[:, None], 0.0)
                 var = tl.sum(dev * dev, axis=1) / T
-                row = pid.to(tl.int64) * Tq + q
-                tl.store(nu_ptr + row, var, mask=q_ok)
-                tl.store(a_ptr + row[:, None] * T + t[None, :], a, mask=ld)
+                # 64-bit math once for the view's base, 32-bit offsets per element (Tq * T < 2^22)
+                view_row0 = pid.to(tl.int64) * Tq
+                tl.store(nu_ptr + view_row0 + q, var, mask=q_ok)
+                tl.store(a_ptr + view_row0 * T + (q * T)[:, None] + t[None, :], a, mask=ld)
             else:
                 if HAS_MASK:
                     q_valid = tl.load(mask_ptr + b * stride_mb + q * stride_mq, mask=q_ok, other=0) != 0
@@ -241,26 +242,32 @@ def geoscaffold_select_kernel(
         if SEMANTIC:
             m = tl.load(qkeep_ptr + n_valid)
             row0 = pid.to(tl.int64) * Tq
-            nu = tl.load(nu_ptr + row0 + qq, mask=qq < Tq, other=0.0, cache_modifier=".cg")
+            nu_view = nu_ptr + row0  # scalar base pointers: 32-bit offsets per element below
+            sel_view = sel_ptr + row0
+            a_view = a_ptr + row0 * T
+            nu = tl.load(nu_view + qq, mask=qq < Tq, other=0.0, cache_modifier=".cg")
             key = _order_key(nu)
             thr = _kth_largest_key(key, q_valid_all, m, RADIX_BITS_Q)
             above = (key > thr) & q_valid_all
             tie = (key == thr) & q_valid_all
             ties_needed = m - tl.sum(above.to(tl.int32), axis=0)
-            chosen = above | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
-            # list the chosen queries compactly (reusing the variance slots), then gather their A rows
-            slot = tl.cumsum(chosen.to(tl.int32), axis=0) - 1
+            # One scan gives both running counts (above in the high 16 bits, ties in the low: each <= Tq <
+            # 2^16): the ties taken are the first ``ties_needed``, and a chosen query's slot in the compact
+            # list counts the chosen ones up to it.
+            running = tl.cumsum((above.to(tl.int32) << 16) | tie.to(tl.int32), axis=0)
+            running_ties = running & 0xFFFF
+            chosen = above | (tie & (running_ties <= ties_needed))
+            slot = (running >> 16) + tl.minimum(running_ties, ties_needed) - 1
+            # list the chosen queries compactly, then gather their A rows
+            tl.store(sel_view + slot, qq, mask=chosen)
             tl.debug_barrier()
-            tl.store(sel_ptr + row0 + slot, qq, mask=chosen)
-            tl.debug_barrier()
-            n_chosen = tl.sum(chosen.to(tl.int32), axis=0)  # m, or 0 without valid queries
+            n_chosen = tl.minimum(m, n_valid)  # m(n) <= n for n >= 1; none without valid queries
             total = tl.zeros((BLOCK_T,), dtype=tl.float32)
             for k0 in range(0, n_chosen, BLOCK_SEL):
                 k = k0 + tl.arange(0, BLOCK_SEL)
-                rows = tl.load(sel_ptr + row0 + k, mask=k < n_chosen, other=0, cache_modifier=".cg")
+                rows = tl.load(sel_view + k, mask=k < n_chosen, other=0, cache_modifier=".cg")
                 ld = (k < n_chosen)[:, None] & t_ok[None, :]
-                a = tl.load(a_ptr + (row0 + rows)[:, None] * T + t[None, :], mask=ld, other=0.0,
-                            cache_modifier=".cg")
+                a = tl.load(a_view + (rows * T)[:, None] + t[None, :], mask=ld, other=0.0, cache_modifier=".cg")
                 total += tl.sum(a, axis=0)
             score = tl.where(t_ok, _finite_or_zero(total / m.to(tl.float32)), 0.0)
 
@@ -289,8 +296,10 @@ def geoscaffold_select_kernel(
             cap = tl.load(tables_ptr + 7 * T + r, mask=r_ok, other=0)
             base = pid.to(tl.int64) * T
             # Region sums over [BLOCK_M, REGION_CHUNK] tiles of tokens re-read from scratch: a whole
-            # [BLOCK_M, BLOCK_T] membership tile would hold ~100 registers a thread for the program's whole
-            # life, and cap the occupancy of the attention-streaming phase 1 that shares the kernel.
+            # [BLOCK_M, BLOCK_T] membership tile of a large grid would hold ~100 registers a thread for the
+            # program's whole life, and cap the occupancy of the attention-streaming phase 1 that shares the
+            # kernel. (Summing from registers where the tile is small was tried: it changes the layout of
+            # the region vector, and the allocation's [BLOCK_M, BLOCK_M] ranks grew 5x in instructions.)
             tl.store(score_ptr + base + t, score, mask=t_ok)
             tl.debug_barrier()
             w = tl.zeros((BLOCK_M,), dtype=tl.float32)
