@@ -18,7 +18,7 @@ from .presets import KERNEL_METHODS, METHODS, REGION_METHODS, SEMANTIC_ALLOCATIO
 # Kernel limits: token and region vectors live in registers of one program.
 MAX_TOKENS = 1024  # grids up to 32x32
 MAX_REGIONS = 64
-MAX_QUERIES = 4096
+MAX_QUERIES = 4096  # also keeps the packed 16-bit running counts of the top-m compaction exact (< 2^16)
 
 # Tuning knobs, read at every launch (benchmarks/tune_kernel.py sweeps them); each has an environment
 # override for experiments:
