@@ -91,6 +91,27 @@ def test_kernel_degenerate_inputs_give_valid_indices(method, kind):
         assert torch.equal(got.cpu(), expected)
 
 
+@pytest.mark.parametrize("method", ["geoscaffold", "region_semantic"])
+def test_kernel_query_variance_ties_cut_by_the_query_budget(method):
+    """Query q repeats distinct row q % 14 (3 copies for q % 14 < 12, else 2), so variances tie bit for bit in
+    each implementation, and the top-m set (m = 8 of 40, 7 of the 35 valid) always ends inside a tie group:
+    the "lower query index first" rule must agree between kernel, oracle and PyTorch path."""
+    g = torch.Generator().manual_seed(11)
+    B, H, Tq, V, grid, keep = 2, 2, 40, 2, (8, 8), 12
+    distinct = torch.rand(B, H, 14, V * 64, generator=g).softmax(-1)
+    attn = distinct[:, :, torch.arange(Tq) % 14].contiguous()
+    query_mask = torch.ones(B, Tq, dtype=torch.bool)
+    query_mask[1, :5] = False
+    kw = dict(keep=keep, grid=grid, num_views=V, method=method, regions=(2, 3))
+    expected = reference.select(attn, query_mask=query_mask, **kw)
+    case = type("C", (), dict(B=B, V=V, keep=keep, grid=grid, method=method, regions=(2, 3), rho=0.2))
+    got = _launch_poisoned(attn.to(DEVICE), query_mask.to(DEVICE), case)
+    assert_valid(got, keep=keep, T=64, V=V)
+    assert torch.equal(got.cpu(), expected)
+    torch_path = select(attn.to(DEVICE), query_mask=query_mask.to(DEVICE), backend="torch", **kw)
+    assert torch.equal(torch_path.cpu(), expected)
+
+
 def test_kernel_strided_and_3d_inputs():
     g = torch.Generator().manual_seed(3)
     base = torch.rand(2, 20, 4, 2 * 64, generator=g).softmax(-1)  # [B, Tq, H, V*T] in memory
