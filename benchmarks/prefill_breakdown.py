@@ -85,10 +85,25 @@ def main() -> None:
     timed("ideal loop, first-keep set (ANCHORS)", lambda: loop(first_keep))
     timed("ideal loop, GeoScaffold's kept set", lambda: loop(geo_kept))
     timed("ideal loop, first-keep set, cos/sin gathered", lambda: loop(first_keep, gather_rotary=True))
+    def pruned(cfg: pf.PruningConfig) -> torch.Tensor:
+        return pf.pruned_prefill(backbone, embs, mask, pos, pad, num_views=V, grid=(16, 16), config=cfg).hidden
+
     for method in ("fastv", "geoscaffold", "stride"):
-        cfg = pf.PruningConfig(ratio=0.8, method=method)
-        timed(f"pruned_prefill {method}", lambda cfg=cfg: pf.pruned_prefill(
-            backbone, embs, mask, pos, pad, num_views=V, grid=(16, 16), config=cfg).hidden)
+        timed(f"pruned_prefill {method}", lambda cfg=pf.PruningConfig(ratio=0.8, method=method): pruned(cfg))
+    # Same compute as the unpruned loop: what the pruning machinery costs at a fixed token count.
+    timed("pruned_prefill geoscaffold, ratio=0 (keeps all)", lambda: pruned(pf.PruningConfig(ratio=0.0)))
+    # In context, with one piece swapped for a precomputed result: the gap each piece accounts for.
+    fixed_pick = result.indices.clone()
+
+    def swapped(name: str, value) -> None:
+        saved = pf._DEPS[name]
+        pf._DEPS[name] = value
+        try:
+            timed(f"pruned_prefill geoscaffold, {name} precomputed", lambda: pruned(config))
+        finally:
+            pf._DEPS[name] = saved
+
+    swapped("select", lambda *args, **kwargs: fixed_pick)
 
     # the pieces, on layer 1's real inputs
     with torch.no_grad():
@@ -107,6 +122,7 @@ def main() -> None:
 
     with torch.no_grad():
         attn = scores()
+    swapped("text_visual_attention", lambda *args: attn)
     query_mask = pad[:, vis:]
     timed("piece: anchor scores (text queries + text_visual_attention)", scores)
     for method in ("fastv", "geoscaffold"):
