@@ -22,6 +22,10 @@ from typing import Any
 
 import torch
 
+# Minimum timed runs of the prefill stage on CUDA (eager prefills are CPU-launch-bound and noisy; 20 runs of
+# ~20 ms cost under half a second).
+PREFILL_ITERS = 20
+
 
 def _model(policy_or_model: Any) -> Any:
     return policy_or_model if hasattr(policy_or_model, "paligemma_with_expert") else policy_or_model.model
@@ -113,7 +117,7 @@ def time_stages(policy_or_model: Any, model_inputs: dict[str, Any], *, num_steps
         policy_or_model: a pi0 / pi0.5 policy or its inner model (pruning enabled or not).
         model_inputs: ``make_batch(...)["model_inputs"]``.
         num_steps: denoising steps (default ``config.num_inference_steps``).
-        warmup, iters: runs discarded / timed per stage.
+        warmup, iters: runs discarded / timed per stage (the prefill: at least ``PREFILL_ITERS`` on CUDA).
         prefill_fn: optional replacement for the prefill stage (e.g. a CUDA-graph replay); timed as is.
 
     Returns:
@@ -126,8 +130,9 @@ def time_stages(policy_or_model: Any, model_inputs: dict[str, Any], *, num_steps
     cache = runner.prefill(prefix)
     result = {
         "encode_ms": measure(runner.encode, device=device, warmup=warmup, iters=iters),
+        # the prefill is the stage pruning changes and the cheapest one: more runs for a steadier median
         "prefill_ms": measure(prefill_fn or (lambda: runner.prefill(prefix)), device=device, warmup=warmup,
-                              iters=iters),
+                              iters=max(iters, PREFILL_ITERS) if device.type == "cuda" else iters),
     }
     runner.encode()  # re-record the prefix layout for the cache below (a no-op without pruning)
     cache = runner.prefill(prefix)
