@@ -71,7 +71,7 @@ run_step() {
     tests) export -f pin gpu_tests; export out logs; step tests 140 bash -c gpu_tests ;;
     parity) spread=""; python -c "import xdist" 2>/dev/null && spread="-n 14"
             step parity 120 python -m pytest -q $spread -p no:cacheprovider tests/test_kernel_parity.py ;;
-    breakdown) step breakdown 120 python benchmarks/prefill_breakdown.py ;;
+    breakdown) step breakdown 180 python benchmarks/prefill_breakdown.py ;;
     pybench) step pybench 90 python -m pytest -q -p no:cacheprovider benchmarks/test_bench_select.py --benchmark-enable \
                --benchmark-json "$out/pytest_benchmark.json" ;;
     *) echo "unknown step $1" ;;
