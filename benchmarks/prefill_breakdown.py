@@ -84,6 +84,16 @@ def main() -> None:
     timed("ideal loop, all tokens", lambda: loop(None))
     timed("ideal loop, first-keep set (ANCHORS)", lambda: loop(first_keep))
     timed("ideal loop, GeoScaffold's kept set", lambda: loop(geo_kept))
+    # Length alignment: the same loop with a few more tokens kept in view 0, so layers >= 2 run on
+    # lengths that are multiples of 8 / 16 / 32 (the H200 table had R = 0.9, 275 tokens, slower than
+    # R = 0.875, 296 tokens).
+    for ratio in (0.8, 0.9):
+        k = keep_count(T, ratio)
+        base = V * k + total - vis
+        for length in sorted({base, -(-base // 8) * 8, -(-base // 16) * 16, -(-base // 32) * 32}):
+            kept = torch.cat([torch.arange(v * T, v * T + k + (length - base if v == 0 else 0)) for v in range(V)]
+                             + [torch.arange(vis, total)]).to(device)
+            timed(f"ideal loop, R={ratio}, {length} tokens after layer 2", lambda kept=kept: loop(kept))
     timed("ideal loop, first-keep set, cos/sin gathered", lambda: loop(first_keep, gather_rotary=True))
     def pruned(cfg: pf.PruningConfig) -> torch.Tensor:
         return pf.pruned_prefill(backbone, embs, mask, pos, pad, num_views=V, grid=(16, 16), config=cfg).hidden
