@@ -156,6 +156,7 @@ def bench_ideal(policy: Any, batch_size: int, args: argparse.Namespace, device: 
 
     from geoscaffold_kernels import keep_count
     from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.integrations.lerobot.prefill import LENGTH_MULTIPLE
     from geoscaffold_kernels.integrations.lerobot.timing import StageRunner, measure
 
     model = policy.model
@@ -195,6 +196,14 @@ def bench_ideal(policy: Any, batch_size: int, args: argparse.Namespace, device: 
     kept0 = first_keep(2, tokens, vis, drop_text)  # camera slot 2 is the masked one
     cases: list[tuple[str, float | None, Any, Any]] = [("full", None, None, None)]
     cases += [("ideal_first_keep", r, first_keep(3, keep_count(tokens, r), vis, total - vis), None) for r in RATIOS]
+    # The same at the length the integration runs (rounded up to LENGTH_MULTIPLE; the extra tokens here are
+    # simply more of view 0: only the shape matters for time).
+    for r in RATIOS:
+        keep = keep_count(tokens, r)
+        extra = -(3 * keep + total - vis) % LENGTH_MULTIPLE
+        if extra:
+            kept = torch.cat([torch.arange(keep + extra).to(device), first_keep(3, keep, vis, total - vis)[keep:]])
+            cases.append((f"ideal_first_keep_x{LENGTH_MULTIPLE}", r, kept, None))
     cases += [("full_drop_padding", None, None, kept0),
               ("ideal_first_keep_drop_padding", 0.8, first_keep(2, keep_count(tokens, 0.8), 2 * tokens, drop_text),
                kept0)]

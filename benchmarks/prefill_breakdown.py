@@ -100,6 +100,8 @@ def main() -> None:
 
     for method in ("fastv", "geoscaffold", "stride"):
         timed(f"pruned_prefill {method}", lambda cfg=pf.PruningConfig(ratio=0.8, method=method): pruned(cfg))
+    timed("pruned_prefill geoscaffold, length_multiple=1 (no fillers)",
+          lambda: pruned(pf.PruningConfig(ratio=0.8, method="geoscaffold", length_multiple=1)))
     # Same compute as the unpruned loop: what the pruning machinery costs at a fixed token count.
     timed("pruned_prefill geoscaffold, ratio=0 (keeps all)", lambda: pruned(pf.PruningConfig(ratio=0.0)))
     # In context, with one piece swapped for a precomputed result: the gap each piece accounts for.

@@ -14,6 +14,8 @@ pytest.importorskip("transformers")
 from lerobot_fixtures import (
     CAMERAS,
     MASKED,
+    MAX_LENGTH,
+    PROMPTS,
     assert_same_inputs,
     batch_for,
     capture_eager_weights,
@@ -57,19 +59,31 @@ def test_keep_all_matches_unpatched(policy, impl):
 
 
 @pytest.mark.parametrize("impl", IMPLS, ids=["eager", "sdpa"])
-@pytest.mark.parametrize(("method", "ratio", "layer"), [("geoscaffold", 0.8, 2), ("fastv", 0.9, 1),
-                                                        ("geoscaffold", 0.875, 3)],
-                         ids=["geoscaffold-R0.8-K2", "fastv-R0.9-K1", "geoscaffold-R0.875-K3"])
-def test_pruning_matches_masked_reference(policy, impl, method, ratio, layer):
-    batch = batch_for(policy, seed=3)
-    with enable_pruning(policy, ratio=ratio, layer=layer, method=method, attn_implementation=impl) as handle:
+# length_multiple: the default 8 and 32 round the length after layer K up with masked fillers (R = 0.8 on the
+# tiny pi0.5 keeps 177 tokens and runs 184); 1 runs the exact kept length. Fillers copy the last token, so
+# the x32 case gives sample 0 a full-length prompt: its copies are valid tokens that only the fillers' own
+# mask columns hide (with padding last, lerobot's mask would hide them anyway). It anchors at K=2 of the
+# 4-layer backbone: at K=3 only the last layer is pruned, and no output depends on its prefix attention.
+@pytest.mark.parametrize(("method", "ratio", "layer", "multiple"), [("geoscaffold", 0.8, 2, None),
+                                                                    ("fastv", 0.9, 1, 1),
+                                                                    ("geoscaffold", 0.875, 3, None),
+                                                                    ("geoscaffold", 0.875, 2, 32)],
+                         ids=["geoscaffold-R0.8-K2", "fastv-R0.9-K1-exact", "geoscaffold-R0.875-K3",
+                              "geoscaffold-R0.875-K2-x32-full-prompt"])
+def test_pruning_matches_masked_reference(policy, impl, method, ratio, layer, multiple):
+    batch = batch_for(policy, seed=3, prompts=(MAX_LENGTH, PROMPTS[0]) if multiple == 32 else PROMPTS)
+    extra = {} if multiple is None else {"length_multiple": multiple}
+    with enable_pruning(policy, ratio=ratio, layer=layer, method=method, attn_implementation=impl,
+                        **extra) as handle:
         actions = sample(policy, batch)
     tokens = tokens_per_view(policy)
     keep = keep_count(tokens, ratio)
     prefix_len = CAMERAS * tokens + batch["model_inputs"]["masks" if "masks" in batch["model_inputs"]
                                                           else "lang_masks"].shape[1]
     depth = len(layers_of(policy)[0])
-    assert handle.last_lengths == [prefix_len] * layer + [prefix_len - CAMERAS * (tokens - keep)] * (depth - layer)
+    kept_len = prefix_len - CAMERAS * (tokens - keep)
+    run_len = -(-kept_len // (multiple or 8)) * (multiple or 8)
+    assert handle.last_lengths == [prefix_len] * layer + [run_len] * (depth - layer)
     indices = handle.last_indices
     assert indices.shape == (2, CAMERAS * keep) and indices.dtype == torch.int64
     for view in range(CAMERAS):  # exactly keep per view, ascending, inside the view
@@ -320,6 +334,10 @@ def test_errors(policy, monkeypatch):
         enable_pruning(policy, ratio=0.5, method="nope")
     with pytest.raises(ValueError, match="attn_implementation"):
         enable_pruning(policy, ratio=0.5, attn_implementation="flash_attention_2")
+    with pytest.raises(ValueError, match="length_multiple"):
+        enable_pruning(policy, ratio=0.5, length_multiple=0)
+    with pytest.raises(TypeError, match="length_multiple"):
+        enable_pruning(policy, ratio=0.5, length_multiple=8.0)
     with pytest.raises(TypeError, match="policy"):
         enable_pruning(torch.nn.Linear(2, 2), ratio=0.5)
     handle = enable_pruning(policy, ratio=0.5)

@@ -6,6 +6,7 @@ prefix length; it then clones the prefix cache and runs ``gemma_expert.model`` w
 layer. With a pruned cache, layer ``l`` holds only ``P_l`` prefix entries, so each layer needs the mask's
 prefix columns gathered to that layer's kept positions. This module runs the live expert's own decoder
 layers, rotary embedding and final norm with those per-layer masks; position ids are lerobot's, untouched.
+A column ``P`` (one past the prefix) in the kept positions is a filler of the pruned prefill: a masked key.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from .prefill import attn_implementation, gather_mask, input_dtype, mask_for
 
 def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, position_ids: Tensor,
                    cache: Any, layer_cols: list[Tensor | None], adarms_cond: Tensor | None,
-                   implementation: str | None) -> Tensor:
+                   implementation: str | None, fillers: bool = False) -> Tensor:
     """Run the action expert on the suffix against a per-layer pruned prefix cache.
 
     Args:
@@ -33,6 +34,7 @@ def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, p
         layer_cols: per layer, ``[B, P_l]`` prefix positions held by that layer (None: all ``P``).
         adarms_cond: ``[B, De]`` the pi0.5 time condition, or None (pi0).
         implementation: attention implementation to run under (None: the expert config's).
+        fillers: whether ``layer_cols`` holds filler columns ``P`` (``PrefillResult.fillers > 0``).
 
     Returns: ``[B, S, De]`` final-norm suffix hidden states.
     """
@@ -42,6 +44,8 @@ def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, p
     name = implementation or expert.config._attn_implementation
     mask = mask_for(name, attention_mask, hidden)
     prefix_mask, suffix_mask = mask[..., :prefix_len], mask[..., prefix_len:]
+    if fillers:  # column P: masked for every suffix query
+        prefix_mask = torch.nn.functional.pad(prefix_mask, (0, 1), value=torch.finfo(mask.dtype).min)
     # Layers share a handful of column sets (one below the anchor, one from it): build each mask once.
     layer_mask, previous = mask, None
     position_embeddings = expert.rotary_emb(hidden, position_ids)

@@ -27,7 +27,7 @@ from torch import Tensor
 from geoscaffold_kernels.validation import sync_checks_allowed
 
 from .denoise import pruned_denoise
-from .prefill import DropPlan, PrefillResult, PruningConfig, load_dependencies, pruned_prefill
+from .prefill import LENGTH_MULTIPLE, DropPlan, PrefillResult, PruningConfig, load_dependencies, pruned_prefill
 
 SUPPORTED_LEROBOT = ("0.6.",)
 _MISSING = object()
@@ -135,7 +135,7 @@ class PruningHandle:
                 cond = adarms_cond[1] if adarms_cond is not None else None
                 suffix = pruned_denoise(pwe.gemma_expert.model, inputs_embeds[1], attention_mask, position_ids,
                                         past_key_values, self._result.layer_cols, cond,
-                                        self.config.attn_implementation)
+                                        self.config.attn_implementation, fillers=self._result.fillers > 0)
                 return [None, suffix], None
             return original_forward(attention_mask=attention_mask, position_ids=position_ids,
                                     past_key_values=past_key_values, inputs_embeds=inputs_embeds,
@@ -214,7 +214,8 @@ class PruningHandle:
 def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None = None, layer: int = 2,
                    method: str = "geoscaffold", regions: tuple[int, int] = (4, 4), rho: float = 0.2,
                    drop_padding: bool = False, record: bool = False, attn_implementation: str | None = None,
-                   generator: torch.Generator | None = None) -> PruningHandle:
+                   generator: torch.Generator | None = None,
+                   length_multiple: int = LENGTH_MULTIPLE) -> PruningHandle:
     """Prune visual tokens physically inside a live lerobot pi0.5 / pi0 model's ``sample_actions``.
 
     Decoder layers ``0 .. layer-1`` run on the full prefix; ``layer-1``'s text -> visual attention scores
@@ -240,6 +241,9 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
             the model config's value at call time (lerobot 0.6.1 forces "eager" in ``sample_actions``).
             Scores never need materialized weights (``torch.ops.geoscaffold.text_visual_attention``).
         generator: torch generator for the random presets.
+        length_multiple: layers ``layer ..`` run on the kept length rounded up to a multiple of this, the
+            difference made up by masked filler tokens (lossless: no query attends to them). The default
+            8 keeps bfloat16 attention GEMMs on their aligned kernels; 1 runs the exact kept length.
 
     Returns:
         a :class:`PruningHandle`; ``handle.disable()`` or ``with enable_pruning(...):`` restores the model.
@@ -274,10 +278,14 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
     check_method(method)
     regions = check_pair("regions", regions)
     check_rho(rho)
+    if isinstance(length_multiple, bool) or not isinstance(length_multiple, int):
+        raise TypeError(f"length_multiple must be an int, got {type(length_multiple).__name__}")
+    if not 1 <= length_multiple <= 1024:
+        raise ValueError(f"length_multiple must lie in 1..1024, got {length_multiple}")
     if attn_implementation not in (None, "eager", "sdpa"):
         raise ValueError(f"attn_implementation must be None, 'eager' or 'sdpa', got {attn_implementation!r}")
     config = PruningConfig(layer=layer, keep=keep, ratio=None if ratio is None else float(ratio), method=method,
                            regions=(int(regions[0]), int(regions[1])), rho=float(rho),
                            drop_padding=bool(drop_padding), record=bool(record), generator=generator,
-                           attn_implementation=attn_implementation)
+                           attn_implementation=attn_implementation, length_multiple=length_multiple)
     return PruningHandle(model, config)

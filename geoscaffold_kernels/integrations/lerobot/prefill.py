@@ -8,7 +8,9 @@ is recomputed from its rotated text queries and cached keys (``torch.ops.geoscaf
 which works under eager and SDPA alike), ``geoscaffold_kernels.select`` picks ``keep`` tokens per view,
 and layers ``K ..`` run on ``V*keep + L`` tokens: hidden states, both axes of the additive mask, the
 position ids (kept tokens keep their original positions) and the rotary ``cos``/``sin`` are gathered, so
-those layers' KV-cache entries are physically shorter. Nothing here syncs with the host except the
+those layers' KV-cache entries are physically shorter. That length is rounded up to a multiple of
+``PruningConfig.length_multiple`` with *fillers*: copies of the last prefix token whose keys are masked
+for every query (prefix and action expert), so they change no output. Nothing here syncs with the host except the
 optional ``drop_padding`` step, and that one is skipped when the caller passes a ``DropPlan``.
 """
 
@@ -24,6 +26,11 @@ from torch import Tensor
 
 # Rounding unit of the drop_padding length: bounds the number of distinct shapes (recompiles, graphs).
 PAD_MULTIPLE = 32
+
+# Default rounding unit of the length layers >= K run on (masked filler tokens make up the difference).
+# bfloat16 GEMMs over the sequence axis (eager attention's scores @ values) need rows of a multiple of 8
+# elements (16 bytes) for their fast kernels: on the H200, 275 kept tokens ran slower than 296.
+LENGTH_MULTIPLE = 8
 
 # Resolved once by load_dependencies() outside any traced region: an import statement inside a function
 # that torch.compile traces is a graph break (transformers' modules are lazy proxies dynamo refuses).
@@ -58,6 +65,7 @@ class PruningConfig:
     record: bool = False
     generator: torch.Generator | None = None
     attn_implementation: str | None = None
+    length_multiple: int = LENGTH_MULTIPLE
 
     def keep_for(self, tokens_per_view: int) -> int:
         keep = self.keep if self.keep is not None else _DEPS["keep_count"](tokens_per_view, self.ratio)
@@ -74,13 +82,15 @@ class PrefillResult:
         hidden: ``[B, P_last, D]`` final-norm hidden states of the tokens the last layer ran on.
         cache: the ``DynamicCache``; layer ``l`` holds ``[B, Hkv, P_l, d]`` keys / values.
         layer_cols: per decoder layer, ``[B, P_l]`` int64 prefix positions (in the original, unpruned
-            prefix) whose KV the layer holds, ascending; None where the layer holds all ``P``.
+            prefix) whose KV the layer holds, ascending; None where the layer holds all ``P``. Fillers
+            (see ``fillers``) are the last columns and hold ``P``, one past the prefix: a masked key.
         indices: ``[B, V_run*keep]`` kept visual tokens as columns of the original visual axis ``v*T + t``.
         attention: ``[B, Tq, V*T]`` head-averaged anchor-layer text -> visual attention (``record=True``).
         query_mask: ``[B, Tq]`` valid text queries of ``attention``.
         lengths: per decoder layer, the prefix length it ran on.
         drop_plan: the ``drop_padding`` plan used (None without ``drop_padding``).
         plan_fits: ``[]`` bool on the device when a given plan was used: whether the batch fit it.
+        fillers: masked filler tokens appended from layer K on (``length_multiple`` rounding).
     """
 
     hidden: Tensor
@@ -92,6 +102,7 @@ class PrefillResult:
     lengths: list[int] = field(default_factory=list)
     drop_plan: DropPlan | None = None
     plan_fits: Tensor | None = None
+    fillers: int = 0
 
 
 @contextlib.contextmanager
@@ -295,6 +306,7 @@ def pruned_prefill(backbone: Any, inputs_embeds: Tensor, attention_mask: Tensor,
     layer_cols: list[Tensor | None] = []
     lengths: list[int] = []
     indices = attention = query_mask = None
+    fillers = 0
     anchor_input = hidden
     with attn_implementation(backbone.config, config.attn_implementation):
         for i, layer in enumerate(layers):
@@ -313,12 +325,19 @@ def pruned_prefill(backbone: Any, inputs_embeds: Tensor, attention_mask: Tensor,
                                 check_finite=False)  # [B, V_run*keep], columns of the run's axis
                 text_cols = torch.arange(run_vis, run_len, device=picked.device).expand(batch, -1)
                 cols1 = torch.cat([picked, text_cols], dim=1)  # [B, P1] ascending
+                fillers = -cols1.shape[1] % config.length_multiple
+                if fillers:  # copies of the last token; their keys are masked below
+                    cols1 = torch.cat([cols1, cols1[:, -1:].expand(-1, fillers)], dim=1)
                 hidden, pos = _gather_tokens(hidden, cols1), torch.gather(pos, 1, cols1)
                 cos, sin = _gather_tokens(cos, cols1), _gather_tokens(sin, cols1)
                 mask = gather_mask(mask, cols1, cols1)
+                if fillers:
+                    mask[..., -fillers:] = torch.finfo(mask.dtype).min  # a fresh gather: not the caller's
                 if cols0 is not None:  # back to the original prefix's positions
                     cols1 = torch.gather(cols0, 1, cols1)
                     picked = cols1[:, : run_views * keep]
+                if fillers:  # for the action expert: position P is a masked key (see pruned_denoise)
+                    cols1 = torch.cat([cols1[:, :-fillers], cols1.new_full((batch, fillers), length)], dim=1)
                 indices = picked
                 if config.record:
                     attention = attn
@@ -335,4 +354,4 @@ def pruned_prefill(backbone: Any, inputs_embeds: Tensor, attention_mask: Tensor,
     hidden = _norm(backbone.norm, hidden)
     return PrefillResult(hidden=hidden, cache=cache, layer_cols=layer_cols, indices=indices,
                          attention=attention, query_mask=query_mask if config.record else None,
-                         lengths=lengths, drop_plan=drop_plan, plan_fits=plan_fits)
+                         lengths=lengths, drop_plan=drop_plan, plan_fits=plan_fits, fillers=fillers)
