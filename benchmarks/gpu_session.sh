@@ -14,6 +14,8 @@
 # at most 8 files, and a call cut short (device time running out) still returns the logs of the steps it ran.
 # Usage on the GPU machine, from the repo root, with lerobot's wheels carried in .whl (../shared/gpu/fetch-wheels.sh):
 #   bash benchmarks/gpu_session.sh "$OUT" [STEP...]   # STEPs run in the order given (default: kernel policy tests)
+# A machine taken back mid-call returns nothing, so prefer a few short calls back to back on one warm
+# machine (tests kernel; tune breakdown; policy) over one long one (benchmarks/NOTES.md).
 # GEOSCAFFOLD_SESSION_BUDGET: seconds the whole script may take (default 570, under the device tool's 600).
 # GEOSCAFFOLD_TUNE_S: seconds the tune step may sweep (default 100).
 set -uo pipefail
