@@ -58,7 +58,8 @@ def main() -> None:
     rows: list[dict] = []
     shapes = SHAPES[:3] if args.quick else SHAPES
     columns = ["B", "V", "Tq", "grid", "keep", "parity", "fused", "fused_graph", "torch_path", "torch_path_graph",
-               "fastv_torch", "fastv_graph", "oracle_cpu", "fused_GBps", "copy_frac", "speedup_vs_torch_path"]
+               "fastv_torch", "fastv_graph", "oracle_cpu", "fused_GBps", "copy_frac", "graph_copy_frac",
+               "speedup_vs_torch_path", "graph_speedup"]
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / ("kernel_" + card.replace(" ", "_").replace("/", "_") + ".json")
@@ -101,7 +102,9 @@ def main() -> None:
         row = dict(B=B, V=V, Tq=Tq, grid=f"{grid[0]}x{grid[1]}", keep=keep, parity=parity,
                    **{k: round(v * 1e3, 2) for k, v in t.items()},  # microseconds
                    fused_GBps=round(gbs, 1), copy_frac=round(gbs / copy_gbs, 3),
-                   speedup_vs_torch_path=round(t["torch_path"] / t["fused_graph"], 1))
+                   graph_copy_frac=round(gbs * t["fused"] / t["fused_graph"] / copy_gbs, 3),
+                   speedup_vs_torch_path=round(t["torch_path"] / t["fused_graph"], 1),
+                   graph_speedup=round(t["torch_path_graph"] / t["fused_graph"], 1) if "torch_path_graph" in t else "")
         rows.append(row)
         print(row, flush=True)
         result = {
@@ -113,10 +116,12 @@ def main() -> None:
             "date": datetime.date.today().isoformat(),
             "command": "python benchmarks/bench_kernel.py --out benchmarks/results",
             "notes": f"launch knobs num_warps={launch.NUM_WARPS}, tile_elements={launch.TILE_ELEMENTS}, "
-                     f"programs_per_sm={launch.PROGRAMS_PER_SM}; device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
+                     f"programs_per_sm={launch.PROGRAMS_PER_SM}, unroll_heads={int(launch.UNROLL_HEADS)}; device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
                      "oracle where oracle_cpu is timed); fused_GBps = attention bytes / fused time; *_graph = "
-                     "CUDA-graph replay; oracle_cpu = loop oracle on the host CPU; speedup_vs_torch_path = "
-                     "torch_path / fused_graph",
+                     "CUDA-graph replay; oracle_cpu = loop oracle on the host CPU; copy_frac / graph_copy_frac = "
+                     "fused_GBps of the plain launch / of the graph replay over the copy bandwidth; "
+                     "speedup_vs_torch_path = torch_path / fused_graph; graph_speedup = torch_path_graph / "
+                     "fused_graph (both replayed)",
             "columns": columns,
             "rows": [[r.get(c, "") for c in columns] for r in rows],
         }

@@ -116,19 +116,23 @@ def bench_policy(policy: Any, batch_size: int, args: argparse.Namespace, device:
             if device.type == "cuda":
                 if kwargs.get("drop_padding"):  # its per-batch plan is a host read: pin this batch's plan
                     handle.pin_drop_plan(handle.last_drop_plan)
-                try:  # the prefill replayed from a CUDA graph; encode and denoise stay eager
-                    prefix = runner.encode()
-                    prefill_kwargs = runner.prefill_inputs(prefix)
-                    pwe = policy.model.paligemma_with_expert
-                    graph, (_, cache) = _graph(lambda fwd=pwe.forward, kw=prefill_kwargs: fwd(**kw))
-                    graph.replay()
-                    graph_actions = runner.denoise(prefix[1], cache)
-                    diff = float((graph_actions.float() - eager_actions.float()).abs().max())
-                    prefill_ms = measure(graph.replay, device=device, warmup=warmup, iters=max(iters, 10))
-                    graphed = dict(stages, prefill_ms=prefill_ms,
-                                   total_ms=stages["encode_ms"] + prefill_ms + stages["denoise_ms"])
-                    modes.append(("cuda_graph", graphed, diff))
-                    del graph, cache
+                # the prefill replayed from a CUDA graph; encode and denoise stay eager. Without no_grad the
+                # captured prefill and the denoise after it keep their autograd graphs alive (every
+                # activation, SigLIP's included): at B = 8 that filled an 80 GB H100 (2026-12-15)
+                try:
+                    with torch.no_grad():
+                        prefix = runner.encode()
+                        prefill_kwargs = runner.prefill_inputs(prefix)
+                        pwe = policy.model.paligemma_with_expert
+                        graph, (_, cache) = _graph(lambda fwd=pwe.forward, kw=prefill_kwargs: fwd(**kw))
+                        graph.replay()
+                        graph_actions = runner.denoise(prefix[1], cache)
+                        diff = float((graph_actions.float() - eager_actions.float()).abs().max())
+                        prefill_ms = measure(graph.replay, device=device, warmup=warmup, iters=max(iters, 10))
+                        graphed = dict(stages, prefill_ms=prefill_ms,
+                                       total_ms=stages["encode_ms"] + prefill_ms + stages["denoise_ms"])
+                        modes.append(("cuda_graph", graphed, diff))
+                        del graph, cache
                 except Exception:  # noqa: BLE001
                     traceback.print_exc()
                     print(f"   [{name} R={ratio} B={batch_size}] CUDA-graph prefill failed; eager row kept")

@@ -33,8 +33,9 @@ from geoscaffold_kernels import keep_count, launch, select
 from geoscaffold_kernels.kernels.select_kernel import geoscaffold_select_kernel
 
 SHAPES = [(1, 3, 200, (16, 16)), (8, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
-WARPS = (4, 8, 2)
-TILES = (2048, 4096, 8192, 16384)
+# 2 warps never won on the H100 (2026-12-15) and 16 was not tried; small tiles lost everywhere, so last
+WARPS = (4, 8, 16)
+TILES = (8192, 16384, 4096, 2048)
 PROGRAMS_PER_SM = (4, 2, 8, 1)
 UNROLL_HEADS = (False, True)
 # launch-module attribute -> its environment override (written to best.env); the order of a setting tuple
@@ -47,7 +48,7 @@ def sweep_order(default: Setting) -> list[Setting]:
     """Settings, the default first, then every tile x head loop x warps at the default programs per SM (the
     knobs registers and tile shapes depend on), then the rest: a sweep cut short by its budget has still
     covered the settings most likely to matter."""
-    first = [(w, t, default[2], u) for t in TILES for u in UNROLL_HEADS for w in WARPS[:2]]
+    first = [(w, t, default[2], u) for t in TILES for u in UNROLL_HEADS for w in WARPS]
     rest = list(itertools.product(WARPS, TILES, PROGRAMS_PER_SM, UNROLL_HEADS))
     return list(dict.fromkeys([default] + first + rest))
 

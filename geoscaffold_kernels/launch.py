@@ -21,17 +21,19 @@ MAX_REGIONS = 64
 MAX_QUERIES = 4096  # also keeps the packed 16-bit running counts of the top-m compaction exact (< 2^16)
 
 # Tuning knobs, read at every launch (benchmarks/tune_kernel.py sweeps them); each has an environment
-# override for experiments:
-# GEOSCAFFOLD_NUM_WARPS: warps per program (default 4).
-NUM_WARPS = int(os.environ.get("GEOSCAFFOLD_NUM_WARPS", "4"))
+# override for experiments. The defaults are the sweep's winner on an H100 (2026-12-15, benchmarks/results/raw/
+# 2026-12-15_h100/tune.json: geometric mean over the pi0.5 shapes 45.2 us vs 50.0 for the earlier 4 warps /
+# 4 programs per SM / 3-D head tile; B = 1 graph replay 11.6 vs 14.5 us).
+# GEOSCAFFOLD_NUM_WARPS: warps per program (default 8).
+NUM_WARPS = int(os.environ.get("GEOSCAFFOLD_NUM_WARPS", "8"))
 # GEOSCAFFOLD_TILE_ELEMENTS: elements per [BLOCK_Q, BLOCK_H, BLOCK_T] attention load and per phase-2 work
 # tile (default 8192: enough bytes in flight per program without register spills).
 TILE_ELEMENTS = int(os.environ.get("GEOSCAFFOLD_TILE_ELEMENTS", "8192"))
 # GEOSCAFFOLD_PROGRAMS_PER_SM: phase-1 programs aimed at per SM when splitting each view's queries into
-# chunks (default 4).
-PROGRAMS_PER_SM = int(os.environ.get("GEOSCAFFOLD_PROGRAMS_PER_SM", "4"))
-# GEOSCAFFOLD_UNROLL_HEADS: 1 sums the heads of phase 1 as unrolled 2-D loads, 0 as one 3-D tile (default 0).
-UNROLL_HEADS = os.environ.get("GEOSCAFFOLD_UNROLL_HEADS", "0") == "1"
+# chunks (default 2).
+PROGRAMS_PER_SM = int(os.environ.get("GEOSCAFFOLD_PROGRAMS_PER_SM", "2"))
+# GEOSCAFFOLD_UNROLL_HEADS: 1 sums the heads of phase 1 as unrolled 2-D loads, 0 as one 3-D tile (default 1).
+UNROLL_HEADS = os.environ.get("GEOSCAFFOLD_UNROLL_HEADS", "1") == "1"
 # Elements of the [BLOCK_M, REGION_CHUNK] region-sum tile: small on purpose (register pressure, see the kernel);
 # 4096 sums 16 regions of a 16x16 grid in one tile.
 REGION_TILE_ELEMENTS = 4096
@@ -109,7 +111,7 @@ def _arrival_counters(device: torch.device, size: int) -> torch.Tensor:
 def _multiprocessors(device: torch.device) -> int:
     if device.type == "cuda":
         return torch.cuda.get_device_properties(device).multi_processor_count
-    return 4  # interpreter: still split queries over a few programs so CI exercises the arrival logic
+    return 8  # interpreter: still split queries over a few programs so CI exercises the arrival logic
 
 
 def _pow2(n: int) -> int:

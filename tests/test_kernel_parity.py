@@ -12,7 +12,7 @@ import os
 
 import pytest
 import torch
-from sweep import cases, make_inputs
+from sweep import Case, cases, make_inputs
 
 import reference
 from geoscaffold_kernels import select
@@ -60,6 +60,39 @@ def test_kernel_matches_oracle_and_torch_path(case):
     assert torch.equal(got.cpu(), expected)
     torch_path = select(attn_d, query_mask=mask_d, backend="torch", **case.select_kwargs())
     assert torch.equal(torch_path.cpu(), expected)
+
+
+def _check_case(case) -> None:
+    attn, query_mask = make_inputs(case, seed=0)
+    expected = reference.select(attn, query_mask=query_mask, **case.select_kwargs())
+    got = _launch_poisoned(attn.to(DEVICE), None if query_mask is None else query_mask.to(DEVICE), case)
+    assert_valid(got, keep=case.keep, T=case.T, V=case.V)
+    assert torch.equal(got.cpu(), expected)
+
+
+@pytest.mark.parametrize("unroll_heads", [False, True], ids=["head_tile", "unrolled_heads"])
+@pytest.mark.parametrize("method", ["geoscaffold", "fastv"])
+def test_kernel_both_head_loops(method, unroll_heads, monkeypatch):
+    """Phase 1 sums heads either as one 3-D tile or as unrolled 2-D loads (``GEOSCAFFOLD_UNROLL_HEADS``):
+    whichever is the default, the other stays exact too (H = 8 and H = 3, which does not fill the tile)."""
+    from geoscaffold_kernels import launch
+
+    monkeypatch.setattr(launch, "UNROLL_HEADS", unroll_heads)
+    for H in (8, 3):
+        _check_case(Case(method=method, grid=(16, 16), regions=(4, 4), keep=51, B=2, V=2, H=H, Tq=9,
+                         mask="ragged", dtype="bfloat16"))
+
+
+@pytest.mark.parametrize(
+    "grid, regions", [((16, 16), (4, 4)), ((24, 24), (4, 4)), ((5, 7), (2, 5))],
+    ids=["budgets_in_registers_16x16", "budgets_via_scratch_24x24", "budgets_in_registers_5x7"])
+@pytest.mark.parametrize("method", ["geoscaffold", "region_stride_center", "region_semantic"])
+def test_kernel_budget_gather_paths(method, grid, regions):
+    """The per-token budget gather runs from registers where [BLOCK_M, BLOCK_T] is small (16x16 with 4x4
+    regions is the largest) and through scratch above that: both exact, with keep above and below M."""
+    M = regions[0] * regions[1]
+    for keep in (M - 1, 3 * M + 5):
+        _check_case(Case(method=method, grid=grid, regions=regions, keep=keep, B=2, V=2, H=2, Tq=7))
 
 
 @pytest.mark.parametrize("method", KERNEL_METHODS)

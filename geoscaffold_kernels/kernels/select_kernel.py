@@ -79,9 +79,11 @@ def _kth_largest_key(key, valid, k, RADIX_BITS: tl.constexpr):
     candidate digits at once in one [digits, N] reduction, so the search costs ``ceil(32 / RADIX_BITS)``
     reductions, not 32. The top pass covers only the bits left over (its wider digits would overflow).
 
-    The passes are a loop the compiler must not unroll: the finishing program runs this code once per
-    view, so an unrolled search (7 copies of a [32, 256] count tile, ~40% of the kernel's instructions)
-    would be fetched from memory, instruction by instruction, on every launch.
+    It stops early once exactly ``k`` keys reach the prefix found so far: the answer is then the smallest of
+    them (for distinct float keys that happens after about half the passes). The passes are a loop the
+    compiler must not unroll: the finishing program runs this code once per view, so an unrolled search (7
+    copies of a [32, 256] count tile, ~40% of the kernel's instructions) would be fetched from memory,
+    instruction by instruction, on every launch.
     """
     DIGITS: tl.constexpr = 1 << RADIX_BITS
     PASSES: tl.constexpr = (32 + RADIX_BITS - 1) // RADIX_BITS
@@ -91,14 +93,22 @@ def _kth_largest_key(key, valid, k, RADIX_BITS: tl.constexpr):
     # equal to 0, whose count is >= k anyway (k <= valid), so no pass decides differently.
     key0 = tl.where(valid, key, 0)
     prefix = tl.zeros((), dtype=tl.uint32)
-    for p in tl.range(0, PASSES, loop_unroll_factor=1):
-        shift = ((PASSES - 1 - p) * RADIX_BITS + tl.zeros((), tl.int32)).to(tl.uint32)  # p: int in the interpreter
+    exact = tl.zeros((), dtype=tl.uint32)
+    p = tl.zeros((), dtype=tl.int32)
+    while (p < PASSES) & (exact == 0):
+        shift = ((PASSES - 1 - p) * RADIX_BITS).to(tl.uint32)
         cand = prefix | (digit << shift)  # digit 0 is prefix itself, whose count is >= k by induction
         count = tl.sum((key0[None, :] >= cand[:, None]).to(tl.int32), axis=1)
         hit = (count >= k) & ((p > 0) | (digit < (1 << TOP_WIDTH)))
-        best = tl.max(tl.where(hit, digit, 0), axis=0)
-        prefix = prefix | (best << shift)
-    return prefix
+        # counts fall as the digit grows, so a hit with count == k can only be the largest hit: one max
+        # reduction returns the digit (high bits) and whether exactly k keys reach it (low bit)
+        code = tl.max(tl.where(hit, digit * 2 + (count == k).to(tl.uint32), 0), axis=0)
+        prefix = prefix | ((code >> 1) << shift)
+        exact = code & 1
+        p += 1
+    all_ones = tl.full((), 0xFFFFFFFF, tl.uint32)
+    smallest_reaching = tl.min(tl.where(key0 >= prefix, key0, all_ones), axis=0)
+    return tl.where(exact != 0, smallest_reaching, prefix)
 
 
 @triton.jit
@@ -160,6 +170,9 @@ def geoscaffold_select_kernel(
         | (METHOD == REGION_STRIDE_CENTER) | (METHOD == REGION_FPS_CORNER)
     )
     READS_ATTN: tl.constexpr = SEMANTIC | (METHOD == FASTV)
+    # small grids gather the per-token budgets from registers (a [BLOCK_M, BLOCK_T] match tile of at most
+    # 4096 elements: 16 regions of 16x16, no extra registers per the offline report); large ones via scratch
+    BUDGET_IN_REGISTERS: tl.constexpr = BLOCK_M * BLOCK_T <= 4096
 
     t = tl.arange(0, BLOCK_T)
     t_ok = t < T
@@ -233,19 +246,29 @@ def geoscaffold_select_kernel(
             tl.store(counter_ptr + pid, 0)
             tl.debug_barrier()  # the arrival's acquire (one thread) now covers the whole program's loads
             qq = tl.arange(0, BLOCK_TQ)
+            # Every load of the finish's first step is issued before its first reduction (a barrier the
+            # compiler does not move loads across): the mask, m(n) for every n (a lookup needing n_valid
+            # first would be a second round trip) and the variances.
             if HAS_MASK:
                 q_valid_all = tl.load(mask_ptr + b * stride_mb + qq * stride_mq, mask=qq < Tq, other=0) != 0
             else:
                 q_valid_all = qq < Tq
+            if SEMANTIC:
+                m_all_valid = tl.load(qkeep_ptr + Tq)
+                if HAS_MASK:
+                    m_of_n = tl.load(qkeep_ptr + qq, mask=qq < Tq, other=0)
+                row0 = pid.to(tl.int64) * Tq
+                nu_view = nu_ptr + row0  # scalar base pointers: 32-bit offsets per element below
+                sel_view = sel_ptr + row0
+                a_view = a_ptr + row0 * T
+                nu = tl.load(nu_view + qq, mask=qq < Tq, other=0.0, cache_modifier=".cg")
             n_valid = tl.sum(q_valid_all.to(tl.int32), axis=0)
 
         if SEMANTIC:
-            m = tl.load(qkeep_ptr + n_valid)
-            row0 = pid.to(tl.int64) * Tq
-            nu_view = nu_ptr + row0  # scalar base pointers: 32-bit offsets per element below
-            sel_view = sel_ptr + row0
-            a_view = a_ptr + row0 * T
-            nu = tl.load(nu_view + qq, mask=qq < Tq, other=0.0, cache_modifier=".cg")
+            if HAS_MASK:
+                m = tl.where(n_valid == Tq, m_all_valid, tl.sum(tl.where(qq == n_valid, m_of_n, 0), axis=0))
+            else:
+                m = m_all_valid
             key = _order_key(nu)
             thr = _kth_largest_key(key, q_valid_all, m, RADIX_BITS_Q)
             above = (key > thr) & q_valid_all
@@ -258,7 +281,9 @@ def geoscaffold_select_kernel(
             running_ties = running & 0xFFFF
             chosen = above | (tie & (running_ties <= ties_needed))
             slot = (running >> 16) + tl.minimum(running_ties, ties_needed) - 1
-            # list the chosen queries compactly, then gather their A rows
+            # list the chosen queries compactly, then gather their A rows (a [BLOCK_SEL, BLOCK_TQ] match
+            # tile finding each slot's query in registers instead was measured offline: +34 registers a
+            # thread and +300 instructions, for one L2 round trip a tile)
             tl.store(sel_view + slot, qq, mask=chosen)
             tl.debug_barrier()
             n_chosen = tl.minimum(m, n_valid)  # m(n) <= n for n >= 1; none without valid queries
@@ -326,10 +351,15 @@ def geoscaffold_select_kernel(
                     n = tl.minimum(n, cap)
                     open_ = r_ok & (n < cap)
                     rounds += 1
-            # per-token budget n[region[t]]: a gather from a register vector goes through scratch memory
-            tl.store(budget_ptr + pid.to(tl.int64) * M + r, n, mask=r_ok)
-            tl.debug_barrier()
-            per_token = tl.load(budget_ptr + pid.to(tl.int64) * M + region, mask=t_ok, other=0, cache_modifier=".cg")
+            # per-token budget n[region[t]]: a gather from a register vector, by a [BLOCK_M, BLOCK_T] match
+            # where that tile is small, else through scratch memory
+            if BUDGET_IN_REGISTERS:
+                per_token = tl.sum(tl.where(region[None, :] == r[:, None], n[:, None], 0), axis=0)
+            else:
+                tl.store(budget_ptr + pid.to(tl.int64) * M + r, n, mask=r_ok)
+                tl.debug_barrier()
+                per_token = tl.load(budget_ptr + pid.to(tl.int64) * M + region, mask=t_ok, other=0,
+                                    cache_modifier=".cg")
             if (METHOD == GEOSCAFFOLD) | (METHOD == REGION_FPS_CORNER):  # center- / corner-seeded FPS order
                 keep_mask = t_ok & (pick_rank < per_token)
             elif METHOD == REGION_SEMANTIC:
