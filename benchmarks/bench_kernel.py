@@ -115,7 +115,8 @@ def main() -> None:
             "cuda": torch.version.cuda,
             "date": datetime.date.today().isoformat(),
             "command": "python benchmarks/bench_kernel.py --out benchmarks/results",
-            "notes": f"launch knobs num_warps={launch.NUM_WARPS}, tile_elements={launch.TILE_ELEMENTS}, "
+            "notes": f"launch knobs num_warps={launch.NUM_WARPS}, tile_elements={launch.TILE_ELEMENTS} (grids > 256 "
+                     f"tokens: {launch.LARGE_GRID_TILE_ELEMENTS}), "
                      f"programs_per_sm={launch.PROGRAMS_PER_SM}, unroll_heads={int(launch.UNROLL_HEADS)}; device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
                      "oracle where oracle_cpu is timed); fused_GBps = attention bytes / fused time; *_graph = "
                      "CUDA-graph replay; oracle_cpu = loop oracle on the host CPU; copy_frac / graph_copy_frac = "

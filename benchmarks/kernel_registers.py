@@ -38,9 +38,8 @@ def main() -> None:
             T = grid[0] * grid[1]
             M = 16 if method in launch.REGION_METHODS else 1
             for warps, tile, unrolled in SETTINGS:
-                launch.TILE_ELEMENTS = tile
                 S, qc, constexprs = launch._launch_plan(method, B, 8, Tq, T, V, M, True, args.sms,
-                                                       (warps, tile, launch.PROGRAMS_PER_SM, unrolled))
+                                                       (warps, tile, launch.PROGRAMS_PER_SM, unrolled, tile))
                 constexprs = dict(constexprs)
                 num_warps = constexprs.pop("num_warps")
                 ints = dict(stride_b=8 * Tq * V * T, stride_h=Tq * V * T, stride_q=V * T, stride_mb=Tq,

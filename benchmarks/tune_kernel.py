@@ -5,7 +5,8 @@
 For every setting of ``launch.NUM_WARPS`` x ``TILE_ELEMENTS`` x ``PROGRAMS_PER_SM`` x ``UNROLL_HEADS`` it checks
 the kernel against the PyTorch path (a setting that changes any index is discarded) and takes the
 CUDA-graph-replayed median of GeoScaffold's selection on the shapes that matter (pi0.5 at B = 1, 8, 64 and a
-24x24 grid at B = 64). The winner minimizes the geometric mean over those shapes. Writes
+24x24 grid at B = 64; the tile knob applies to grids of at most 256 tokens, the 24x24 shape runs with
+``LARGE_GRID_TILE_ELEMENTS`` throughout). The winner minimizes the geometric mean over those shapes. Writes
 ``OUT/tune.json`` (every measurement, registers and spills of each compiled variant) and ``OUT/best.env``
 (``export GEOSCAFFOLD_...`` lines, to run bench_kernel.py with the winner before adopting it as the default).
 

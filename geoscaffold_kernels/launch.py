@@ -29,6 +29,9 @@ NUM_WARPS = int(os.environ.get("GEOSCAFFOLD_NUM_WARPS", "8"))
 # GEOSCAFFOLD_TILE_ELEMENTS: elements per [BLOCK_Q, BLOCK_H, BLOCK_T] attention load and per phase-2 work
 # tile (default 8192: enough bytes in flight per program without register spills).
 TILE_ELEMENTS = int(os.environ.get("GEOSCAFFOLD_TILE_ELEMENTS", "8192"))
+# GEOSCAFFOLD_LARGE_GRID_TILE_ELEMENTS: the same for grids of more than 256 tokens (default 16384: at 24x24,
+# B = 64 the H100 sweep took 198 us with it against 252 us with 8192, which stays best at 16x16).
+LARGE_GRID_TILE_ELEMENTS = int(os.environ.get("GEOSCAFFOLD_LARGE_GRID_TILE_ELEMENTS", "16384"))
 # GEOSCAFFOLD_PROGRAMS_PER_SM: phase-1 programs aimed at per SM when splitting each view's queries into
 # chunks (default 2).
 PROGRAMS_PER_SM = int(os.environ.get("GEOSCAFFOLD_PROGRAMS_PER_SM", "2"))
@@ -123,12 +126,18 @@ def _cdiv(a: int, b: int) -> int:
     return -(-a // b)
 
 
-def _launch_shape(H: int, T: int, Tq: int, programs: int, sms: int) -> tuple[int, int, int, int]:
+def _tile_elements(block_t: int, knobs: tuple[int, int, int, bool, int]) -> int:
+    """Work-tile size for a grid padded to ``block_t`` tokens: ``TILE_ELEMENTS`` up to 256 tokens, else
+    ``LARGE_GRID_TILE_ELEMENTS``."""
+    return knobs[1] if block_t <= 256 else knobs[4]
+
+
+def _launch_shape(H: int, T: int, Tq: int, programs: int, sms: int, tile: int) -> tuple[int, int, int, int]:
     """(BLOCK_H, BLOCK_Q, queries per chunk QC, chunks S): ~PROGRAMS_PER_SM programs per SM, tiles of
-    ~TILE_ELEMENTS elements."""
+    ~``tile`` elements."""
     block_t = _pow2(T)
-    block_h = max(1, min(_pow2(H), TILE_ELEMENTS // block_t))
-    block_q = max(1, min(TILE_ELEMENTS // (block_t * block_h), _pow2(Tq)))
+    block_h = max(1, min(_pow2(H), tile // block_t))
+    block_q = max(1, min(tile // (block_t * block_h), _pow2(Tq)))
     want_chunks = max(1, _cdiv(PROGRAMS_PER_SM * sms, programs))
     qc = max(block_q, _cdiv(_cdiv(Tq, want_chunks), block_q) * block_q)
     return block_h, block_q, qc, _cdiv(Tq, qc)
@@ -141,20 +150,21 @@ def _radix_bits(n: int) -> int:
 
 @functools.lru_cache(maxsize=512)
 def _launch_plan(method: str, B: int, H: int, Tq: int, T: int, V: int, M: int, has_mask: bool, sms: int,
-                 knobs: tuple[int, int, int, bool]) -> tuple[int, int, dict]:
+                 knobs: tuple[int, int, int, bool, int]) -> tuple[int, int, dict]:
     """(chunks S, queries per chunk QC, the kernel's constexpr keywords) for one configuration.
 
     Cached: this arithmetic was most of the launch path's host time. ``knobs`` (NUM_WARPS, TILE_ELEMENTS,
-    PROGRAMS_PER_SM, UNROLL_HEADS) is part of the key, so changing a knob takes effect at the next launch.
+    PROGRAMS_PER_SM, UNROLL_HEADS, LARGE_GRID_TILE_ELEMENTS) is part of the key, so changing a knob takes effect at the next launch.
     """
     reads_attn = method in SEMANTIC_ALLOCATION or method == "fastv"
-    block_h, block_q, qc, S = _launch_shape(H, T, Tq, B * V, sms) if reads_attn else (1, 1, Tq, 1)
     block_t, block_tq = _pow2(T), _pow2(Tq)
+    tile = _tile_elements(block_t, knobs)
+    block_h, block_q, qc, S = _launch_shape(H, T, Tq, B * V, sms, tile) if reads_attn else (1, 1, Tq, 1)
     constexprs = dict(
         METHOD=method_id(method), HAS_MASK=has_mask,
         BLOCK_T=block_t, BLOCK_H=block_h, BLOCK_Q=block_q, BLOCK_TQ=block_tq, BLOCK_M=max(2, _pow2(M)),
-        BLOCK_SEL=max(1, min(block_tq, TILE_ELEMENTS // block_t)),
-        CHUNK=max(1, min(64, TILE_ELEMENTS // block_t)),
+        BLOCK_SEL=max(1, min(block_tq, tile // block_t)),
+        CHUNK=max(1, min(64, tile // block_t)),
         REGION_CHUNK=max(1, min(block_t, REGION_TILE_ELEMENTS // max(2, _pow2(M)))),
         RADIX_BITS_Q=_radix_bits(block_tq), RADIX_BITS_T=_radix_bits(block_t), UNROLL_HEADS=knobs[3],
         num_warps=knobs[0],
@@ -211,7 +221,8 @@ def select_triton(
     tables = _on_device(("tables", grid, region_split), lambda: _tables_cpu(grid, region_split), device)
     qkeep = _on_device(("qkeep", rho, Tq), lambda: query_keep_table(rho, Tq).to(torch.int32), device)
     S, qc, constexprs = _launch_plan(method, B, H, Tq, T, V, M, query_mask is not None, _multiprocessors(device),
-                                     (NUM_WARPS, TILE_ELEMENTS, PROGRAMS_PER_SM, UNROLL_HEADS))
+                                     (NUM_WARPS, TILE_ELEMENTS, PROGRAMS_PER_SM, UNROLL_HEADS,
+                                      LARGE_GRID_TILE_ELEMENTS))
     dummy = _dummy(device)
     semantic = method in SEMANTIC_ALLOCATION
     f32 = torch.float32
