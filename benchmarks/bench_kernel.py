@@ -117,7 +117,8 @@ def main() -> None:
             "command": "python benchmarks/bench_kernel.py --out benchmarks/results",
             "notes": f"launch knobs num_warps={launch.NUM_WARPS}, tile_elements={launch.TILE_ELEMENTS} (grids > 256 "
                      f"tokens: {launch.LARGE_GRID_TILE_ELEMENTS}), "
-                     f"programs_per_sm={launch.PROGRAMS_PER_SM}, unroll_heads={int(launch.UNROLL_HEADS)}; device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
+                     f"programs_per_sm={launch.PROGRAMS_PER_SM}, unroll_heads={int(launch.UNROLL_HEADS)}; "
+                     f"device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
                      "oracle where oracle_cpu is timed); fused_GBps = attention bytes / fused time; *_graph = "
                      "CUDA-graph replay; oracle_cpu = loop oracle on the host CPU; copy_frac / graph_copy_frac = "
                      "fused_GBps of the plain launch / of the graph replay over the copy bandwidth; "

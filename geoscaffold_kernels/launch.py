@@ -21,9 +21,9 @@ MAX_REGIONS = 64
 MAX_QUERIES = 4096  # also keeps the packed 16-bit running counts of the top-m compaction exact (< 2^16)
 
 # Tuning knobs, read at every launch (benchmarks/tune_kernel.py sweeps them); each has an environment
-# override for experiments. The defaults are the sweep's winner on an H100 (2026-12-15, benchmarks/results/raw/
-# 2026-12-15_h100/tune.json: geometric mean over the pi0.5 shapes 45.2 us vs 50.0 for the earlier 4 warps /
-# 4 programs per SM / 3-D head tile; B = 1 graph replay 11.6 vs 14.5 us).
+# override for experiments. The defaults are the sweep's winner on an H100 (2026-12-15,
+# benchmarks/results/raw/2026-12-15_h100/tune_first_run.json: geometric mean over the pi0.5 shapes 45.2 us
+# vs 50.0 for the earlier 4 warps / 4 programs per SM / 3-D head tile; B = 1 graph replay 11.6 vs 14.5 us).
 # GEOSCAFFOLD_NUM_WARPS: warps per program (default 8).
 NUM_WARPS = int(os.environ.get("GEOSCAFFOLD_NUM_WARPS", "8"))
 # GEOSCAFFOLD_TILE_ELEMENTS: elements per [BLOCK_Q, BLOCK_H, BLOCK_T] attention load and per phase-2 work

@@ -4,9 +4,9 @@ Grid ``(B*V, S)``. Program ``(p, c)`` (``p = b*V + v``) first streams query chun
 head average, per-query variance and the head-averaged rows (semantic presets) or per-token partial sums
 (FastV), written to workspaces. It then bumps the view's arrival counter; the program that arrives last
 for ``p`` (so exactly one per view, whatever the scheduling) finishes the view: top-m query selection by
-radix threshold, token scores from the selected head-averaged rows (a gather of m rows, mostly from L2,
-instead of re-reading m*H rows of attention), region weights, the whole
-allocation of SPEC step 3, intra-region picks by lookup in the precomputed order tables, and the
+radix threshold (stopping early once the threshold is pinned), token scores from the selected
+head-averaged rows (a gather of m rows, mostly from L2, instead of re-reading m*H rows of attention), region
+weights, the whole allocation of SPEC step 3, intra-region picks by lookup in the precomputed order tables, and the
 sorted compaction into the output. It resets its counter to 0 (a plain store), so the counter buffer is
 reusable by the next launch and by CUDA-graph replays without a memset.
 
@@ -24,7 +24,7 @@ Pointers / arguments:
   part_ptr            float32 [B*V, S, T] FastV partial column sums
   score_ptr           float32 [B*V, T] token-score scratch (region presets)
   rank_ptr            int32 [B*V, T] rank scratch (region_semantic)
-  budget_ptr          int32 [B*V, M] per-region budget scratch (region presets)
+  budget_ptr          int32 [B*V, M] per-region budget scratch (region presets on grids above BUDGET_IN_REGISTERS)
   counter_ptr         int32 [>= B*V], zero between launches
   out_ptr             int64 [B, V*keep] output
   H, Tq, T, V, keep, M, S, QC   sizes; QC queries per chunk (a multiple of BLOCK_Q)
