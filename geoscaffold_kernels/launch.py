@@ -154,7 +154,8 @@ def _launch_plan(method: str, B: int, H: int, Tq: int, T: int, V: int, M: int, h
     """(chunks S, queries per chunk QC, the kernel's constexpr keywords) for one configuration.
 
     Cached: this arithmetic was most of the launch path's host time. ``knobs`` (NUM_WARPS, TILE_ELEMENTS,
-    PROGRAMS_PER_SM, UNROLL_HEADS, LARGE_GRID_TILE_ELEMENTS) is part of the key, so changing a knob takes effect at the next launch.
+    PROGRAMS_PER_SM, UNROLL_HEADS, LARGE_GRID_TILE_ELEMENTS) is part of the key, so changing a knob takes
+    effect at the next launch.
     """
     reads_attn = method in SEMANTIC_ALLOCATION or method == "fastv"
     block_t, block_tq = _pow2(T), _pow2(Tq)

@@ -6,8 +6,8 @@ head average, per-query variance and the head-averaged rows (semantic presets) o
 for ``p`` (so exactly one per view, whatever the scheduling) finishes the view: top-m query selection by
 radix threshold (stopping early once the threshold is pinned), token scores from the selected
 head-averaged rows (a gather of m rows, mostly from L2, instead of re-reading m*H rows of attention), region
-weights, the whole allocation of SPEC step 3, intra-region picks by lookup in the precomputed order tables, and the
-sorted compaction into the output. It resets its counter to 0 (a plain store), so the counter buffer is
+weights, the whole allocation of SPEC step 3, intra-region picks by lookup in the precomputed order tables,
+and the sorted compaction into the output. It resets its counter to 0 (a plain store), so the counter buffer is
 reusable by the next launch and by CUDA-graph replays without a memset.
 
 Pointers / arguments:
@@ -24,7 +24,7 @@ Pointers / arguments:
   part_ptr            float32 [B*V, S, T] FastV partial column sums
   score_ptr           float32 [B*V, T] token-score scratch (region presets)
   rank_ptr            int32 [B*V, T] rank scratch (region_semantic)
-  budget_ptr          int32 [B*V, M] per-region budget scratch (region presets on grids above BUDGET_IN_REGISTERS)
+  budget_ptr          int32 [B*V, M] per-region budget scratch (region presets, unless BUDGET_IN_REGISTERS)
   counter_ptr         int32 [>= B*V], zero between launches
   out_ptr             int64 [B, V*keep] output
   H, Tq, T, V, keep, M, S, QC   sizes; QC queries per chunk (a multiple of BLOCK_Q)
@@ -80,7 +80,7 @@ def _kth_largest_key(key, valid, k, RADIX_BITS: tl.constexpr):
     reductions, not 32. The top pass covers only the bits left over (its wider digits would overflow).
 
     It stops early once exactly ``k`` keys reach the prefix found so far: the answer is then the smallest of
-    them (for distinct float keys that happens after about half the passes). The passes are a loop the
+    them (with distinct float keys, often passes before the last one). The passes are a loop the
     compiler must not unroll: the finishing program runs this code once per view, so an unrolled search (7
     copies of a [32, 256] count tile, ~40% of the kernel's instructions) would be fetched from memory,
     instruction by instruction, on every launch.
