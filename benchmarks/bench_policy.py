@@ -160,7 +160,7 @@ def bench_ideal(policy: Any, batch_size: int, args: argparse.Namespace, device: 
 
     from geoscaffold_kernels import keep_count
     from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
-    from geoscaffold_kernels.integrations.lerobot.prefill import LENGTH_MULTIPLE
+    from geoscaffold_kernels.integrations.lerobot.config import LENGTH_MULTIPLE
     from geoscaffold_kernels.integrations.lerobot.timing import StageRunner, measure
 
     model = policy.model

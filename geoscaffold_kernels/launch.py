@@ -11,6 +11,7 @@ import os
 
 import torch
 
+from .device_cache import cached_on_device
 from .kernels.select_kernel import geoscaffold_select_kernel
 from .layout import query_keep_table, view_layout
 from .presets import KERNEL_METHODS, METHODS, REGION_METHODS, SEMANTIC_ALLOCATION, method_id
@@ -79,35 +80,16 @@ def _tables_cpu(grid: tuple[int, int], regions: tuple[int, int]) -> torch.Tensor
     return torch.stack(rows).to(torch.int32).contiguous()
 
 
-_device_cache: dict[tuple, torch.Tensor] = {}
-
-
-def _on_device(key: tuple, make, device: torch.device) -> torch.Tensor:
-    """Copy a host table to ``device`` once (warm up before CUDA-graph capture: no copies during it)."""
-    full_key = key + (device,)
-    cached = _device_cache.get(full_key)
-    if cached is None:
-        cached = make().to(device)
-        _device_cache[full_key] = cached
-    return cached
-
-
-_counters: dict[tuple[torch.device, int], torch.Tensor] = {}
-
-
 def _arrival_counters(device: torch.device, size: int) -> torch.Tensor:
     """Zeroed int32 counters, one per (sample, view); the kernel leaves them zeroed again.
 
-    One buffer per (device, stream), so launches on different streams never share counters. Grown
-    (and zeroed) outside the hot path; size it by warming up before CUDA-graph capture.
+    One buffer per (device, stream, capacity), so launches on different streams never share counters;
+    made outside CUDA-graph pools (``device_cache``): warm up once before capturing a graph.
     """
     stream = torch.cuda.current_stream(device).cuda_stream if device.type == "cuda" else 0
-    key = (device, stream)
-    buf = _counters.get(key)
-    if buf is None or buf.numel() < size:
-        buf = torch.zeros(max(size, 1024), dtype=torch.int32, device=device)
-        _counters[key] = buf
-    return buf
+    capacity = _pow2(max(size, 1024))
+    return cached_on_device(("arrival_counters", stream, capacity),
+                            lambda: torch.zeros(capacity, dtype=torch.int32, device=device), device)
 
 
 @functools.cache
@@ -173,15 +155,9 @@ def _launch_plan(method: str, B: int, H: int, Tq: int, T: int, V: int, M: int, h
     return S, qc, constexprs
 
 
-_dummies: dict[torch.device, torch.Tensor] = {}
-
-
 def _dummy(device: torch.device) -> torch.Tensor:
     """A 1-element float32 tensor passed for the workspaces a preset does not use (never read)."""
-    buf = _dummies.get(device)
-    if buf is None:
-        buf = _dummies[device] = torch.empty(1, dtype=torch.float32, device=device)
-    return buf
+    return cached_on_device(("dummy",), lambda: torch.empty(1, dtype=torch.float32, device=device), device)
 
 
 def select_triton(
@@ -219,8 +195,10 @@ def select_triton(
     T = grid[0] * grid[1]
     region_split = regions if method in REGION_METHODS else (1, 1)
     M = region_split[0] * region_split[1]
-    tables = _on_device(("tables", grid, region_split), lambda: _tables_cpu(grid, region_split), device)
-    qkeep = _on_device(("qkeep", rho, Tq), lambda: query_keep_table(rho, Tq).to(torch.int32), device)
+    tables = cached_on_device(("tables", grid, region_split), lambda: _tables_cpu(grid, region_split).to(device),
+                              device)
+    qkeep = cached_on_device(("qkeep", rho, Tq), lambda: query_keep_table(rho, Tq).to(torch.int32).to(device),
+                             device)
     S, qc, constexprs = _launch_plan(method, B, H, Tq, T, V, M, query_mask is not None, _multiprocessors(device),
                                      (NUM_WARPS, TILE_ELEMENTS, PROGRAMS_PER_SM, UNROLL_HEADS,
                                       LARGE_GRID_TILE_ELEMENTS))

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .device_cache import cached_on_device
+
 
 def band_edges(size: int, bands: int) -> list[int]:
     """Cut points ``floor(i * size / bands)`` for ``i = 0..bands`` (SPEC step 2; bands may differ in size)."""
@@ -149,17 +151,9 @@ def view_layout(grid: tuple[int, int], regions: tuple[int, int]) -> ViewLayout:
     )
 
 
-_device_layouts: dict[tuple[tuple[int, int], tuple[int, int], torch.device], ViewLayout] = {}
-
-
 def view_layout_on(grid: tuple[int, int], regions: tuple[int, int], device: torch.device) -> ViewLayout:
-    """``view_layout`` copied to ``device`` once and cached (warm up before CUDA-graph capture)."""
-    key = (grid, regions, torch.device(device))
-    cached = _device_layouts.get(key)
-    if cached is None:
-        cached = view_layout(grid, regions).to(device)
-        _device_layouts[key] = cached
-    return cached
+    """``view_layout`` copied to ``device`` once and cached (outside CUDA-graph pools: ``device_cache``)."""
+    return cached_on_device(("view_layout", grid, regions), lambda: view_layout(grid, regions).to(device), device)
 
 
 @functools.cache
@@ -172,13 +166,7 @@ def query_keep_table(rho: float, max_queries: int) -> torch.Tensor:
     return torch.tensor([max(1, int(rho * n + 1e-9)) for n in range(max_queries + 1)], dtype=torch.long)
 
 
-_device_query_tables: dict[tuple[float, int, torch.device], torch.Tensor] = {}
-
-
 def query_keep_table_on(rho: float, max_queries: int, device: torch.device) -> torch.Tensor:
-    key = (rho, max_queries, torch.device(device))
-    cached = _device_query_tables.get(key)
-    if cached is None:
-        cached = query_keep_table(rho, max_queries).to(device)
-        _device_query_tables[key] = cached
-    return cached
+    """``query_keep_table`` on ``device``, cached (outside CUDA-graph pools: ``device_cache``)."""
+    return cached_on_device(("query_keep", rho, max_queries), lambda: query_keep_table(rho, max_queries).to(device),
+                            device)

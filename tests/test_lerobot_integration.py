@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import subprocess
 import sys
 
@@ -177,10 +179,10 @@ def test_pinned_drop_plan_is_the_same_prefill_without_a_host_read(policy, monkey
     """A pinned plan gives the same actions as reading it, never calls the host-read planner, and its
     device-side fit flag tells apart a batch that fits from one that does not."""
     from geoscaffold_kernels.integrations.lerobot import DropPlan
-    from geoscaffold_kernels.integrations.lerobot import patch, prefill
+    from geoscaffold_kernels.integrations.lerobot import seam
 
     batch = batch_for(policy, seed=19)
-    with enable_pruning(policy, ratio=0.8, drop_padding=True) as handle:
+    with enable_pruning(policy, ratio=0.8, drop_padding=True, record=True) as handle:
         read = sample(policy, batch)
         plan = handle.last_drop_plan
         assert isinstance(plan, DropPlan) and handle.last_plan_fits is None
@@ -192,7 +194,7 @@ def test_pinned_drop_plan_is_the_same_prefill_without_a_host_read(policy, monkey
         def no_host_read(*args, **kwargs):
             raise AssertionError("the planner (a host read) ran under a pinned plan")
 
-        monkeypatch.setattr(prefill, "drop_padding_plan", no_host_read)
+        monkeypatch.setattr(seam, "plan_for_batch", no_host_read)
         pinned = sample(policy, batch)
         assert torch.equal(pinned, read) and bool(handle.last_plan_fits)
         # a batch whose masked camera is live does not fit: eager calls refuse it ...
@@ -200,7 +202,7 @@ def test_pinned_drop_plan_is_the_same_prefill_without_a_host_read(policy, monkey
         with pytest.raises(ValueError, match="does not fit the pinned drop_padding plan"):
             sample(policy, live)
         # ... and where host reads are off (capture, compile) the flag carries it
-        monkeypatch.setattr(patch, "sync_checks_allowed", lambda x: False)
+        monkeypatch.setattr(seam, "sync_checks_allowed", lambda x: False)
         sample(policy, live)
         assert not bool(handle.last_plan_fits)
         handle.pin_drop_plan(None)
@@ -213,14 +215,51 @@ def test_pinned_drop_plan_is_the_same_prefill_without_a_host_read(policy, monkey
 def test_drop_plan_fits_checks_views_and_text():
     from geoscaffold_kernels.integrations.lerobot import DropPlan
 
-    pad = torch.zeros(2, 3 * 4 + 6, dtype=torch.bool)
-    pad[:, :4] = True  # view 0 live, views 1 and 2 dead
-    pad[0, 12:15] = True  # 3 and 5 valid text tokens
-    pad[1, 12:17] = True
-    assert bool(DropPlan((0,), 5).fits(pad, 3, 4))
-    assert not bool(DropPlan((0,), 4).fits(pad, 3, 4))  # the longer prompt does not fit
-    assert not bool(DropPlan((1,), 5).fits(pad, 3, 4))  # drops the live view
-    assert bool(DropPlan((0, 2), 6).fits(pad, 3, 4))
+    img_masks = [torch.ones(2, dtype=torch.bool), torch.zeros(2, dtype=torch.bool),
+                 torch.zeros(2, dtype=torch.bool)]  # slot 0 live, slots 1 and 2 dead
+    text = torch.zeros(2, 6, dtype=torch.bool)
+    text[0, :3] = True  # 3 and 5 valid text tokens
+    text[1, :5] = True
+    assert bool(DropPlan((0,), 5).fits(img_masks, text))
+    assert not bool(DropPlan((0,), 4).fits(img_masks, text))  # the longer prompt does not fit
+    assert not bool(DropPlan((1,), 5).fits(img_masks, text))  # drops the live slot
+    assert bool(DropPlan((0, 2), 6).fits(img_masks, text))
+    img_masks[2] = torch.tensor([False, True])  # slot 2 live in one sample: dropping it loses that sample's image
+    assert not bool(DropPlan((0,), 6).fits(img_masks, text))
+
+
+@pytest.mark.parametrize("bad, error", [(((1, 0), 4), ValueError), (((), 4), TypeError), (((0,), -1), TypeError),
+                                        (([0], 4), TypeError), (((0, True), 4), TypeError)])
+def test_drop_plan_rejects_malformed_plans(bad, error):
+    from geoscaffold_kernels.integrations.lerobot import DropPlan
+
+    with pytest.raises(error, match="DropPlan"):
+        DropPlan(*bad)
+
+
+def test_drop_padding_never_runs_the_vision_tower_on_dead_slots(policy, monkeypatch):
+    """Camera slots masked for the whole batch are left out of ``embed_prefix`` (lossless, and cheaper)."""
+    batch = batch_for(policy, seed=23)
+    pwe = policy.model.paligemma_with_expert
+    embedded: list[int] = []
+    original = pwe.embed_image
+
+    def counting(image):
+        embedded.append(image.shape[0])
+        return original(image)
+
+    monkeypatch.setattr(pwe, "embed_image", counting)
+    plain = sample(policy, batch)
+    assert len(embedded) == CAMERAS
+    embedded.clear()
+    with enable_pruning(policy, ratio=0.0, drop_padding=True) as handle:
+        dropped = sample(policy, batch)
+        assert len(embedded) == CAMERAS - len(MASKED)
+        embedded.clear()
+        handle.pin_drop_plan(handle.last_drop_plan)
+        torch.testing.assert_close(sample(policy, batch), dropped, atol=0, rtol=0)
+        assert len(embedded) == CAMERAS - len(MASKED)
+    torch.testing.assert_close(dropped, plain, atol=1e-5, rtol=0)
 
 
 def test_select_action_through_the_policy(policy):
@@ -379,7 +418,8 @@ def test_grid_mismatch_is_a_clear_error():
     policy = tiny_policy("pi05")
     batch = make_batch(policy, 1, 1, (), (5,), seed=59, max_length=24)
     with enable_pruning(policy, ratio=0.5) as handle, pytest.raises(ValueError, match="grid"):
-        handle.grid = (8, 8)  # a vision config that disagrees with the prefix the images produced
+        # a vision config that disagrees with the prefix the images produced
+        handle.config = dataclasses.replace(handle.config, grid=(8, 8), regions=(2, 2))
         sample(policy, batch)
 
 
@@ -498,3 +538,116 @@ def test_lerobots_compile_model_path(monkeypatch):
     batch = batch_for(compiled, seed=83)
     torch.testing.assert_close(sample(compiled, batch), sample(eager, batch), atol=1e-5, rtol=0)
     torch._dynamo.reset()
+
+
+def _tensors_in(obj: object, depth: int = 3) -> list[str]:
+    """Names of the tensors reachable from ``obj``'s attributes (lists, tuples, dicts, dataclasses)."""
+    found: list[str] = []
+
+    def walk(value: object, name: str, level: int) -> None:
+        if isinstance(value, torch.Tensor):
+            found.append(name)
+        elif level > 0 and isinstance(value, (list, tuple)):
+            for i, item in enumerate(value):
+                walk(item, f"{name}[{i}]", level - 1)
+        elif level > 0 and isinstance(value, dict):
+            for key, item in value.items():
+                walk(item, f"{name}[{key!r}]", level - 1)
+        elif level > 0 and dataclasses.is_dataclass(value) and not isinstance(value, type):
+            for f in dataclasses.fields(value):
+                walk(getattr(value, f.name), f"{name}.{f.name}", level - 1)
+
+    for key, value in vars(obj).items():
+        if key != "model":
+            walk(value, key, depth)
+    return found
+
+
+@pytest.mark.parametrize("drop_padding", [False, True])
+def test_compiled_calls_leave_no_tensor_on_the_handle(drop_padding):
+    """Nothing of a compiled call outlives it on the handle (no CUDA-graph pool memory pinned), unless
+    ``record=True``, which keeps the indices and the attention."""
+    policy = tiny_policy("pi05")
+    torch._dynamo.reset()
+    compiled = torch.compile(policy.model.sample_actions, backend="eager")
+    batch = batch_for(policy, seed=89)
+    from geoscaffold_kernels.integrations.lerobot import DropPlan
+
+    plan = DropPlan(tuple(v for v in range(CAMERAS) if v not in MASKED), 24) if drop_padding else None
+    with enable_pruning(policy, ratio=0.8, drop_padding=drop_padding, drop_plan=plan) as handle:
+        compiled(**batch["model_inputs"], num_steps=2)
+        assert handle.last_lengths and handle.last_lengths[-1] < handle.last_lengths[0]
+        assert _tensors_in(handle) == []
+    torch._dynamo.reset()
+    with enable_pruning(policy, ratio=0.8, drop_padding=drop_padding, drop_plan=plan, record=True) as handle:
+        compiled = torch.compile(policy.model.sample_actions, backend="eager")
+        compiled(**batch["model_inputs"], num_steps=2)
+        kept = _tensors_in(handle)
+        assert "last_indices" in kept and "last_attention" in kept
+        assert handle.last_indices.shape == (2, (CAMERAS - len(MASKED) if drop_padding else CAMERAS) * 51)
+    torch._dynamo.reset()
+
+
+def test_drop_padding_under_compile_without_a_pinned_plan_is_a_clear_error():
+    policy = tiny_policy("pi05")
+    torch._dynamo.reset()
+    compiled = torch.compile(policy.model.sample_actions, backend="eager", fullgraph=True)
+    batch = batch_for(policy, seed=97)
+    with enable_pruning(policy, ratio=0.8, drop_padding=True), pytest.raises(Exception, match="pinned plan"):
+        compiled(**batch["model_inputs"], num_steps=2)
+    torch._dynamo.reset()
+
+
+def test_handle_ownership():
+    """A handle undoes only its own patch; a stale handle's disable() is a no-op; a patch stacked on top of
+    ours makes disable() refuse instead of leaving a half-patched model."""
+    policy = tiny_policy("pi05")
+    model = policy.model
+    batch = batch_for(policy, seed=101)
+    plain = sample(policy, batch)
+    h1 = enable_pruning(policy, ratio=0.5)
+    h1.disable()
+    h2 = enable_pruning(policy, ratio=0.8)
+    h1.disable()  # stale: must not touch h2's patch
+    assert h2.enabled and "embed_prefix" in model.__dict__
+    with pytest.raises(RuntimeError, match="already enabled"):
+        enable_pruning(policy, ratio=0.9)
+    pruned = sample(policy, batch)
+    assert not torch.allclose(pruned, plain)
+    # another library patches on top of us: disable() refuses and changes nothing
+    ours = model.denoise_step
+    model.denoise_step = lambda *a, **k: ours(*a, **k)
+    with pytest.raises(RuntimeError, match="replaced after"):
+        h2.disable()
+    assert h2.enabled and "forward" in model.paligemma_with_expert.__dict__
+    model.denoise_step = ours
+    h2.disable()
+    h2.disable()  # idempotent
+    assert not {"embed_prefix", "denoise_step", "_geoscaffold_pruning"} & set(model.__dict__)
+    assert "forward" not in model.paligemma_with_expert.__dict__
+    torch.testing.assert_close(sample(policy, batch), plain, atol=0, rtol=0)
+    with enable_pruning(policy, ratio=0.8) as h3:  # a fresh handle works after all that
+        torch.testing.assert_close(sample(policy, batch), pruned, atol=0, rtol=0)
+    assert not h3.enabled
+
+
+def test_enable_time_validation(policy):
+    """Everything is checked when pruning is enabled, never on the first call."""
+    from geoscaffold_kernels.integrations.lerobot import DropPlan
+
+    side = tokens_per_view(policy) ** 0.5
+    with pytest.raises(ValueError, match="regions"):
+        enable_pruning(policy, ratio=0.5, regions=(int(side) + 1, 2))
+    with pytest.raises(TypeError, match="generator"):
+        enable_pruning(policy, ratio=0.5, method="random", generator=42)
+    with pytest.raises(TypeError, match="drop_plan"):
+        enable_pruning(policy, ratio=0.5, drop_padding=True, drop_plan=((0,), 8))
+    with pytest.raises(ValueError, match="camera slot"):
+        enable_pruning(policy, ratio=0.5, drop_padding=True, drop_plan=DropPlan((0, CAMERAS), 8))
+    with pytest.raises(ValueError, match="tokenizer_max_length"):
+        enable_pruning(policy, ratio=0.5, drop_padding=True, drop_plan=DropPlan((0,), 10_000))
+    with pytest.raises(ValueError, match="drop_padding=True"):
+        enable_pruning(policy, ratio=0.5, drop_plan=DropPlan((0,), 8))
+    with pytest.raises(TypeError, match="drop_padding"):
+        enable_pruning(policy, ratio=0.5, drop_padding="yes")
+    assert "_geoscaffold_pruning" not in policy.model.__dict__  # nothing half-installed

@@ -7,7 +7,8 @@
 lerobot is imported lazily: importing this package does not import lerobot.
 """
 
-from .patch import PruningHandle, enable_pruning
-from .prefill import DropPlan
+from .config import PruningConfig
+from .padding import DropPlan
+from .seam import PruningHandle, enable_pruning, pruning_handle
 
-__all__ = ["DropPlan", "PruningHandle", "enable_pruning"]
+__all__ = ["DropPlan", "PruningConfig", "PruningHandle", "enable_pruning", "pruning_handle"]

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .prefill import attn_implementation, gather_mask, input_dtype, mask_for
+from .tensors import attn_implementation, final_norm, gather_mask, input_dtype, mask_for
 
 
 def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, position_ids: Tensor,
@@ -59,5 +59,4 @@ def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, p
             hidden = layer(hidden, attention_mask=layer_mask, position_ids=position_ids,
                            past_key_values=cache, use_cache=False, position_embeddings=position_embeddings,
                            adarms_cond=adarms_cond)
-    out = expert.norm(hidden, adarms_cond)
-    return out[0] if isinstance(out, tuple) else out
+    return final_norm(expert.norm, hidden, adarms_cond)
