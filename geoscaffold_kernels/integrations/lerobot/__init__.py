@@ -4,11 +4,17 @@
     with enable_pruning(policy, ratio=0.875):
         actions = policy.select_action(batch)
 
+    graphs = capture_sample_actions(policy)    # the whole call replayed from CUDA graphs (no torch.compile)
+
 lerobot is imported lazily: importing this package does not import lerobot.
 """
 
 from .config import PruningConfig
+from .graphs import WholeCallGraph, capture_sample_actions
 from .padding import DropPlan
 from .seam import PruningHandle, enable_pruning, pruning_handle
 
-__all__ = ["DropPlan", "PruningConfig", "PruningHandle", "enable_pruning", "pruning_handle"]
+__all__ = [
+    "DropPlan", "PruningConfig", "PruningHandle", "WholeCallGraph", "capture_sample_actions", "enable_pruning",
+    "pruning_handle",
+]

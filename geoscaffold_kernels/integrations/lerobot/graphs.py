@@ -1,0 +1,332 @@
+"""The whole ``sample_actions`` of a pi0.5 / pi0 model in one CUDA graph, without ``torch.compile``.
+
+    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
+    pruning = enable_pruning(policy, ratio=0.8)          # optional, before or after
+    graphs = capture_sample_actions(policy)              # shadows model.sample_actions on the instance
+    actions = policy.select_action(batch)                # 1st call per shape: eager warm-up + capture
+    actions = policy.select_action(batch)                # later calls with the same shapes: one replay
+    graphs.disable()                                     # or: with capture_sample_actions(policy): ...
+
+Image encode, the prefill (pruned or not) and every denoise step are captured together, once per *shape
+key*: the shapes, dtypes and devices of every tensor argument, the Python arguments (``num_steps``,
+whether ``noise`` is given), and the pruning state (which handle, its config, its drop plan). Any other
+call runs eagerly: CPU tensors, RTC guidance (``inference_delay`` / ``prev_chunk_left_over``: its
+autograd cannot be captured), a key whose capture failed (``graphs.failures`` says why).
+
+Noise: with ``noise`` given it is copied into the graph's input like every other tensor; with
+``noise=None`` lerobot's own ``torch.normal`` is part of the graph and CUDA graphs advance the generator's
+Philox offset on every replay, so each replay draws fresh noise from the default CUDA generator (seeded as
+usual by ``torch.manual_seed``), never the previous call's.
+
+``drop_padding`` composes: with a pinned plan the graph is captured for it and each call checks on the host
+that the batch fits it (``check_plan=True``, one small read; a batch that does not fit runs eagerly and so
+raises like any eager call). Without a pinned plan each call reads its plan (the host read that eager
+``drop_padding`` does anyway) and replays the graph captured for that plan.
+
+Why capture is a few seconds, not minutes: nothing is compiled. The eager call is run once (warm-up, on the
+capture stream) and then recorded. lerobot builds a few small constants with ``torch.tensor(...,
+device=cuda)`` (the denoise time steps, attention-mask patterns), host-to-device copies that a capture cannot
+contain; the warm-up records each one and the capture reuses those device tensors (:class:`_HostConstants`,
+which checks that the values are the same).
+
+Replayed actions equal the eager call on the same inputs and noise: the graph replays the eager call's own
+kernels (bit-identical on the H100 where tested, see ``benchmarks/results/e2e_*.json``; the GPU tests
+allow ``1e-5`` for kernels whose algorithm choice could change between processes).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Self
+
+import torch
+from torch import Tensor
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from .padding import DropPlan, plan_for_batch
+from .seam import pruning_handle, resolve_model
+
+_MISSING = object()
+_RTC_ARGUMENTS = ("inference_delay", "prev_chunk_left_over", "execution_horizon")
+
+
+class _HostConstants(TorchDispatchMode):
+    """Records host-to-device copies during the warm-up and serves the recorded device tensors during the
+    capture, in the same order and only for the same values (else it raises: the call is not capturable)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.constants: list[tuple[Tensor, Tensor]] = []
+        self.serving = False
+        self._next = 0
+
+    def serve(self) -> Self:
+        self.serving, self._next = True, 0
+        return self
+
+    def __torch_dispatch__(self, func: Any, types: Any, args: tuple = (), kwargs: dict | None = None) -> Any:
+        kwargs = kwargs or {}
+        if func is torch.ops.aten._to_copy.default and _host_to_device(args[0], kwargs.get("device")):
+            if not self.serving:
+                out = func(*args, **kwargs)
+                self.constants.append((args[0].clone(), out))
+                return out
+            if self._next >= len(self.constants):
+                raise RuntimeError("a host-to-device copy during capture that the warm-up did not make")
+            source, out = self.constants[self._next]
+            self._next += 1
+            if source.shape != args[0].shape or source.dtype != args[0].dtype or not torch.equal(source, args[0]):
+                raise RuntimeError("a host-to-device copy during capture differs from the warm-up's: "
+                                   "the call depends on host data, so it cannot be replayed")
+            return out
+        return func(*args, **kwargs)
+
+
+def _host_to_device(source: Any, device: Any) -> bool:
+    return (isinstance(source, Tensor) and source.device.type == "cpu" and device is not None
+            and torch.device(device).type != "cpu")
+
+
+@dataclass
+class _Captured:
+    """One shape key's graph: its static inputs (copied into before each replay) and static output."""
+
+    graph: Any
+    inputs: list[Tensor]
+    output: Tensor
+    constants: _HostConstants
+    seconds: float
+    replays: int = 0
+
+
+@dataclass
+class GraphStats:
+    """What the whole-call graph did so far."""
+
+    captures: list[tuple[str, float]] = field(default_factory=list)  # (key summary, seconds to capture)
+    replays: int = 0
+    eager_calls: int = 0
+    last: str = ""  # "capture", "replay" or "eager: <why>"
+
+
+def _flatten(value: Any, tensors: list[Tensor]) -> Any:
+    """A hashable description of an argument; its tensors are appended to ``tensors``."""
+    if isinstance(value, Tensor):
+        tensors.append(value)
+        return ("tensor", tuple(value.shape), value.dtype, value.device)
+    if isinstance(value, (list, tuple)):
+        return (type(value).__name__, tuple(_flatten(item, tensors) for item in value))
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"cannot key a whole-call graph on an argument of type {type(value).__name__}")
+
+
+def _rebuild(value: Any, tensors: list[Tensor], position: list[int]) -> Any:
+    """``value`` with its tensors replaced, in order, by ``tensors`` (the static inputs)."""
+    if isinstance(value, Tensor):
+        position[0] += 1
+        return tensors[position[0] - 1]
+    if isinstance(value, (list, tuple)):
+        return type(value)(_rebuild(item, tensors, position) for item in value)
+    return value
+
+
+class WholeCallGraph:
+    """``model.sample_actions`` replaced, on the instance, by CUDA-graph replays per shape key.
+
+    Args:
+        policy: a ``PI05Policy`` / ``PI0Policy`` or the inner model.
+        max_graphs: graphs kept at once (least recently used first out; each holds its activations).
+        check_plan: with a pinned ``drop_padding`` plan, check on the host before each replay that the batch
+            fits it (a batch that does not runs eagerly, which raises).
+
+    Attributes:
+        stats: a :class:`GraphStats`.
+        failures: per shape key, why its capture failed (that key then runs eagerly).
+    """
+
+    def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True) -> None:
+        if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
+            raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
+        self.model = model = resolve_model(policy)
+        if "sample_actions" in model.__dict__ and isinstance(model.__dict__["sample_actions"], WholeCallGraph):
+            raise RuntimeError("sample_actions is already captured by another WholeCallGraph; disable() it first")
+        self.max_graphs = max_graphs
+        self.check_plan = check_plan
+        self.stats = GraphStats()
+        self.failures: dict[Any, str] = {}
+        self._graphs: OrderedDict[Any, _Captured] = OrderedDict()
+        self._pool: Any = None
+        # The uncompiled method, also under lerobot's compile_model=True (whose torch.compile'd attribute is
+        # shadowed, and restored by disable()).
+        self._eager: Callable[..., Tensor] = type(model).sample_actions.__get__(model)
+        self._previous = model.__dict__.get("sample_actions", _MISSING)
+        model.sample_actions = self
+
+    @property
+    def enabled(self) -> bool:
+        return self.model.__dict__.get("sample_actions") is self
+
+    def disable(self) -> None:
+        """Restore ``model.sample_actions`` (lerobot's compiled one, if it had one) and free every graph.
+        A no-op once disabled; raises if something replaced ``sample_actions`` after us."""
+        if self._previous is None:
+            return
+        current = self.model.__dict__.get("sample_actions", _MISSING)
+        if current is not self:
+            raise RuntimeError("cannot disable the whole-call graph: model.sample_actions was replaced after it")
+        if self._previous is _MISSING:
+            del self.model.__dict__["sample_actions"]
+        else:
+            self.model.sample_actions = self._previous
+        self._previous = None
+        self._graphs.clear()
+        self._pool = None
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.disable()
+
+    # -- calls ----------------------------------------------------------------------------------------
+    def __call__(self, *args: Any, **kwargs: Any) -> Tensor:
+        why = self._eager_reason(args, kwargs)
+        if why is None:
+            tensors: list[Tensor] = []
+            try:
+                key = (_flatten(args, tensors), _flatten(sorted(kwargs.items()), tensors),
+                       *self._pruning_key(args, kwargs))
+            except TypeError as error:
+                why = str(error)
+            except _DoesNotFit:
+                why = "the batch does not fit the pinned drop_padding plan"
+        if why is not None:
+            return self._run_eagerly(why, args, kwargs)
+        if key in self.failures:
+            return self._run_eagerly(f"capture failed earlier: {self.failures[key]}", args, kwargs)
+        captured = self._graphs.get(key)
+        if captured is None:
+            return self._capture(key, args, kwargs, tensors)
+        self._graphs.move_to_end(key)
+        for static, value in zip(captured.inputs, tensors):
+            static.copy_(value)
+        captured.graph.replay()
+        captured.replays += 1
+        self.stats.replays += 1
+        self.stats.last = "replay"
+        return captured.output.clone()  # the static output is overwritten by the next replay
+
+    def _eager_reason(self, args: tuple, kwargs: dict) -> str | None:
+        if any(kwargs.get(name) is not None for name in _RTC_ARGUMENTS):
+            return "RTC guidance (autograd inside the denoise loop) is not capturable"
+        first = next((a for a in (*args, *kwargs.values()) if isinstance(a, Tensor)), None)
+        if first is None or not self._capturable(first):
+            return "CUDA graphs need CUDA tensors"
+        if torch.compiler.is_compiling() or (first.device.type == "cuda" and torch.cuda.is_current_stream_capturing()):
+            return "called inside another capture / compile"
+        return None
+
+    def _pruning_key(self, args: tuple, kwargs: dict) -> tuple:
+        """The pruning state a graph bakes in: handle, config, drop plan (read per batch if not pinned)."""
+        handle = pruning_handle(self.model)
+        if handle is None:
+            return (None,)
+        plan = handle.pinned_drop_plan
+        img_masks = args[1] if len(args) > 1 else kwargs.get("img_masks")
+        text_masks = args[3] if len(args) > 3 else kwargs.get("masks", kwargs.get("lang_masks"))
+        if handle.config.drop_padding and img_masks is not None and isinstance(text_masks, Tensor):
+            if plan is None:  # the per-batch plan (the host read eager drop_padding does anyway)
+                plan = plan_for_batch(img_masks, text_masks, handle.config.tokens_per_view)
+            elif self.check_plan and not bool(plan.fits(img_masks, text_masks)):
+                raise _DoesNotFit
+        return (id(handle), handle.config, plan)
+
+    def _run_eagerly(self, why: str, args: tuple, kwargs: dict) -> Tensor:
+        self.stats.eager_calls += 1
+        self.stats.last = f"eager: {why}"
+        return self._eager(*args, **kwargs)
+
+    def _capture(self, key: Any, args: tuple, kwargs: dict, tensors: list[Tensor]) -> Tensor:
+        started = time.perf_counter()
+        inputs = [t.clone() for t in tensors]
+        position = [0]
+        static_args = _rebuild(args, inputs, position)
+        static_kwargs = {k: _rebuild(v, inputs, position) for k, v in sorted(kwargs.items())}  # the key's order
+        handle = pruning_handle(self.model)
+        plan = key[-1] if handle is not None else None
+        pinned_before = handle.pinned_drop_plan if handle is not None else None
+        try:
+            if handle is not None and isinstance(plan, DropPlan):
+                handle._pinned_plan = plan  # the graph bakes this plan in (restored below)
+            graph, output, warm, constants = self._record(static_args, static_kwargs, inputs[0].device)
+        except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager for this key
+            if inputs[0].device.type == "cuda":
+                torch.cuda.synchronize()
+            self.failures[key] = f"{type(error).__name__}: {error}"
+            warnings.warn(f"geoscaffold: whole-call CUDA graph capture failed, running this shape eagerly: "
+                          f"{self.failures[key]}", RuntimeWarning, stacklevel=3)
+            return self._run_eagerly(f"capture failed: {self.failures[key]}", args, kwargs)
+        finally:
+            if handle is not None:
+                handle._pinned_plan = pinned_before
+        seconds = time.perf_counter() - started
+        self._graphs[key] = _Captured(graph, inputs, output, constants, seconds)
+        while len(self._graphs) > self.max_graphs:
+            self._graphs.popitem(last=False)
+        self.stats.captures.append((_summary(key), seconds))
+        self.stats.last = "capture"
+        return warm  # the warm-up ran on these very inputs: it is this call's answer
+
+    def _record(self, args: tuple, kwargs: dict, device: torch.device) -> tuple[Any, Tensor, Tensor, Any]:
+        """Warm up on a side stream, then capture one CUDA graph of the eager call on the static inputs.
+        Returns ``(graph, static output, warm-up output, host constants)``."""
+        constants = _HostConstants()
+        stream = torch.cuda.Stream(device=device)
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):
+            with constants:
+                warm = self._eager(*args, **kwargs).clone()  # tables, workspaces, constants exist from here
+            if self._pool is None:
+                self._pool = torch.cuda.graph_pool_handle()
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph, pool=self._pool, stream=stream), constants.serve():
+                output = self._eager(*args, **kwargs)
+        torch.cuda.current_stream().wait_stream(stream)
+        return graph, output, warm, constants
+
+    def _capturable(self, tensor: Tensor) -> bool:
+        return tensor.device.type == "cuda"
+
+    def __repr__(self) -> str:
+        s = self.stats
+        return (f"WholeCallGraph({'enabled' if self.enabled else 'disabled'}, {len(self._graphs)} graphs, "
+                f"{s.replays} replays, {s.eager_calls} eager calls)")
+
+
+class _DoesNotFit(Exception):
+    """The batch does not fit the pinned drop plan: run eagerly (which raises the clear error)."""
+
+
+def _summary(key: Any) -> str:
+    shapes: list[str] = []
+
+    def walk(value: Any) -> None:
+        if isinstance(value, tuple) and value and value[0] == "tensor":
+            shapes.append("x".join(map(str, value[1])))
+        elif isinstance(value, tuple):
+            for item in value:
+                walk(item)
+
+    walk(key[:2])
+    return " ".join(shapes)
+
+
+def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True) -> WholeCallGraph:
+    """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
+    shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
+    return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan)

@@ -1,0 +1,166 @@
+"""The whole-call CUDA graph API on CPU, as far as CPU allows: shape keys, static-input copies, eager
+fallbacks, composition with enable_pruning / disable and lerobot's compile_model attribute.
+
+Real capture and replay need a GPU (``test_whole_call_graph_replays`` below, run by benchmarks/gpu_session.sh);
+here a subclass "captures" by keeping the call and "replays" by running it again on the static inputs, so the
+bookkeeping around the graph is what is tested.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+pytest.importorskip("lerobot")
+
+from lerobot_fixtures import CAMERAS, MASKED, NUM_STEPS, batch_for, tiny_policy  # noqa: E402
+
+from geoscaffold_kernels.integrations.lerobot import (  # noqa: E402
+    DropPlan,
+    WholeCallGraph,
+    capture_sample_actions,
+    enable_pruning,
+)
+
+
+class _Recorded:
+    def __init__(self, replay):
+        self.replay = replay
+
+
+class CpuReplay(WholeCallGraph):
+    """Capture = remember the call on the static inputs; replay = run it again into the static output."""
+
+    def _capturable(self, tensor):
+        return True
+
+    def _record(self, args, kwargs, device):
+        output = self._eager(*args, **kwargs)
+        warm = output.clone()
+        return _Recorded(lambda: output.copy_(self._eager(*args, **kwargs))), output, warm, None
+
+
+def _inputs(policy, seed, **kwargs):
+    return batch_for(policy, seed=seed, **kwargs)["model_inputs"]
+
+
+def test_replays_follow_new_observations_and_keys_split_on_shapes():
+    policy = tiny_policy("pi05")
+    model = policy.model
+    with CpuReplay(policy) as graphs:
+        a, b = _inputs(policy, 1), _inputs(policy, 2)
+        first = model.sample_actions(**a, num_steps=NUM_STEPS)
+        assert graphs.stats.last == "capture" and len(graphs.stats.captures) == 1
+        second = model.sample_actions(**b, num_steps=NUM_STEPS)
+        assert graphs.stats.last == "replay"
+        eager_b = graphs._eager(**b, num_steps=NUM_STEPS)
+        torch.testing.assert_close(second, eager_b, atol=0, rtol=0)  # the static inputs took b's values
+        assert not torch.equal(first, second)
+        model.sample_actions(**_inputs(policy, 3, batch_size=1, prompts=(7,)), num_steps=NUM_STEPS)
+        assert len(graphs.stats.captures) == 2  # another batch size: another graph
+        model.sample_actions(**a, num_steps=NUM_STEPS + 1)
+        assert len(graphs.stats.captures) == 3  # another step count: another graph
+        noise = a.pop("noise")
+        model.sample_actions(**a, num_steps=NUM_STEPS)
+        assert len(graphs.stats.captures) == 4  # noise=None is its own key (drawn inside the graph)
+        a["noise"] = noise
+        assert graphs.stats.replays == 1
+
+
+def test_rtc_and_cpu_fall_back_to_eager_and_the_lru_bounds_graphs():
+    policy = tiny_policy("pi05")
+    model = policy.model
+    inputs = _inputs(policy, 4)
+    with capture_sample_actions(policy) as graphs:  # the real class on CPU tensors: always eager
+        out = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        assert graphs.stats.last.startswith("eager: CUDA graphs need CUDA tensors")
+        torch.testing.assert_close(out, graphs._eager(**inputs, num_steps=NUM_STEPS), atol=0, rtol=0)
+    with CpuReplay(policy, max_graphs=2) as graphs:
+        model.sample_actions(**inputs, num_steps=NUM_STEPS, inference_delay=2)
+        assert graphs.stats.last.startswith("eager: RTC")
+        for steps in (1, 2, 3):
+            model.sample_actions(**inputs, num_steps=steps)
+        assert len(graphs._graphs) == 2 and len(graphs.stats.captures) == 3
+    with pytest.raises(ValueError, match="max_graphs"):
+        CpuReplay(policy, max_graphs=0)
+
+
+def test_composes_with_pruning_enable_and_disable():
+    """Enabling or disabling pruning after a capture is a new key: never a replay of the other state."""
+    policy = tiny_policy("pi05")
+    model = policy.model
+    inputs = _inputs(policy, 5)
+    plain = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+    with CpuReplay(policy) as graphs:
+        torch.testing.assert_close(model.sample_actions(**inputs, num_steps=NUM_STEPS), plain, atol=0, rtol=0)
+        with enable_pruning(policy, ratio=0.8) as handle:
+            pruned_eager = graphs._eager(**inputs, num_steps=NUM_STEPS)
+            pruned = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+            assert graphs.stats.last == "capture"
+            torch.testing.assert_close(pruned, pruned_eager, atol=0, rtol=0)
+            assert handle.last_lengths[-1] < handle.last_lengths[0]
+        torch.testing.assert_close(model.sample_actions(**inputs, num_steps=NUM_STEPS), plain, atol=0, rtol=0)
+        assert graphs.stats.last == "replay"
+        assert not torch.allclose(pruned, plain)
+
+
+def test_drop_padding_plans_are_keys_and_a_misfit_runs_eagerly():
+    policy = tiny_policy("pi05")
+    model = policy.model
+    inputs = _inputs(policy, 6)
+    live = _inputs(policy, 6, masked=())  # every camera slot live
+    plan = DropPlan(tuple(v for v in range(CAMERAS) if v not in MASKED), 16)  # prompts of 7 and 15 fit
+    with CpuReplay(policy) as graphs, enable_pruning(policy, ratio=0.8, drop_padding=True) as handle:
+        model.sample_actions(**inputs, num_steps=NUM_STEPS)  # unpinned: the batch's own plan is the key
+        model.sample_actions(**live, num_steps=NUM_STEPS)
+        assert len(graphs.stats.captures) == 2
+        assert handle.pinned_drop_plan is None  # the capture's temporary pin is undone
+        assert plan not in {key[-1] for key in graphs._graphs}
+        handle.pin_drop_plan(plan)
+        model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        assert graphs.stats.last == "capture"  # a pinned plan of its own: its own graph
+        model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        assert graphs.stats.last == "replay"
+        with pytest.raises(ValueError, match="does not fit"):
+            model.sample_actions(**live, num_steps=NUM_STEPS)  # eager under the pinned plan: the clear error
+        assert graphs.stats.last.startswith("eager: the batch does not fit")
+
+
+def test_disable_restores_lerobots_compiled_attribute_and_ownership():
+    policy = tiny_policy("pi05")
+    model = policy.model
+    compiled = object()
+    model.sample_actions = compiled  # what compile_model=True leaves on the instance
+    try:
+        graphs = CpuReplay(policy)
+        assert model.sample_actions is graphs
+        with pytest.raises(RuntimeError, match="already captured"):
+            CpuReplay(policy)
+        graphs.disable()
+        assert model.sample_actions is compiled
+        graphs.disable()  # a no-op
+        again = CpuReplay(policy)
+        model.sample_actions = lambda *a, **k: None  # replaced on top of us
+        with pytest.raises(RuntimeError, match="replaced"):
+            again.disable()
+    finally:
+        model.__dict__.pop("sample_actions", None)
+    assert "sample_actions" not in model.__dict__
+
+
+def test_select_action_goes_through_the_graph():
+    policy = tiny_policy("pi05")
+    batch = batch_for(policy, seed=7, masked=())["observation"]
+    with CpuReplay(policy) as graphs:
+        policy.reset()
+        torch.manual_seed(0)
+        first = policy.select_action(batch)
+        assert graphs.stats.last == "capture"
+        policy.reset()
+        torch.manual_seed(0)
+        second = policy.select_action(batch)
+        assert graphs.stats.last == "replay"
+    policy.reset()
+    torch.manual_seed(0)
+    torch.testing.assert_close(policy.select_action(batch), first, atol=0, rtol=0)
+    torch.testing.assert_close(second, first, atol=0, rtol=0)
