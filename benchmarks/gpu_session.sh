@@ -10,6 +10,9 @@
 #   parity  only the kernel == oracle parity run (all cores)
 #   breakdown  where the pruned prefill spends time beyond the ideal loop (diagnostic)
 #   pybench the pytest-benchmark suite benchmarks/test_bench_select.py (pytest_benchmark.json)
+#   fastpath  GPU tests of the whole-call graph and lerobot's compile_model with pruning (tests/test_gpu_fast_path.py)
+#   e2e     whole action call per engine (eager, our whole-call graph) x method (e2e_<card>.json)
+#   e2e_compile  the same rows for lerobot's compile_model=True, reduce-overhead, B=1 (appends to e2e_<card>.json)
 # Step logs live outside OUT and are re-packed into OUT/logs.tgz after every step: the device tool brings back
 # at most 8 files, and a call cut short (device time running out) still returns the logs of the steps it ran.
 # Usage on the GPU machine, from the repo root, with lerobot's wheels carried in .whl (../shared/gpu/fetch-wheels.sh):
@@ -76,6 +79,11 @@ run_step() {
     breakdown) step breakdown 180 python benchmarks/prefill_breakdown.py ;;
     pybench) step pybench 90 python -m pytest -q -p no:cacheprovider benchmarks/test_bench_select.py --benchmark-enable \
                --benchmark-json "$out/pytest_benchmark.json" ;;
+    fastpath) step fastpath 420 python -m pytest -q -x -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py ;;
+    e2e) step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ;;
+    e2e_compile) step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
+                   --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
+                   --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding ;;
     *) echo "unknown step $1" ;;
   esac
 }

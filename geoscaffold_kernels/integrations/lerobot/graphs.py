@@ -86,6 +86,27 @@ class _HostConstants(TorchDispatchMode):
         return func(*args, **kwargs)
 
 
+def record_graph(fn: Callable[[], Any], device: torch.device | str, *, pool: Any = None
+                 ) -> tuple[torch.cuda.CUDAGraph, Any, Any, _HostConstants]:
+    """Warm ``fn()`` up once on a side stream, then capture it in one CUDA graph.
+
+    The warm-up creates every lazily made table and workspace outside the graph and records the call's
+    host-to-device constants, which the capture then reuses (:class:`_HostConstants`). Returns
+    ``(graph, output of the captured call (static), output of the warm-up, the constants to keep alive)``.
+    """
+    constants = _HostConstants()
+    stream = torch.cuda.Stream(device=device)
+    stream.wait_stream(torch.cuda.current_stream(device))
+    with torch.cuda.stream(stream):
+        with constants:
+            warm = fn()
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, pool=pool, stream=stream), constants.serve():
+            output = fn()
+    torch.cuda.current_stream(device).wait_stream(stream)
+    return graph, output, warm, constants
+
+
 def _host_to_device(source: Any, device: Any) -> bool:
     return (isinstance(source, Tensor) and source.device.type == "cpu" and device is not None
             and torch.device(device).type != "cpu")
@@ -283,21 +304,9 @@ class WholeCallGraph:
         return warm  # the warm-up ran on these very inputs: it is this call's answer
 
     def _record(self, args: tuple, kwargs: dict, device: torch.device) -> tuple[Any, Tensor, Tensor, Any]:
-        """Warm up on a side stream, then capture one CUDA graph of the eager call on the static inputs.
-        Returns ``(graph, static output, warm-up output, host constants)``."""
-        constants = _HostConstants()
-        stream = torch.cuda.Stream(device=device)
-        stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):
-            with constants:
-                warm = self._eager(*args, **kwargs).clone()  # tables, workspaces, constants exist from here
-            if self._pool is None:
-                self._pool = torch.cuda.graph_pool_handle()
-            graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph, pool=self._pool, stream=stream), constants.serve():
-                output = self._eager(*args, **kwargs)
-        torch.cuda.current_stream().wait_stream(stream)
-        return graph, output, warm, constants
+        if self._pool is None:
+            self._pool = torch.cuda.graph_pool_handle()
+        return record_graph(lambda: self._eager(*args, **kwargs), device, pool=self._pool)
 
     def _capturable(self, tensor: Tensor) -> bool:
         return tensor.device.type == "cuda"

@@ -1,0 +1,232 @@
+"""The whole pi0.5 action call, per stage, per engine and pruning method (the paper's Table 4, on our card).
+
+Full-size pi0.5 (gemma_2b + gemma_300m + SigLIP-so400m), random weights, bfloat16, 10 denoise steps, noise
+fixed per batch (so every row of a batch gets the same noise). Engines:
+
+- ``eager``: lerobot as shipped (``sample_actions`` end to end; stages timed one by one);
+- ``graph``: our whole-call CUDA graph (``capture_sample_actions``; its ``capture_s`` column); stages are
+  each replayed from their own graph;
+- ``compile:<mode>``: lerobot's ``compile_model=True`` with ``compile_mode=<mode>`` (``--compile-modes``),
+  its first call's time in ``compile_s``; total only (stages inside one compiled graph are not separable).
+
+Methods: unpruned, FastV and GeoScaffold at R = 0.8 / 0.875 / 0.9, GeoScaffold R = 0.8 with a pinned
+``drop_padding`` plan (dead camera slots skip the vision tower). Shapes: 3 camera slots (1 masked) + 200
+language tokens (60 valid), and 2 cameras + 48 tokens (40 valid); B = 1 and 8. ``max_diff`` is the largest
+action difference to the same engine's unpruned call (same noise); ``diff_vs_eager`` the difference to the
+eager call of the same method (the graph replays it exactly: 0 expected).
+
+    python benchmarks/bench_e2e.py --out benchmarks/results                      # GPU, eager + graph
+    python benchmarks/bench_e2e.py --out OUT --engines compile --compile-modes reduce-overhead --batches 1 \\
+        --shapes slots3_text200 --methods unpruned,geoscaffold@0.8
+    python benchmarks/bench_e2e.py --size tiny --device cpu --out /tmp/x --engines eager   # CPU smoke test
+
+Writes ``<out>/e2e_<card>.json`` after every row (``--resume`` skips rows already in it, so an interrupted run
+goes on where it stopped).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import statistics
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_policy import _card, _slug, _versions  # noqa: E402  (same provenance fields as the policy table)
+
+SHAPES = {  # name -> (camera slots, masked slots, valid prompt length, padded prompt length)
+    "slots3_text200": (3, (2,), 60, 200),
+    "cams2_text48": (2, (), 40, 48),
+}
+METHODS = ["unpruned", "fastv@0.8", "fastv@0.875", "fastv@0.9", "geoscaffold@0.8", "geoscaffold@0.875",
+           "geoscaffold@0.9", "geoscaffold@0.8+drop_padding"]
+COLUMNS = ["shape", "batch", "engine", "method", "ratio", "encode_ms", "prefill_ms", "denoise_ms", "total_ms",
+           "total_speedup", "prefill_speedup", "capture_s", "compile_s", "max_diff", "diff_vs_eager"]
+
+
+def _parse_method(name: str) -> tuple[str, float | None, bool]:
+    if name == "unpruned":
+        return name, None, False
+    body, _, extra = name.partition("+")
+    method, _, ratio = body.partition("@")
+    return method, float(ratio), extra == "drop_padding"
+
+
+def _median_ms(fn: Any, device: torch.device, iters: int, warmup: int = 1) -> float:
+    from geoscaffold_kernels.integrations.lerobot.timing import measure
+
+    return measure(fn, device=device, warmup=warmup, iters=iters)
+
+
+def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
+                  iters: int) -> dict[str, float]:
+    """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise)."""
+    from geoscaffold_kernels.integrations.lerobot.graphs import record_graph
+    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner
+
+    runner = StageRunner(model, inputs, num_steps)
+    encode, prefix, _, keep_a = record_graph(runner.encode, device)
+    prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
+    denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device)
+    out = {"encode_ms": _median_ms(encode.replay, device, iters), "prefill_ms": _median_ms(prefill.replay, device,
+                                                                                            max(iters, 20)),
+           "denoise_ms": _median_ms(denoise.replay, device, iters)}
+    del keep_a, keep_b, keep_c
+    return out
+
+
+def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_steps: int, device: torch.device,
+             iters: int) -> tuple[dict[str, Any], torch.Tensor]:
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+    from geoscaffold_kernels.integrations.lerobot.timing import time_stages
+
+    model = policy.model
+    name, ratio, drop = _parse_method(method)
+    handle = None
+    if name != "unpruned":
+        handle = enable_pruning(policy, ratio=ratio, method=name, drop_padding=drop)
+    row: dict[str, Any] = {"method": name + ("+drop_padding" if drop else ""), "ratio": ratio if ratio else "-"}
+    try:
+        with torch.no_grad():
+            if drop:  # one eager call reads the plan; pin it (what a user does before capture or compile)
+                model.sample_actions(**inputs, num_steps=num_steps)
+                handle.pin_drop_plan(handle.last_drop_plan)
+            if engine == "eager":
+                row.update(time_stages(policy, inputs, num_steps=num_steps, warmup=1, iters=iters))
+                actions = model.sample_actions(**inputs, num_steps=num_steps)
+            elif engine == "graph":
+                graphs = capture_sample_actions(policy)
+                try:
+                    t0 = time.perf_counter()
+                    actions = model.sample_actions(**inputs, num_steps=num_steps)
+                    torch.cuda.synchronize(device)
+                    row["capture_s"] = round(time.perf_counter() - t0, 2)
+                    if graphs.failures:
+                        raise RuntimeError(f"capture failed: {graphs.failures}")
+                    replayed = model.sample_actions(**inputs, num_steps=num_steps)
+                    row["diff_vs_eager"] = float((replayed - graphs._eager(**inputs, num_steps=num_steps))
+                                                 .abs().max())
+                    row["total_ms"] = _median_ms(lambda: model.sample_actions(**inputs, num_steps=num_steps),
+                                                 device, iters)
+                    actions = replayed
+                finally:
+                    graphs.disable()
+                row.update(_stage_graphs(model, inputs, num_steps, device, iters))
+            else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
+                t0 = time.perf_counter()
+                actions = model.sample_actions(**inputs, num_steps=num_steps)
+                torch.cuda.synchronize(device)
+                row["compile_s"] = round(time.perf_counter() - t0, 1)
+                model.sample_actions(**inputs, num_steps=num_steps)
+                row["total_ms"] = _median_ms(lambda: model.sample_actions(**inputs, num_steps=num_steps).clone(),
+                                             device, iters)
+                actions = model.sample_actions(**inputs, num_steps=num_steps).clone()
+    finally:
+        if handle is not None:
+            handle.disable()
+    return row, actions.float()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, graph, compile")
+    parser.add_argument("--compile-modes", default="reduce-overhead", help="comma list of lerobot compile_mode")
+    parser.add_argument("--shapes", default=",".join(SHAPES))
+    parser.add_argument("--batches", default="1,8")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--iters", type=int, default=5)
+    parser.add_argument("--resume", action="store_true", help="skip rows already in the results file")
+    args = parser.parse_args(argv)
+
+    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+
+    device = torch.device(args.device)
+    card = _card(device)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"e2e_{_slug(card)}.json"
+    rows: list[dict[str, Any]] = []
+    if args.resume and path.exists():
+        rows = json.loads(path.read_text())["rows"]
+    done = {(r["shape"], r["batch"], r["engine"], r["method"], str(r["ratio"])) for r in rows}
+    dtype = "bfloat16" if device.type == "cuda" else "float32"
+    engines = []
+    for engine in args.engines.split(","):
+        engines += [f"compile:{m}" for m in args.compile_modes.split(",")] if engine == "compile" else [engine]
+
+    def save() -> None:
+        meta = {"title": "pi0.5 whole action call per stage (ms): engines x pruning methods, "
+                         f"{args.steps} denoise steps, random weights, {dtype}", "card": card, **_versions(),
+                "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                "command": "python benchmarks/bench_e2e.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+                "columns": COLUMNS, "rows": rows}
+        path.write_text(json.dumps(meta, indent=1))
+
+    for engine in engines:
+        compile_mode = engine.partition(":")[2] or None
+        for shape in args.shapes.split(","):
+            cameras, masked, valid, max_length = SHAPES[shape]
+            print(f"\n== {engine} {shape}: building pi0.5 ({args.size}, {dtype})", flush=True)
+            t0 = time.perf_counter()
+            if compile_mode:
+                torch._dynamo.reset()
+            policy = build_pi05(args.size, dtype=dtype, device=str(device), num_cameras=cameras,
+                                compile_model=compile_mode is not None, compile_mode=compile_mode or "max-autotune")
+            print(f"   built in {time.perf_counter() - t0:.1f}s", flush=True)
+            for batch in (int(b) for b in args.batches.split(",")):
+                inputs = make_batch(policy, batch, cameras, masked, (valid,) * batch, seed=batch,
+                                    max_length=max_length)["model_inputs"]
+                base: dict[str, Any] | None = None
+                base_actions = eager_actions = None
+                for method in args.methods.split(","):
+                    name, ratio, drop = _parse_method(method)
+                    label = name + ("+drop_padding" if drop else "")
+                    if (shape, batch, engine, label, str(ratio if ratio else "-")) in done:
+                        continue
+                    print(f"-- {engine} {shape} B={batch} {method}", flush=True)
+                    try:
+                        row, actions = _run_row(policy, inputs, engine, method, args.steps, device, args.iters)
+                    except Exception:  # noqa: BLE001 - one failed row must not stop the others
+                        traceback.print_exc()
+                        rows.append({"shape": shape, "batch": batch, "engine": engine, "method": label,
+                                     "ratio": ratio if ratio else "-", "total_ms": "FAILED"})
+                        save()
+                        continue
+                    row = {"shape": shape, "batch": batch, "engine": engine, **row}
+                    if name == "unpruned":
+                        base, base_actions = row, actions
+                    if engine == "eager":
+                        eager_actions = actions if name == "unpruned" else eager_actions
+                    if base is not None and base_actions is not None:
+                        row["max_diff"] = float((actions - base_actions).abs().max())
+                        row["total_speedup"] = round(base["total_ms"] / row["total_ms"], 3)
+                        if "prefill_ms" in row and "prefill_ms" in base:
+                            row["prefill_speedup"] = round(base["prefill_ms"] / row["prefill_ms"], 3)
+                    for key in ("encode_ms", "prefill_ms", "denoise_ms", "total_ms"):
+                        if isinstance(row.get(key), float):
+                            row[key] = round(row[key], 3)
+                    rows.append(row)
+                    save()
+                    print("   " + ", ".join(f"{k}={row.get(k)}" for k in COLUMNS if row.get(k) is not None),
+                          flush=True)
+            del policy
+            torch.cuda.empty_cache() if device.type == "cuda" else None
+    save()
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,111 @@
+"""GPU: pruning inside the fast paths users run (run by ``benchmarks/gpu_session.sh fastpath``; skipped on CPU).
+
+- the whole-call CUDA graph (``capture_sample_actions``): replays of new observations equal the eager call
+  on the same inputs and noise, ``noise=None`` draws fresh noise on every replay, ``select_action`` goes
+  through it, pruned (with and without a pinned drop plan) and unpruned;
+- lerobot's own ``compile_model=True`` in every ``compile_mode``, with pruning enabled after construction:
+  no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
+pytest.importorskip("lerobot")
+
+
+def _policy(**kwargs):
+    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+
+    return build_pi05("tiny", device="cuda", **kwargs)
+
+
+def _inputs(policy, seed, masked=(1,)):
+    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+
+    return make_batch(policy, 2, 3, masked, (7, 15), seed=seed, max_length=24)["model_inputs"]
+
+
+@pytest.mark.parametrize("pruning", ["none", "geoscaffold", "fastv", "drop_padding"])
+def test_whole_call_graph_replays_equal_eager(pruning):
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+
+    policy = _policy()
+    model = policy.model
+    handle = None
+    if pruning == "drop_padding":
+        handle = enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
+    elif pruning != "none":
+        handle = enable_pruning(policy, ratio=0.8, method=pruning)
+    with capture_sample_actions(policy) as graphs:
+        for seed in (1, 2, 3):
+            inputs = _inputs(policy, seed)
+            got = model.sample_actions(**inputs, num_steps=3)
+            want = graphs._eager(**inputs, num_steps=3)
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
+        assert not graphs.failures, graphs.failures
+        assert len(graphs.stats.captures) == 1 and graphs.stats.replays == 2
+        assert graphs.stats.captures[0][1] < 20
+        inputs = _inputs(policy, 4)
+        inputs.pop("noise")
+        a = model.sample_actions(**inputs, num_steps=3)
+        b = model.sample_actions(**inputs, num_steps=3)
+        assert graphs.stats.last == "replay"
+        assert not torch.equal(a, b)  # fresh noise on every replay
+        policy.reset()
+        from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+
+        observation = make_batch(policy, 1, 3, (1,), (9,), seed=5, max_length=24)["observation"]
+        policy.select_action(observation)
+        policy.reset()
+        policy.select_action(observation)
+        assert graphs.stats.last == "replay"
+    if handle is not None:
+        assert handle.last_lengths[-1] < handle.last_lengths[0]
+        handle.disable()
+
+
+@pytest.mark.parametrize("mode", ["reduce-overhead", "default", "max-autotune-no-cudagraphs", "max-autotune"])
+def test_lerobot_compile_model_with_pruning(mode):
+    from torch._dynamo.utils import counters
+
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, enable_pruning
+
+    torch._dynamo.reset()
+    compiled = _policy(compile_model=True, compile_mode=mode)
+    eager = _policy()
+    with (enable_pruning(compiled, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24)) as a,
+          enable_pruning(eager, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))):
+        counters.clear()
+        for seed in (11, 12, 13):
+            inputs = _inputs(compiled, seed)
+            got = compiled.model.sample_actions(**inputs, num_steps=3).clone()
+            torch.testing.assert_close(got, eager.model.sample_actions(**inputs, num_steps=3), atol=2e-3, rtol=0)
+        assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
+        assert not counters["graph_break"], dict(counters["graph_break"])
+        assert a.last_indices is None  # nothing of a compiled call left on the handle
+    inputs = _inputs(compiled, 14)
+    torch.testing.assert_close(compiled.model.sample_actions(**inputs, num_steps=3).clone(),
+                               eager.model.sample_actions(**inputs, num_steps=3), atol=2e-3, rtol=0)
+    torch._dynamo.reset()
+
+
+def test_select_op_under_reduce_overhead_creates_no_pool_tables():
+    """The op's device tables are made outside cudagraph trees' pool on first use inside a compiled call."""
+    import geoscaffold_kernels
+    from geoscaffold_kernels import device_cache
+
+    device_cache.clear()
+    torch._dynamo.reset()
+
+    @torch.compile(mode="reduce-overhead")
+    def pick(attn):
+        return geoscaffold_kernels.select(attn, keep=51, grid=(16, 16), num_views=3, check_finite=False) + 0
+
+    for seed in range(4):
+        attn = torch.rand(1, 8, 200, 768, device="cuda", generator=torch.Generator("cuda").manual_seed(seed))
+        want = geoscaffold_kernels.select(attn, keep=51, grid=(16, 16), num_views=3, backend="torch")
+        assert torch.equal(pick(attn), want)
+    torch._dynamo.reset()
