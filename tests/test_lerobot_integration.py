@@ -527,7 +527,7 @@ def test_lerobots_compile_model_path(monkeypatch):
     compiled = build_pi05("tiny", compile_model=True, compile_mode="max-autotune")
     eager = tiny_policy("pi05")
     assert requested == ["max-autotune"] * 2  # sample_actions and forward
-    with enable_pruning(compiled, ratio=0.875) as a, enable_pruning(eager, ratio=0.875) as b:
+    with enable_pruning(compiled, ratio=0.875, record=True) as a, enable_pruning(eager, ratio=0.875) as b:
         counters.clear()
         for seed in (71, 73, 79):
             batch = batch_for(compiled, seed=seed)
