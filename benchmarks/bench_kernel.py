@@ -5,25 +5,24 @@
 Medians of ``triton.testing.do_bench`` (plain launches) and ``do_bench_cudagraph`` (graph replays), bf16
 attention ``[B, 8, Tq, V*T]``, keep = 20% of each view. GB/s counts the attention bytes read once, against
 a measured device-to-device copy (bytes read + written). Writes ``kernel_<card>.json`` (the generic
-results form read by ``geoscaffold_kernels.results_table``) and prints the table.
+results form read by ``benchmarks/report.py``) and prints the table.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import pathlib
 import sys
 import time
 
 import torch
-import triton
 from triton.testing import do_bench, do_bench_cudagraph
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import reference
 from geoscaffold_kernels import keep_count, launch, select
+from geoscaffold_kernels.provenance import provenance
 
 # (B, V, Tq, grid): the issue's grid of shapes, the headline shape (pi0.5 at B = 1) first
 SHAPES = [(B, V, Tq, grid) for B in (1, 8, 64) for V in (3, 2) for Tq in (200, 48) for grid in ((16, 16), (24, 24))]
@@ -52,7 +51,8 @@ def main() -> None:
     args = parser.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("bench_kernel.py needs a CUDA GPU")
-    card = torch.cuda.get_device_name()
+    header = provenance("cuda")
+    card = header["card"]
     copy_gbs = copy_bandwidth()
     print(f"{card}: device-to-device copy {copy_gbs:.0f} GB/s (read + write)", flush=True)
     rows: list[dict] = []
@@ -109,12 +109,7 @@ def main() -> None:
         print(row, flush=True)
         result = {
             "title": "Selection latency, microseconds (median), bf16 attention, H=8, keep 20%",
-            "card": card,
-            "torch": torch.__version__,
-            "triton": triton.__version__,
-            "cuda": torch.version.cuda,
-            "date": datetime.date.today().isoformat(),
-            "command": "python benchmarks/bench_kernel.py --out benchmarks/results",
+            **header,
             "notes": f"launch knobs num_warps={launch.NUM_WARPS}, tile_elements={launch.TILE_ELEMENTS} (grids > 256 "
                      f"tokens: {launch.LARGE_GRID_TILE_ELEMENTS}), "
                      f"programs_per_sm={launch.PROGRAMS_PER_SM}, unroll_heads={int(launch.UNROLL_HEADS)}; "

@@ -20,10 +20,8 @@ try/except: a failure prints its traceback and the run goes on.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import re
-import sys
 import time
 import traceback
 from pathlib import Path
@@ -38,26 +36,10 @@ IDEAL_COLUMNS = ["batch", "variant", "ratio", "mode", "tokens_after_K", "prefill
 SELECT_COLUMNS = ["batch", "method", "ratio", "attn_shape", "mode", "ms"]
 
 
-def _card(device: torch.device) -> str:
-    if device.type != "cuda":
-        return "cpu"
-    return torch.cuda.get_device_name(device)
-
-
 def _slug(card: str) -> str:
     name = card.lower().replace("nvidia", "")
     match = re.search(r"(h100|h200|a100|l40s|b200|gh200)", name)
     return match.group(1) if match else (re.sub(r"[^a-z0-9]+", "_", name).strip("_") or "gpu")
-
-
-def _versions() -> dict[str, str]:
-    try:
-        import triton
-
-        triton_version = triton.__version__
-    except Exception:  # noqa: BLE001  (triton is optional on CPU boxes)
-        triton_version = "n/a"
-    return {"torch": torch.__version__, "triton": triton_version, "cuda": str(torch.version.cuda)}
 
 
 def _section(name: str, fn: Any, *args: Any, **kwargs: Any) -> Any:
@@ -279,8 +261,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     started = time.perf_counter()
     device = torch.device(args.device)
-    card = _card(device)
-    print(f"card: {card}  size: {args.size}  dtype: {args.dtype}  {_versions()}", flush=True)
+    from geoscaffold_kernels.provenance import provenance
+
+    header = provenance(device)
+    card = header["card"] if device.type == "cuda" else "cpu"
+    print(f"card: {card}  size: {args.size}  dtype: {args.dtype}  torch {header['torch']}  triton "
+          f"{header['triton']}  cuda {header['cuda']}", flush=True)
     title = (f"pi0.5 ({args.size}, {args.dtype}, random weights) per-stage latency, 3 camera slots (1 masked), "
              f"200 text tokens (60 valid), 10 denoise steps, anchor layer K=2. eager rows: total = sample_actions "
              f"end to end; cuda_graph rows: prefill = CUDA-graph replay, total = encode + prefill + denoise medians")
@@ -288,9 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     ideal_rows: list[list] = []
     select_rows: list[list] = []
     result = {
-        "title": title, "card": card, **_versions(),
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "title": title, **header, "card": card,
         "columns": POLICY_COLUMNS, "rows": policy_rows,
         "tables": [
             {"title": title, "columns": POLICY_COLUMNS, "rows": policy_rows},

@@ -31,6 +31,7 @@ from triton.testing import do_bench_cudagraph
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from geoscaffold_kernels import keep_count, launch, select
+from geoscaffold_kernels.provenance import provenance
 from geoscaffold_kernels.kernels.select_kernel import geoscaffold_select_kernel
 
 SHAPES = [(1, 3, 200, (16, 16)), (8, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
@@ -134,7 +135,7 @@ def main() -> None:
     best = min(ok, key=lambda r: r["geomean_us"]) if ok else None
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    report = {"card": torch.cuda.get_device_name(), "torch": torch.__version__, "shapes": [list(s) for s in SHAPES],
+    report = {**provenance("cuda"), "shapes": [list(s) for s in SHAPES],
               "default": dict(zip(names, default)), "best": best,
               "decomposition_us": decomposition, "results": results, "compiled": compiled_variants()}
     (out / "tune.json").write_text(json.dumps(report, indent=1))

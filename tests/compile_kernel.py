@@ -7,7 +7,7 @@ setting on CPU) kernels are interpreter objects that the compiler cannot take. P
 import json
 import sys
 
-from geoscaffold_kernels.kernels.offline import compile_ptx
+from benchmarks.offline import compile_ptx
 from geoscaffold_kernels.presets import KERNEL_METHODS, method_id
 
 # Triton turns every int argument equal to 1 into a constant (stride_t is 1 for contiguous attention);

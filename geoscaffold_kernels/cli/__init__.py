@@ -7,7 +7,6 @@ imported by the subcommands that need it):
   kept-token pictures and a JSON of every number.
 - ``radius`` coverage radius of every preset over a range of pruning ratios (table + plot).
 - ``viz``    kept-token layouts of chosen presets at one ratio, on a grid or over image files.
-- ``bench``  run the kernel / policy benchmarks (GPU) and regenerate the README results table.
 
 Errors the user can fix (bad arguments, missing files, wrong checkpoints) are raised as
 :class:`CLIError` and printed as one line ``geoscaffold: error: ...`` with exit code 2.
@@ -33,7 +32,6 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
     "radius": ("radius", "coverage radius of every preset over pruning ratios (table + PNG plot)"),
     "viz": ("viz", "pictures of the kept tokens of chosen presets at one ratio"),
-    "bench": ("bench", "run the benchmarks (GPU) and regenerate the README results table"),
 }
 
 
@@ -47,7 +45,7 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="geoscaffold",
-        description="GeoScaffold visual-token pruning for VLA policies: demos, pictures and benchmarks.",
+        description="GeoScaffold visual-token pruning for VLA policies: demos and pictures.",
         epilog="Run 'geoscaffold <command> --help' for the options of each command.",
     )
     from geoscaffold_kernels.cli._common import package_version

@@ -20,11 +20,8 @@ Camera images: --image FILE [FILE ...] (one per camera), else a drawn tabletop s
 from __future__ import annotations
 
 import argparse
-import platform
-import shlex
 import statistics
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +37,7 @@ from geoscaffold_kernels.cli._common import (
     resolve_dtype,
     write_json,
 )
+from geoscaffold_kernels.provenance import card_name, provenance, versions
 
 STAGES = ("image_encode", "prefill", "denoise", "total")
 STAGE_LABELS = {"image_encode": "image enc", "prefill": "prefill", "denoise": "denoise", "total": "total"}
@@ -224,42 +222,14 @@ def _anchor_map(attention, query_mask, views: int, T: int) -> list[list[float]]:
     return [row[v * T : (v + 1) * T].tolist() for v in range(views)]
 
 
-def _versions() -> dict[str, str | None]:
-    import torch
-
-    v: dict[str, str | None] = {"python": platform.python_version(), "torch": torch.__version__}
-    for mod in ("lerobot", "transformers", "triton"):
-        try:
-            from importlib.metadata import version
-
-            v[mod] = version(mod)
-        except Exception:  # noqa: BLE001
-            v[mod] = None
-    return v
-
-
-def _device_name(device: str) -> str:
-    if device.startswith("cuda"):
-        import torch
-
-        return torch.cuda.get_device_name(torch.device(device))
-    import os
-
-    return f"CPU ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
-
-
 # -------------------------------------------------------------------------------------------------- run
 
 
 def run(args: argparse.Namespace) -> int:
-    from geoscaffold_kernels.cli._policy import integration, load_checkpoint, policy_inputs
+    from geoscaffold_kernels.cli._policy import integration
 
     integ = integration()
     import torch
-
-    from geoscaffold_kernels import coverage_radius
-    from geoscaffold_kernels.cli.progress import Progress, track
-    from geoscaffold_kernels.cli.viz import draw_layouts
 
     methods = args.methods or ["geoscaffold", "fastv"]
     if args.layer < 1:
@@ -276,159 +246,30 @@ def run(args: argparse.Namespace) -> int:
     out = out_dir(args.out)
     torch.manual_seed(args.seed)
 
-    # ---- the policy
-    if args.policy is not None:
-        print(f"policy: {args.policy} (checkpoint)")
-        print(f"device: {device} [{_device_name(device)}], dtype: {dtype}", flush=True)
-        with Progress("loading checkpoint"):
-            policy, ckpt_size = load_checkpoint(args.policy, device=device, dtype=dtype)
-        size = ckpt_size
-    else:
-        size = args.size if args.size != "auto" else ("full" if gpu else "small")
-        if size == "full" and not gpu:
-            print("note: --size full on CPU takes many minutes per run (3B parameters)", file=sys.stderr)
-        print(f"policy: pi0.5, random weights, size {size}")
-        print(f"device: {device} [{_device_name(device)}], dtype: {dtype}", flush=True)
-        with Progress(f"building pi0.5 ({size})"):
-            policy = integ.build.build_pi05(
-                size, dtype=dtype, device=device, seed=args.seed, attn_implementation=args.attn
-            )
-    model = policy.model
-    cfg = policy.config
-    kind = getattr(cfg, "type", "pi05")
-    depth = len(model.paligemma_with_expert.paligemma.model.language_model.layers)
+    policy, size = _load_policy(args, integ, device=device, dtype=dtype)
+    depth = len(policy.model.paligemma_with_expert.paligemma.model.language_model.layers)
     if args.layer >= depth:
         raise CLIError(f"--layer {args.layer} must be below the model's {depth} decoder layers")
-
-    # ---- one observation, one noise: every configuration sees the same inputs
-    n_cams = len(cfg.image_features)
-    max_len = cfg.tokenizer_max_length
-    cams = _camera_images(args.image, n_cams, tuple(cfg.image_resolution), args.seed)
-    if args.policy is not None:
-        mi = policy_inputs(policy, cams, task=args.task, path=args.policy, size=ckpt_size, seed=args.seed)
-    else:
-        batch = integ.inputs.make_batch(
-            policy, 1, prompt_lengths=[min(args.prompt_tokens, max_len)], seed=args.seed
-        )
-        mi = batch["model_inputs"]
-        for v in range(n_cams):  # the given images, then masked slots (pixels -1, as lerobot fills them)
-            valid = v < len(cams)
-            mi["images"][v] = cams[v].to(device) * 2 - 1 if valid else -torch.ones_like(mi["images"][v])
-            mi["img_masks"][v] = torch.full((1,), valid, dtype=torch.bool, device=device)
+    cams, mi = _observation(args, policy, integ, size=size, device=device)
     text_mask = mi.get("masks", mi.get("lang_masks"))
-
-    # ---- unpruned
-    runs: list[dict[str, Any]] = []
     print(
-        f"{len(cams)} of {n_cams} camera slot(s) valid, {int(text_mask.sum())} prompt tokens; "
-        f"timing: {repeats} round-robin run(s) per configuration after {warmup} warm-up round(s), "
+        f"{len(cams)} of {len(policy.config.image_features)} camera slot(s) valid, {int(text_mask.sum())} prompt "
+        f"tokens; timing: {repeats} round-robin run(s) per configuration after {warmup} warm-up round(s), "
         f"{'median' if gpu else 'fastest'} reported",
         flush=True,
     )
     configs = [("unpruned", 0.0)] + [(m, r) for r in args.ratios for m in methods]
-    grid: tuple[int, int] | None = None
-    with Progress("unpruned"):
-        ref = _actions(policy, mi)
-        again = _actions(policy, mi)
-    noise_floor = _action_diff(again, ref)
-    runs.append(
-        {
-            "method": "unpruned",
-            "ratio": 0.0,
-            "keep": None,
-            "action_diff": noise_floor,
-            "coverage_radius": None,
-        }
-    )
-
-    pictures: dict[float, dict[str, Any]] = {}
-    for method, ratio in track(configs[1:], "pruned runs (actions, kept tokens)"):
-        with integ.enable_pruning(policy, ratio=ratio, layer=args.layer, method=method, record=True) as h:
-            acts = _actions(policy, mi)
-            idx = h.last_indices.detach().cpu()
-            att = h.last_attention.detach().float().cpu() if h.last_attention is not None else None
-            qmask = (
-                h.last_query_mask.detach().cpu() if getattr(h, "last_query_mask", None) is not None else None
-            )
-            grid = tuple(h.grid)
-        keep = idx.shape[-1] // n_cams
-        views = len(cams)  # the valid camera slots come first; masked slots are not reported
-        T = grid[0] * grid[1]
-        rad = coverage_radius(idx, grid=grid, num_views=n_cams)[0, :views].tolist()
-        runs.append(
-            {
-                "method": method,
-                "ratio": ratio,
-                "keep": keep,
-                "action_diff": _action_diff(acts, ref),
-                "coverage_radius": [round(r, 4) for r in rad],
-                "kept": [
-                    [t - v * T for t in idx[0, v * keep : (v + 1) * keep].tolist()] for v in range(views)
-                ],
-            }
-        )
-        pic = pictures.setdefault(ratio, {"kept": {}, "radius": {}, "attention": None, "keep": keep})
-        pic["kept"][method] = runs[-1]["kept"]
-        pic["radius"][method] = runs[-1]["coverage_radius"]
-        if att is not None and pic["attention"] is None:
-            pic["attention"] = _anchor_map(att, qmask, views, T)
-
-    # ---- latency (without record=True: keeping the attention around costs nothing there)
+    runs, pictures, grid = _accuracy_runs(policy, mi, configs, layer=args.layer, views=len(cams), integ=integ)
+    # latency without record=True: keeping the attention around costs nothing there
     samples = time_configs(policy, mi, configs, layer=args.layer, repeats=repeats, warmup=warmup, integ=integ)
     stat = latency_statistic(device)
-    reduce = statistics.median if stat == "median" else min
-    lats = [{k: reduce(v) for k, v in smp.items()} for smp in samples]
-    base = lats[0]
-    for r, lat, smp in zip(runs, lats, samples, strict=True):
-        r["latency_ms"] = lat
-        r["latency_samples_ms"] = smp
-        r["speedup"] = {k: base[k] / lat[k] if lat[k] > 0 else None for k in STAGES}
+    _attach_latency(runs, samples, stat)
 
-    # ---- report
     _print_table(runs, stat)
-    files = []
-    label = f"pi0.5 {size}" if args.policy is None else f"{kind} {args.policy.name}"
-    for ratio, pic in pictures.items():
-        fig = draw_layouts(
-            pic["kept"],
-            grid,
-            ratio=ratio,
-            keep=pic["keep"],
-            images=cams,
-            attention=pic["attention"],
-            attention_label=f"layer {args.layer - 1} attention",
-            radius=pic["radius"],
-            regions=(4, 4),
-            row_titles=[k.split(".")[-1] for k in cfg.image_features][: len(cams)],
-            title=f"{label}: kept tokens at R = {ratio:g} ({pic['keep']} of {grid[0] * grid[1]} per camera)",
-            footer=(
-                "random weights: the attention is untrained, so which tokens score high means little; "
-                "load a real checkpoint with --policy"
-                if args.policy is None
-                else f"task: {args.task!r}"
-            )
-            + "; blue lines: 4x4 regions",
-        )
-        path = out / f"kept_R{ratio:g}.png"
-        fig.save(path)
-        files.append(path.name)
+    files = _write_pictures(out, pictures, grid, args=args, policy=policy, size=size, cams=cams)
     data = {
-        "command": "geoscaffold " + shlex.join(getattr(args, "_argv", [])),
-        "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "device": device,
-        "device_name": _device_name(device),
-        "dtype": dtype,
-        "attn_implementation": args.attn,
-        "policy": {
-            "type": kind,
-            "size": size,
-            "checkpoint": str(args.policy) if args.policy else None,
-            "decoder_layers": depth,
-            "denoise_steps": cfg.num_inference_steps,
-            "chunk_size": cfg.chunk_size,
-        },
-        "versions": _versions(),
-        "cameras": n_cams,
+        **_header(args, policy, device=device, dtype=dtype, size=size, depth=depth),
+        "cameras": len(policy.config.image_features),
         "valid_cameras": len(cams),
         "grid": list(grid) if grid else None,
         "tokens_per_view": grid[0] * grid[1] if grid else None,
@@ -447,6 +288,158 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {out / f}")
     print(f"wrote {out / 'demo.json'}")
     return 0
+
+
+def _load_policy(args: argparse.Namespace, integ, *, device: str, dtype: str):
+    """(policy, size): the --policy checkpoint, else a random-weight pi0.5 of --size."""
+    from geoscaffold_kernels.cli._policy import load_checkpoint
+    from geoscaffold_kernels.cli.progress import Progress
+
+    gpu = device.startswith("cuda")
+    if args.policy is not None:
+        print(f"policy: {args.policy} (checkpoint)")
+        print(f"device: {device} [{card_name(device)}], dtype: {dtype}", flush=True)
+        with Progress("loading checkpoint"):
+            return load_checkpoint(args.policy, device=device, dtype=dtype)
+    size = args.size if args.size != "auto" else ("full" if gpu else "small")
+    if size == "full" and not gpu:
+        print("note: --size full on CPU takes many minutes per run (3B parameters)", file=sys.stderr)
+    print(f"policy: pi0.5, random weights, size {size}")
+    print(f"device: {device} [{card_name(device)}], dtype: {dtype}", flush=True)
+    with Progress(f"building pi0.5 ({size})"):
+        policy = integ.build.build_pi05(size, dtype=dtype, device=device, seed=args.seed,
+                                        attn_implementation=args.attn)
+    return policy, size
+
+
+def _observation(args: argparse.Namespace, policy, integ, *, size: str, device: str):
+    """(camera images, model inputs): one observation that every configuration sees (same noise too)."""
+    import torch
+
+    from geoscaffold_kernels.cli._policy import policy_inputs
+
+    cfg = policy.config
+    n_cams = len(cfg.image_features)
+    cams = _camera_images(args.image, n_cams, tuple(cfg.image_resolution), args.seed)
+    if args.policy is not None:
+        return cams, policy_inputs(policy, cams, task=args.task, path=args.policy, size=size, seed=args.seed)
+    prompt = min(args.prompt_tokens, cfg.tokenizer_max_length)
+    mi = integ.inputs.make_batch(policy, 1, prompt_lengths=[prompt], seed=args.seed)["model_inputs"]
+    for v in range(n_cams):  # the given images, then masked slots (pixels -1, as lerobot fills them)
+        valid = v < len(cams)
+        mi["images"][v] = cams[v].to(device) * 2 - 1 if valid else -torch.ones_like(mi["images"][v])
+        mi["img_masks"][v] = torch.full((1,), valid, dtype=torch.bool, device=device)
+    return cams, mi
+
+
+def _accuracy_runs(policy, mi: dict, configs: list[tuple[str, float]], *, layer: int, views: int, integ):
+    """(runs, pictures, grid): per configuration the action difference to the unpruned run, the kept tokens
+    and their coverage radius (the unpruned row's diff is a second unpruned run: the noise floor); per ratio
+    what the kept-token picture needs. Only the ``views`` valid camera slots (they come first) are reported."""
+    from geoscaffold_kernels import coverage_radius
+    from geoscaffold_kernels.cli.progress import Progress, track
+
+    n_cams = len(policy.config.image_features)
+    with Progress("unpruned"):
+        ref = _actions(policy, mi)
+        again = _actions(policy, mi)
+    runs: list[dict[str, Any]] = [
+        {"method": "unpruned", "ratio": 0.0, "keep": None, "action_diff": _action_diff(again, ref),
+         "coverage_radius": None}
+    ]
+    pictures: dict[float, dict[str, Any]] = {}
+    grid: tuple[int, int] | None = None
+    for method, ratio in track(configs[1:], "pruned runs (actions, kept tokens)"):
+        with integ.enable_pruning(policy, ratio=ratio, layer=layer, method=method, record=True) as h:
+            acts = _actions(policy, mi)
+            idx = h.last_indices.detach().cpu()
+            att = h.last_attention.detach().float().cpu() if h.last_attention is not None else None
+            qmask = (
+                h.last_query_mask.detach().cpu() if getattr(h, "last_query_mask", None) is not None else None
+            )
+            grid = tuple(h.grid)
+        keep = idx.shape[-1] // n_cams
+        T = grid[0] * grid[1]
+        rad = coverage_radius(idx, grid=grid, num_views=n_cams)[0, :views].tolist()
+        kept = [[t - v * T for t in idx[0, v * keep : (v + 1) * keep].tolist()] for v in range(views)]
+        runs.append({"method": method, "ratio": ratio, "keep": keep, "action_diff": _action_diff(acts, ref),
+                     "coverage_radius": [round(r, 4) for r in rad], "kept": kept})
+        pic = pictures.setdefault(ratio, {"kept": {}, "radius": {}, "attention": None, "keep": keep})
+        pic["kept"][method] = kept
+        pic["radius"][method] = runs[-1]["coverage_radius"]
+        if att is not None and pic["attention"] is None:
+            pic["attention"] = _anchor_map(att, qmask, views, T)
+    return runs, pictures, grid
+
+
+def _attach_latency(runs: list[dict[str, Any]], samples: list[dict[str, list[float]]], stat: str) -> None:
+    """Each run's latency per stage (``stat`` of its samples), the samples, and the speedup over unpruned."""
+    reduce = statistics.median if stat == "median" else min
+    lats = [{k: reduce(v) for k, v in smp.items()} for smp in samples]
+    base = lats[0]
+    for r, lat, smp in zip(runs, lats, samples, strict=True):
+        r["latency_ms"] = lat
+        r["latency_samples_ms"] = smp
+        r["speedup"] = {k: base[k] / lat[k] if lat[k] > 0 else None for k in STAGES}
+
+
+def _write_pictures(out: Path, pictures: dict[float, dict[str, Any]], grid, *, args, policy, size: str,
+                    cams) -> list[str]:
+    """kept_R<ratio>.png per ratio (kept tokens over each camera image, the anchor attention on the left)."""
+    from geoscaffold_kernels.cli.viz import draw_layouts
+
+    cfg = policy.config
+    kind = getattr(cfg, "type", "pi05")
+    label = f"pi0.5 {size}" if args.policy is None else f"{kind} {args.policy.name}"
+    note = (
+        "random weights: the attention is untrained, so which tokens score high means little; "
+        "load a real checkpoint with --policy"
+        if args.policy is None
+        else f"task: {args.task!r}"
+    )
+    files = []
+    for ratio, pic in pictures.items():
+        fig = draw_layouts(
+            pic["kept"],
+            grid,
+            ratio=ratio,
+            keep=pic["keep"],
+            images=cams,
+            attention=pic["attention"],
+            attention_label=f"layer {args.layer - 1} attention",
+            radius=pic["radius"],
+            regions=(4, 4),
+            row_titles=[k.split(".")[-1] for k in cfg.image_features][: len(cams)],
+            title=f"{label}: kept tokens at R = {ratio:g} ({pic['keep']} of {grid[0] * grid[1]} per camera)",
+            footer=note + "; blue lines: 4x4 regions",
+        )
+        path = out / f"kept_R{ratio:g}.png"
+        fig.save(path)
+        files.append(path.name)
+    return files
+
+
+def _header(args: argparse.Namespace, policy, *, device: str, dtype: str, size: str, depth: int) -> dict:
+    """demo.json's provenance (command, date, device, versions) and the policy's description."""
+    prov = provenance(device, command=["geoscaffold", *getattr(args, "_argv", [])])
+    cfg = policy.config
+    return {
+        "command": prov["command"],
+        "date": prov["date"],
+        "device": device,
+        "device_name": prov["card"],
+        "dtype": dtype,
+        "attn_implementation": args.attn,
+        "policy": {
+            "type": getattr(cfg, "type", "pi05"),
+            "size": size,
+            "checkpoint": str(args.policy) if args.policy else None,
+            "decoder_layers": depth,
+            "denoise_steps": cfg.num_inference_steps,
+            "chunk_size": cfg.chunk_size,
+        },
+        "versions": {k: prov[k] for k in versions()},
+    }
 
 
 def _print_table(runs: list[dict[str, Any]], stat: str) -> None:

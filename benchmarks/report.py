@@ -1,4 +1,9 @@
-"""Markdown tables from benchmark results files, and the README section generated from them.
+"""Regenerate the README's results section from the benchmark results files (any machine, no GPU needed).
+
+    python benchmarks/report.py                # rewrite README.md between the results markers
+    python benchmarks/report.py --no-readme    # only print the tables
+    python benchmarks/report.py --run          # GPU: run bench_kernel.py and bench_policy.py first
+
 
 A results file (``benchmarks/results/*.json``) is one table, or several under ``"tables"``::
 
@@ -13,17 +18,21 @@ table is headed by its card, versions, date and command, so no number appears wi
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
+import shlex
+import subprocess
+import sys
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
-META_KEYS = ("card", "torch", "triton", "cuda", "date", "command")
-
-__all__ = ["BEGIN", "END", "ResultsError", "load_results", "render_markdown", "render_table", "update_readme"]
+META_KEYS = ("card", "torch", "triton", "cuda", "date", "command", "launch_config")
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = {"kernel": "benchmarks/bench_kernel.py", "policy": "benchmarks/bench_policy.py"}
 
 
 class ResultsError(ValueError):
@@ -119,6 +128,9 @@ def render_table(t: dict, *, level: int = 3) -> str:
     if t.get("command"):
         lines.append("")
         lines.append(f"`{t['command']}`")
+    if t.get("launch_config"):
+        lines.append("")
+        lines.append("launch config: " + ", ".join(f"{k}={v}" for k, v in t["launch_config"].items()))
     lines.append("")
     cols = [_fmt(c) for c in t["columns"]]
     lines.append("| " + " | ".join(cols) + " |")
@@ -134,7 +146,7 @@ def render_markdown(tables: Iterable[dict], *, level: int = 3) -> str:
     tables = list(tables)
     if not tables:
         return (
-            "No benchmark results yet: run `geoscaffold bench` on a machine with a CUDA GPU "
+            "No benchmark results yet: run `python benchmarks/report.py --run` on a machine with a CUDA GPU "
             "(results go to `benchmarks/results/`)."
         )
     return "\n\n".join(render_table(t, level=level) for t in tables)
@@ -154,3 +166,65 @@ def update_readme(readme: str | Path, markdown: str) -> bool:
         return False
     p.write_text(new)
     return True
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="report.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--run", action="store_true",
+                   help="GPU: run the benchmarks first (else only regenerate the tables from existing results)")
+    p.add_argument("--only", choices=tuple(SCRIPTS), default=None, help="with --run: run only one of the benchmarks")
+    p.add_argument("--root", type=Path, default=ROOT, help="repository checkout holding benchmarks/ and README.md")
+    p.add_argument("--results", type=Path, default=None, help="results folder (default ROOT/benchmarks/results)")
+    p.add_argument("--readme", type=Path, default=None, help="README to update (default ROOT/README.md)")
+    p.add_argument("--no-readme", action="store_true", help="print the tables, do not touch the README")
+    p.add_argument("--quick", action="store_true", help="with --run: pass --quick to the benchmarks")
+    p.add_argument("--kernel-args", default="", help="with --run: extra arguments for bench_kernel.py (one string)")
+    p.add_argument("--policy-args", default="", help="with --run: extra arguments for bench_policy.py (one string)")
+    return p
+
+
+def _run_benchmarks(args: argparse.Namespace, root: Path, results: Path) -> None:
+    import torch
+
+    if not torch.cuda.is_available():
+        raise ResultsError("--run needs a CUDA GPU and none was found; without --run the README tables are "
+                           "regenerated from the existing results")
+    names = [args.only] if args.only else list(SCRIPTS)
+    for name in names:
+        if not (root / SCRIPTS[name]).is_file():
+            raise ResultsError(f"{root / SCRIPTS[name]} not found (pass --root, a checkout of the repository)")
+    results.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        extra = shlex.split(getattr(args, f"{name}_args") or "")
+        cmd = [sys.executable, str(root / SCRIPTS[name]), "--out", str(results),
+               *(["--quick"] if args.quick else []), *extra]
+        print(f"$ {shlex.join(cmd)}", flush=True)
+        rc = subprocess.call(cmd, cwd=root)
+        if rc != 0:
+            raise ResultsError(f"{SCRIPTS[name]} failed with exit code {rc}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Exit code 0, or 2 after one line ``report.py: error: ...`` (bad results file, README without markers)."""
+    args = _parser().parse_args(argv)
+    root = args.root.expanduser()
+    # absolute: the benchmark scripts run with cwd = root
+    results = (args.results.expanduser() if args.results else root / "benchmarks" / "results").resolve()
+    readme = args.readme.expanduser() if args.readme else root / "README.md"
+    try:
+        if args.run:
+            _run_benchmarks(args, root, results)
+        tables = load_results(results)
+        md = render_markdown(tables)
+        print(md)
+        if not args.no_readme:
+            changed = update_readme(readme, md)
+            print(f"{'updated' if changed else 'unchanged'}: {readme} ({len(tables)} table(s) from {results})")
+    except ResultsError as e:
+        print(f"report.py: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,8 +1,9 @@
 """Compile the fused kernel without a GPU: PTX for any architecture, and ptxas's register report.
 
-Used by ``tests/compile_kernel.py`` (every preset compiles for sm_80 / sm_89 / sm_90 in CI) and by
-``benchmarks/kernel_registers.py`` (registers and spills per preset and launch setting, the first thing
-that decides occupancy, checked on a CPU box before spending GPU time). Must run with
+Development tooling, kept out of the wheel (it needs the ptxas / cuobjdump that ship with Triton). Used by
+``tests/compile_kernel.py`` (every preset compiles for sm_80 / sm_89 / sm_90 in CI) and by
+``benchmarks/kernel_registers.py`` (registers and spills per preset and launch setting, the first thing that
+decides occupancy, checked on a CPU box before spending GPU time). Must run with
 ``TRITON_INTERPRET`` unset: under the interpreter kernels are not compilable objects.
 """
 
@@ -17,7 +18,7 @@ import triton
 from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
 
-from .select_kernel import geoscaffold_select_kernel as kernel
+from geoscaffold_kernels.kernels.select_kernel import geoscaffold_select_kernel as kernel
 
 POINTER_TYPES = {
     "attn_ptr": "*bf16", "mask_ptr": "*u8", "tables_ptr": "*i32", "qkeep_ptr": "*i32", "nu_ptr": "*fp32",
