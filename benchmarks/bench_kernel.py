@@ -1,10 +1,12 @@
 """Selection latency on a GPU: fused Triton kernel vs the PyTorch path vs FastV in plain torch vs the oracle.
 
-    python benchmarks/bench_kernel.py --out benchmarks/results
+    python benchmarks/bench_kernel.py --out benchmarks/results [--config best_config.json]
 
 Medians of ``triton.testing.do_bench`` (plain launches) and ``do_bench_cudagraph`` (graph replays), bf16
 attention ``[B, 8, Tq, V*T]``, keep = 20% of each view. GB/s counts the attention bytes read once, against
-a measured device-to-device copy (bytes read + written). Writes ``kernel_<card>.json`` (the generic
+a measured device-to-device copy (bytes read + written). The kernel runs with ``--config`` (a
+``LaunchConfig`` JSON as ``tune_kernel.py`` writes it), else the card's default from
+``geoscaffold_kernels/launch_configs.json``; the results file records the configuration under ``launch_config``. Writes ``kernel_<card>.json`` (the generic
 results form read by ``benchmarks/report.py``) and prints the table.
 """
 
@@ -21,7 +23,8 @@ from triton.testing import do_bench, do_bench_cudagraph
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 import reference
-from geoscaffold_kernels import keep_count, launch, select
+from geoscaffold_kernels import keep_count, select
+from geoscaffold_kernels.launch_config import LaunchConfig, current_config, load_config, use_config
 from geoscaffold_kernels.provenance import provenance
 
 # (B, V, Tq, grid): the issue's grid of shapes, the headline shape (pi0.5 at B = 1) first
@@ -48,9 +51,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="benchmarks/results")
     parser.add_argument("--quick", action="store_true", help="fewer shapes and repetitions")
+    parser.add_argument("--config", default=None, help="LaunchConfig JSON (default: the card's default)")
     args = parser.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("bench_kernel.py needs a CUDA GPU")
+    config = load_config(args.config) if args.config else current_config(torch.device("cuda"))
+    with use_config(config):
+        run(args, config)
+
+
+def run(args: argparse.Namespace, config: LaunchConfig) -> None:
     header = provenance("cuda")
     card = header["card"]
     copy_gbs = copy_bandwidth()
@@ -110,10 +120,8 @@ def main() -> None:
         result = {
             "title": "Selection latency, microseconds (median), bf16 attention, H=8, keep 20%",
             **header,
-            "notes": f"launch knobs num_warps={launch.NUM_WARPS}, tile_elements={launch.TILE_ELEMENTS} (grids > 256 "
-                     f"tokens: {launch.LARGE_GRID_TILE_ELEMENTS}), "
-                     f"programs_per_sm={launch.PROGRAMS_PER_SM}, unroll_heads={int(launch.UNROLL_HEADS)}; "
-                     f"device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
+            "launch_config": config.as_dict(),
+            "notes": f"device-to-device copy {copy_gbs:.0f} GB/s; parity = fused kernel == PyTorch path (and == "
                      "oracle where oracle_cpu is timed); fused_GBps = attention bytes / fused time; *_graph = "
                      "CUDA-graph replay; oracle_cpu = loop oracle on the host CPU; copy_frac / graph_copy_frac = "
                      "fused_GBps of the plain launch / of the graph replay over the copy bandwidth; "

@@ -258,11 +258,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dtype", choices=("bfloat16", "float32"), default="bfloat16")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--quick", action="store_true", help="fewer timed iterations")
+    parser.add_argument("--config", default=None,
+                        help="LaunchConfig JSON of the selection kernel (default: the card's default)")
     args = parser.parse_args(argv)
-    started = time.perf_counter()
+    from geoscaffold_kernels.launch_config import current_config, load_config, use_config
+
     device = torch.device(args.device)
+    config = load_config(args.config) if args.config else current_config(device)
+    with use_config(config):
+        return run(args, device, config)
+
+
+def run(args: argparse.Namespace, device: torch.device, config: Any) -> int:
+    """Every section; ``config`` is the selection kernel's launch configuration (recorded in the results)."""
     from geoscaffold_kernels.provenance import provenance
 
+    started = time.perf_counter()
     header = provenance(device)
     card = header["card"] if device.type == "cuda" else "cpu"
     print(f"card: {card}  size: {args.size}  dtype: {args.dtype}  torch {header['torch']}  triton "
@@ -274,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     ideal_rows: list[list] = []
     select_rows: list[list] = []
     result = {
-        "title": title, **header, "card": card,
+        "title": title, **header, "card": card, "launch_config": config.as_dict(),
         "columns": POLICY_COLUMNS, "rows": policy_rows,
         "tables": [
             {"title": title, "columns": POLICY_COLUMNS, "rows": policy_rows},

@@ -2,7 +2,8 @@
 # The whole GPU check of this repo in one device-machine call. Each step runs under its own time limit, clipped
 # to what is left of the call's budget, so one failure or hang never costs the rest. Timings first, alone on
 # the machine; then the GPU tests, three pytest processes at once on disjoint cores (they time nothing):
-#   tune    sweep of the kernel's launch knobs (tune.json, best.env); later steps run with the winner
+#   tune    sweep of the kernel's launch configuration (tune.json, best_config.json); the kernel and policy
+#           steps after it in the same call run with the winner (--config), and record it in their results
 #   kernel  kernel benchmark (writes kernel_<card>.json after every shape)
 #   policy  policy benchmark (writes policy_<card>.json after every section)
 #   tests   CUDA-graph / torch.compile tests of the op, kernel == oracle parity on CUDA over the full sweep
@@ -67,9 +68,10 @@ gpu_tests() {  # the three test runs at once; rc is the first failure
 run_step() {
   case $1 in
     tune) step tune 120 python benchmarks/tune_kernel.py --out "$out" --budget-s "${GEOSCAFFOLD_TUNE_S:-100}"
-          if [[ -f "$out/best.env" ]]; then source "$out/best.env"; echo "   tuned: $(cat "$out/best.env")"; fi ;;
-    kernel) step kernel 130 python benchmarks/bench_kernel.py --out "$out" ;;
-    policy) step policy 300 python benchmarks/bench_policy.py --out "$out" ;;
+          if [[ -f "$out/best_config.json" ]]; then config=(--config "$out/best_config.json")
+            echo "   tuned: $(tr -d '\n' < "$out/best_config.json")"; fi ;;
+    kernel) step kernel 130 python benchmarks/bench_kernel.py --out "$out" "${config[@]}" ;;
+    policy) step policy 300 python benchmarks/bench_policy.py --out "$out" "${config[@]}" ;;
     tests) export -f pin gpu_tests; export out logs; step tests 140 bash -c gpu_tests ;;
     parity) spread=""; python -c "import xdist" 2>/dev/null && spread="-n 14"
             step parity 120 python -m pytest -q $spread -p no:cacheprovider tests/test_kernel_parity.py ;;
@@ -79,6 +81,7 @@ run_step() {
     *) echo "unknown step $1" ;;
   esac
 }
+config=()  # the launch configuration of the kernel and policy steps: the card's default until a tune step
 for name in $steps; do
   run_step "$name"
   tar czf "$out/logs.tgz" -C "$logs_parent" logs

@@ -12,6 +12,7 @@ occupancy below is that bound alone (programs of ``num_warps`` warps per SM, at 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import pathlib
 import sys
@@ -20,6 +21,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 os.environ.pop("TRITON_INTERPRET", None)  # the compiler cannot take interpreter kernels
 
 from geoscaffold_kernels import keep_count, launch  # noqa: E402
+from geoscaffold_kernels.launch_config import config_for  # noqa: E402
+from geoscaffold_kernels.presets import PRESETS  # noqa: E402
 from benchmarks.offline import compile_ptx, register_report  # noqa: E402
 
 SHAPES = [(1, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
@@ -36,10 +39,11 @@ def main() -> None:
     for method in args.methods:
         for B, V, Tq, grid in SHAPES:
             T = grid[0] * grid[1]
-            M = 16 if method in launch.REGION_METHODS else 1
+            M = 16 if PRESETS[method].regional else 1
             for warps, tile, unrolled in SETTINGS:
-                S, qc, constexprs = launch._launch_plan(method, B, 8, Tq, T, V, M, True, args.sms,
-                                                       (warps, tile, launch.PROGRAMS_PER_SM, unrolled, tile))
+                config = dataclasses.replace(config_for(f"sm_{args.arch}"), num_warps=warps, tile_elements=tile,
+                                             large_grid_tile_elements=tile, unroll_heads=unrolled)
+                S, qc, constexprs = launch._launch_plan(method, B, 8, Tq, T, V, M, True, args.sms, config)
                 constexprs = dict(constexprs)
                 num_warps = constexprs.pop("num_warps")
                 ints = dict(stride_b=8 * Tq * V * T, stride_h=Tq * V * T, stride_q=V * T, stride_mb=Tq,

@@ -1,14 +1,15 @@
-"""Sweep the fused kernel's launch knobs (warps, tile size, programs per SM, head loop) on a GPU; pick one setting.
+"""Sweep the fused kernel's launch configuration (warps, tile size, programs per SM, head loop) on a GPU.
 
     python benchmarks/tune_kernel.py --out OUT [--budget-s 110]
 
-For every setting of ``launch.NUM_WARPS`` x ``TILE_ELEMENTS`` x ``PROGRAMS_PER_SM`` x ``UNROLL_HEADS`` it checks
-the kernel against the PyTorch path (a setting that changes any index is discarded) and takes the
+For every ``LaunchConfig`` of num_warps x tile_elements x programs_per_sm x unroll_heads it checks the kernel
+against the PyTorch path (a configuration that changes any index is discarded) and takes the
 CUDA-graph-replayed median of GeoScaffold's selection on the shapes that matter (pi0.5 at B = 1, 8, 64 and a
-24x24 grid at B = 64; the tile knob applies to grids of at most 256 tokens, the 24x24 shape runs with
-``LARGE_GRID_TILE_ELEMENTS`` throughout). The winner minimizes the geometric mean over those shapes. Writes
-``OUT/tune.json`` (every measurement, registers and spills of each compiled variant) and ``OUT/best.env``
-(``export GEOSCAFFOLD_...`` lines, to run bench_kernel.py with the winner before adopting it as the default).
+24x24 grid at B = 64; tile_elements applies to grids of at most 256 tokens, the 24x24 shape runs with the
+default's large_grid_tile_elements throughout). The winner minimizes the geometric mean over those shapes.
+Writes ``OUT/tune.json`` (every measurement, registers and spills of each compiled variant) and
+``OUT/best_config.json`` (the winner's fields: ``bench_kernel.py --config OUT/best_config.json`` measures it
+before it is adopted in ``geoscaffold_kernels/launch_configs.json``).
 
 First, at the default knobs, it decomposes the kernel's time by preset on the same shapes: ``stride`` reads
 no attention (launch + a trivial finish: the floor), ``fastv`` streams the attention without writing the
@@ -19,6 +20,7 @@ differs from it only by the order-table lookup.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import math
@@ -30,9 +32,10 @@ import torch
 from triton.testing import do_bench_cudagraph
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-from geoscaffold_kernels import keep_count, launch, select
-from geoscaffold_kernels.provenance import provenance
+from geoscaffold_kernels import keep_count, select
 from geoscaffold_kernels.kernels.select_kernel import geoscaffold_select_kernel
+from geoscaffold_kernels.launch_config import LaunchConfig, current_config, use_config
+from geoscaffold_kernels.provenance import provenance
 
 SHAPES = [(1, 3, 200, (16, 16)), (8, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
 # 2 warps never won on the H100 (2026-12-15) and 16 was not tried; small tiles lost everywhere, so last
@@ -40,9 +43,8 @@ WARPS = (4, 8, 16)
 TILES = (8192, 16384, 4096, 2048)
 PROGRAMS_PER_SM = (4, 2, 8, 1)
 UNROLL_HEADS = (False, True)
-# launch-module attribute -> its environment override (written to best.env); the order of a setting tuple
-KNOBS = {"NUM_WARPS": "GEOSCAFFOLD_NUM_WARPS", "TILE_ELEMENTS": "GEOSCAFFOLD_TILE_ELEMENTS",
-         "PROGRAMS_PER_SM": "GEOSCAFFOLD_PROGRAMS_PER_SM", "UNROLL_HEADS": "GEOSCAFFOLD_UNROLL_HEADS"}
+# the swept LaunchConfig fields, in the order of a setting tuple
+KNOBS = ("num_warps", "tile_elements", "programs_per_sm", "unroll_heads")
 Setting = tuple[int, int, int, bool]
 
 
@@ -55,18 +57,12 @@ def sweep_order(default: Setting) -> list[Setting]:
     return list(dict.fromkeys([default] + first + rest))
 
 
-def current_setting() -> Setting:
-    return tuple(getattr(launch, name) for name in KNOBS)
+def setting_of(config: LaunchConfig) -> Setting:
+    return tuple(getattr(config, name) for name in KNOBS)
 
 
-def apply_setting(setting: Setting) -> None:
-    for name, value in zip(KNOBS, setting):
-        setattr(launch, name, value)
-
-
-def env_line(setting: Setting) -> str:
-    """``export GEOSCAFFOLD_...=...`` for ``setting`` (booleans as 0 / 1)."""
-    return "export " + " ".join(f"{env}={int(value)}" for env, value in zip(KNOBS.values(), setting)) + "\n"
+def config_of(setting: Setting, base: LaunchConfig) -> LaunchConfig:
+    return dataclasses.replace(base, **dict(zip(KNOBS, setting)))
 
 
 def graph_us(fn) -> float:
@@ -111,24 +107,24 @@ def main() -> None:
             for attn, kw, _ in inputs]
         print(f"decomposition {method:14s} {decomposition[method]} us", flush=True)
     results = []
-    default = current_setting()
-    names = [name.lower() for name in KNOBS]
+    base = current_config(torch.device("cuda"))
+    default = setting_of(base)
+    names = list(KNOBS)
     for setting in sweep_order(default):
         if time.perf_counter() - started > args.budget_s:
             print(f"budget reached after {len(results)} settings", flush=True)
             break
-        apply_setting(setting)
         row = {**dict(zip(names, setting)), "us": [], "exact": True}
         try:
-            for attn, kw, expected in inputs:
-                fn = lambda attn=attn, kw=kw: select(attn, backend="triton", **kw)
-                row["exact"] &= bool(torch.equal(fn(), expected))
-                row["us"].append(graph_us(fn))
+            with use_config(config_of(setting, base)):
+                for attn, kw, expected in inputs:
+                    fn = lambda attn=attn, kw=kw: select(attn, backend="triton", **kw)
+                    row["exact"] &= bool(torch.equal(fn(), expected))
+                    row["us"].append(graph_us(fn))
         except Exception as exc:  # noqa: BLE001  (a setting that fails to compile or launch is skipped)
             row["error"] = f"{type(exc).__name__}: {str(exc)[:200]}"
         results.append(row)
         print(row, flush=True)
-    apply_setting(default)
     ok = [r for r in results if r["exact"] and "error" not in r and len(r["us"]) == len(SHAPES)]
     for r in ok:
         r["geomean_us"] = round(math.exp(sum(math.log(u) for u in r["us"]) / len(r["us"])), 2)
@@ -136,11 +132,12 @@ def main() -> None:
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     report = {**provenance("cuda"), "shapes": [list(s) for s in SHAPES],
-              "default": dict(zip(names, default)), "best": best,
+              "default": base.as_dict(), "best": best,
               "decomposition_us": decomposition, "results": results, "compiled": compiled_variants()}
     (out / "tune.json").write_text(json.dumps(report, indent=1))
     if best is not None:
-        (out / "best.env").write_text(env_line(tuple(best[n] for n in names)))
+        winner = config_of(tuple(best[n] for n in names), base)
+        (out / "best_config.json").write_text(json.dumps(winner.as_dict(), indent=1) + "\n")
     print("default:", next((r for r in results if tuple(r[n] for n in names) == default), None))
     print("best:", best)
     for variant in report["compiled"]:

@@ -7,7 +7,8 @@ import math
 import torch
 
 from . import ops  # registers torch.ops.geoscaffold.select
-from .presets import RANDOM_METHODS
+from .backend import choose_backend
+from .presets import PRESETS
 from .validation import check_finite_attention, check_ratio, check_select_args, sync_checks_allowed
 
 
@@ -56,10 +57,11 @@ def select(
         attn, keep=keep, grid=grid, num_views=num_views, method=method, regions=regions, rho=rho,
         query_mask=query_mask, generator=generator, backend=backend,
     )
+    backend = choose_backend(attn, method=method, grid=(h, w), regions=(nr, nc), backend=backend)
     if check_finite and sync_checks_allowed(attn):
         check_finite_attention(attn)
     random_keys = None
-    if method in RANDOM_METHODS:
+    if PRESETS[method].random:
         random_keys = torch.rand(
             attn.shape[0], num_views, h * w, generator=generator, device=attn.device, dtype=torch.float32
         )

@@ -1,8 +1,9 @@
 """Static geometry of a view: region partition and FPS order tables.
 
 Everything here depends only on the grid shape and the region split, never on data, so it is computed
-once on the CPU, cached, and copied to each device once. Both the vectorized PyTorch path and the
-Triton kernel read these tables; the oracle in ``reference/`` recomputes them its own way.
+once on the CPU, cached, and copied to each device once (``device_cache``). The vectorized PyTorch path
+reads ``ViewLayout``; the Triton kernel reads the same tables packed as ``kernel_table``; the oracle in
+``reference/`` recomputes them its own way.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import functools
 from dataclasses import dataclass
 
 import torch
+
+from .device_cache import device_copies
 
 
 def band_edges(size: int, bands: int) -> list[int]:
@@ -149,36 +152,43 @@ def view_layout(grid: tuple[int, int], regions: tuple[int, int]) -> ViewLayout:
     )
 
 
-_device_layouts: dict[tuple[tuple[int, int], tuple[int, int], torch.device], ViewLayout] = {}
+# view_layout_on(grid, regions, device): ``view_layout`` on ``device``, copied once
+view_layout_on = device_copies(view_layout)
+
+# rows of ``kernel_table``, in the order the kernel reads them
+KERNEL_TABLE_ROWS = ("region", "center_rank", "corner_rank", "local", "capacity", "seed_local", "global_rank")
 
 
-def view_layout_on(grid: tuple[int, int], regions: tuple[int, int], device: torch.device) -> ViewLayout:
-    """``view_layout`` copied to ``device`` once and cached (warm up before CUDA-graph capture)."""
-    key = (grid, regions, torch.device(device))
-    cached = _device_layouts.get(key)
-    if cached is None:
-        cached = view_layout(grid, regions).to(device)
-        _device_layouts[key] = cached
-    return cached
+@device_copies
+def kernel_table_on(grid: tuple[int, int], regions: tuple[int, int]) -> torch.Tensor:
+    """int32 [8, T]: the layout packed for the fused kernel, per token the rows ``KERNEL_TABLE_ROWS``
+    (per-region values, capacity and seed, at each token of the region), then row 7: the capacity of region
+    r at entry r (r < M <= T; the rest 0). Called as ``kernel_table_on(grid, regions, device)``: a copy on
+    ``device``, made once."""
+    layout = view_layout(grid, regions)
+    per_region_as_token = {"capacity": layout.capacity, "seed_local": layout.seed_local}
+    rows = []
+    for name in KERNEL_TABLE_ROWS:
+        if name in per_region_as_token:
+            rows.append(per_region_as_token[name][layout.region])
+        else:
+            rows.append(getattr(layout, name))
+    region_capacity = torch.zeros_like(rows[0])
+    region_capacity[: layout.capacity.numel()] = layout.capacity
+    rows.append(region_capacity)
+    return torch.stack(rows).to(torch.int32).contiguous()
 
 
 @functools.cache
-def query_keep_table(rho: float, max_queries: int) -> torch.Tensor:
-    """``m(n) = max(1, floor(rho * n + 1e-9))`` for ``n = 0..max_queries``: ``[max_queries + 1]`` int64.
+def query_keep_table(rho: float, max_queries: int, dtype: torch.dtype = torch.long) -> torch.Tensor:
+    """``m(n) = max(1, floor(rho * n + 1e-9))`` for ``n = 0..max_queries``: ``[max_queries + 1]`` (int64; the
+    kernel reads int32).
 
     Tabulated on the host in float64 so every path (torch, Triton, oracle) uses the same integer ``m``
     rather than each rounding ``rho * n`` in its own precision.
     """
-    return torch.tensor([max(1, int(rho * n + 1e-9)) for n in range(max_queries + 1)], dtype=torch.long)
+    return torch.tensor([max(1, int(rho * n + 1e-9)) for n in range(max_queries + 1)], dtype=dtype)
 
 
-_device_query_tables: dict[tuple[float, int, torch.device], torch.Tensor] = {}
-
-
-def query_keep_table_on(rho: float, max_queries: int, device: torch.device) -> torch.Tensor:
-    key = (rho, max_queries, torch.device(device))
-    cached = _device_query_tables.get(key)
-    if cached is None:
-        cached = query_keep_table(rho, max_queries).to(device)
-        _device_query_tables[key] = cached
-    return cached
+# query_keep_table_on(rho, max_queries, dtype, device): ``query_keep_table`` on ``device``, copied once
+query_keep_table_on = device_copies(query_keep_table)

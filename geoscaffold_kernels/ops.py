@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import torch
 
-from .presets import KERNEL_METHODS
+from .backend import choose_backend
 from .torch_path import select_torch
-from .validation import triton_interpreter_enabled
 
 
 def _run(
@@ -29,15 +28,13 @@ def _run(
     backend: str,
 ) -> torch.Tensor:
     grid, regions = (grid_h, grid_w), (regions_h, regions_w)
-    on_cuda = attn.device.type == "cuda"
-    wants_kernel = method in KERNEL_METHODS and (backend == "triton" or (backend == "auto" and on_cuda))
-    if wants_kernel and (on_cuda or triton_interpreter_enabled()):
-        from .launch import kernel_supports, select_triton  # lazy: the torch path needs no triton
+    if backend == "auto":  # the op called directly: ``select`` hands over its decision instead
+        backend = choose_backend(attn, method=method, grid=grid, regions=regions, backend=backend)
+    if backend == "triton":
+        from .launch import select_triton  # lazy: the torch path needs no triton
 
-        fits = kernel_supports(grid=grid, regions=regions, num_queries=attn.shape[-2], method=method)
-        if fits or backend == "triton":  # "triton" beyond the kernel's limits raises a clear error
-            return select_triton(attn, query_mask, keep=keep, grid=grid, num_views=num_views, method=method,
-                                 regions=regions, rho=rho)
+        return select_triton(attn, query_mask, keep=keep, grid=grid, num_views=num_views, method=method,
+                             regions=regions, rho=rho)
     return select_torch(attn, query_mask, random_keys, keep=keep, grid=grid, num_views=num_views,
                         method=method, regions=regions, rho=rho)
 
@@ -77,9 +74,10 @@ def select_op(
 ) -> torch.Tensor:
     """Kept visual-token indices [B, num_views*keep] int64. Arguments as in ``geoscaffold_kernels.select``.
 
-    Any device: CUDA tensors run the fused Triton kernel for deterministic presets (``backend`` "auto" or
-    "triton"), everything else the vectorized PyTorch path; "triton" on CPU runs the kernel in
-    Triton's interpreter when ``TRITON_INTERPRET=1``.
+    ``backend``: "triton" runs the fused kernel (on CPU tensors in Triton's interpreter, with
+    ``TRITON_INTERPRET=1``), "torch" the vectorized PyTorch path, "auto" lets ``backend.choose_backend``
+    decide. ``select`` passes its own decision ("triton" only where ``choose_backend`` allowed it), so the
+    op does not decide a second time.
     """
     return _run(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h,
                 regions_w, rho, backend)

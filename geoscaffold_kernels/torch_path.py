@@ -11,7 +11,7 @@ import torch
 
 from .allocation import allocate
 from .layout import ViewLayout, query_keep_table_on, view_layout_on
-from .presets import REGION_METHODS, SEMANTIC_ALLOCATION
+from .presets import PRESETS, Allocation, Scores, Seed, Within
 
 
 def head_average(attn: torch.Tensor, num_views: int) -> torch.Tensor:
@@ -46,7 +46,7 @@ def semantic_scores(a: torch.Tensor, query_mask: torch.Tensor, rho: float) -> to
     rank = torch.empty_like(order).scatter_(
         -1, order, torch.arange(order.shape[-1], device=a.device).expand_as(order)
     )
-    table = query_keep_table_on(rho, query_mask.shape[1], a.device)
+    table = query_keep_table_on(rho, query_mask.shape[1], torch.long, a.device)
     m = table[query_mask.sum(-1)]  # [B]
     chosen = (rank < m[:, None, None]) & valid
     total = torch.matmul(chosen.to(a.dtype).unsqueeze(-2), a).squeeze(-2)  # [B, V, T]
@@ -129,41 +129,35 @@ def select_torch(
     B = attn.shape[0]
     V = num_views
     T = grid[0] * grid[1]
-    if method == "stride":
-        token = (torch.arange(keep, device=device) * T) // keep
-        picked = token.expand(B, V, keep)
-    elif method == "random":
-        picked = torch.sort(torch.sort(random_keys, dim=-1, stable=True).indices[..., :keep], dim=-1).values
+    preset = PRESETS[method]
+    # presets without allocation treat the whole view as one region holding all of keep
+    layout = view_layout_on(grid, regions if preset.regional else (1, 1), device)
+    scores = None
+    if preset.reads_attention:
+        a = head_average(attn, V)
+        valid = _valid_queries(a, query_mask)
+        scores = semantic_scores(a, valid, rho) if preset.scores is Scores.SEMANTIC else all_query_scores(a, valid)
+    if preset.regional:
+        if preset.allocation is Allocation.SEMANTIC:
+            weights = region_weights(scores, layout)
+        else:  # uniform: capacities as weights
+            weights = torch.zeros(B, V, layout.num_regions, device=device)
+        n = allocate(weights, layout.capacity, keep, uniform=preset.allocation is Allocation.UNIFORM)  # [B, V, M]
+        budget = n[..., layout.region]  # [B, V, T] tokens allowed in each token's region
     else:
-        layout = view_layout_on(grid, regions if method in REGION_METHODS else (1, 1), device)
-        if method == "global_fps":
-            mask = (layout.global_rank < keep).expand(B, V, T)
-        elif method == "fastv":
-            a = head_average(attn, V)
-            mask = rank_within_region(all_query_scores(a, _valid_queries(a, query_mask)), layout) < keep
-        else:
-            if method in SEMANTIC_ALLOCATION:
-                a = head_average(attn, V)
-                scores = semantic_scores(a, _valid_queries(a, query_mask), rho)
-                weights = region_weights(scores, layout)
-            else:  # stratified_random: uniform allocation, i.e. capacities as weights
-                weights = torch.zeros(B, V, layout.num_regions, device=device)
-            n = allocate(weights, layout.capacity, keep, uniform=method not in SEMANTIC_ALLOCATION)  # [B, V, M]
-            per_token = n[..., layout.region]  # [B, V, T]
-            if method == "geoscaffold":
-                mask = layout.center_rank < per_token
-            elif method == "region_fps_corner":
-                mask = layout.corner_rank < per_token
-            elif method == "region_semantic":
-                mask = rank_within_region(scores, layout) < per_token
-            elif method == "stratified_random":
-                mask = rank_within_region(-random_keys, layout) < per_token
-            else:
-                local = layout.local
-                cap = layout.capacity[layout.region]
-                if method == "region_stride_center":
-                    local = (local - layout.seed_local[layout.region]) % cap
-                mask = _linspace_hit(local, cap, per_token)
-        picked = _compact(mask, keep)
+        budget = layout.capacity.new_full((), keep)
+    if preset.within is Within.FPS:
+        mask = (layout.center_rank if preset.seed is Seed.CENTER else layout.corner_rank) < budget
+    elif preset.within is Within.TOP_SCORE:
+        mask = rank_within_region(scores, layout) < budget
+    elif preset.within is Within.RANDOM:
+        mask = rank_within_region(-random_keys, layout) < budget  # smallest keys win
+    else:  # linspace from the region's top-left cell, or from its FPS seed cell
+        local = layout.local
+        cap = layout.capacity[layout.region]
+        if preset.seed is Seed.CENTER:
+            local = (local - layout.seed_local[layout.region]) % cap
+        mask = _linspace_hit(local, cap, budget)
+    picked = _compact(mask.expand(B, V, T), keep)
     offset = (torch.arange(V, device=device) * T)[None, :, None]
     return (picked + offset).reshape(B, V * keep)

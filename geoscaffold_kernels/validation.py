@@ -7,13 +7,10 @@ All checks here read shapes, dtypes and Python values only (no host sync), so th
 
 from __future__ import annotations
 
-import os
-
 import torch
 
-from .presets import METHODS, RANDOM_METHODS
-
-BACKENDS = ("auto", "torch", "triton")
+from .backend import BACKENDS
+from .presets import METHODS, PRESETS
 
 
 def _is_int(x: object) -> bool:
@@ -102,24 +99,11 @@ def check_select_args(
     if generator is not None:
         if not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
-        if method in RANDOM_METHODS and torch.device(generator.device).type != attn.device.type:
+        if PRESETS[method].random and torch.device(generator.device).type != attn.device.type:
             raise ValueError(f"generator is on {generator.device} but attn is on {attn.device}")
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
-    if backend == "triton":
-        if method in RANDOM_METHODS:
-            raise ValueError(f"backend='triton' does not run the random preset {method!r}; use 'auto' or 'torch'")
-        if attn.device.type != "cuda" and not triton_interpreter_enabled():
-            raise ValueError(
-                "backend='triton' needs CUDA tensors, or TRITON_INTERPRET=1 set before import to run the kernel "
-                f"in Triton's interpreter on {attn.device.type} tensors"
-            )
     return (h, w), (nr, nc)
-
-
-def triton_interpreter_enabled() -> bool:
-    """``TRITON_INTERPRET=1``: Triton kernels run in its CPU interpreter (how CI checks them)."""
-    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
 def sync_checks_allowed(x: torch.Tensor) -> bool:

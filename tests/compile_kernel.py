@@ -8,7 +8,8 @@ import json
 import sys
 
 from benchmarks.offline import compile_ptx
-from geoscaffold_kernels.presets import KERNEL_METHODS, method_id
+from geoscaffold_kernels.launch import kernel_switches
+from geoscaffold_kernels.presets import KERNEL_METHODS, PRESETS
 
 # Triton turns every int argument equal to 1 into a constant (stride_t is 1 for contiguous attention);
 # "ones" compiles the corner where all the sizes that can be 1 at once are (keep = M = 1, one query, ...).
@@ -17,9 +18,9 @@ SPECIALIZED = {"generic": {"stride_t": 1}, "unrolled_heads": {"stride_t": 1, "UN
 
 
 def compile_one(method: str, arch: int, variant: str = "generic") -> str:
-    constexprs = dict(METHOD=method_id(method), HAS_MASK=True, BLOCK_T=256, BLOCK_H=8, BLOCK_Q=4, BLOCK_TQ=256,
-                      BLOCK_M=16, BLOCK_SEL=32, CHUNK=32, REGION_CHUNK=128, RADIX_BITS_Q=5, RADIX_BITS_T=5,
-                      UNROLL_HEADS=False)
+    constexprs = dict(**kernel_switches(PRESETS[method]), HAS_MASK=True, BLOCK_T=256, BLOCK_H=8, BLOCK_Q=4,
+                      BLOCK_TQ=256, BLOCK_M=16, BLOCK_SEL=32, CHUNK=32, REGION_CHUNK=128, RADIX_BITS_Q=5,
+                      RADIX_BITS_T=5, UNROLL_HEADS=False)
     constexprs.update(SPECIALIZED[variant])
     return compile_ptx(constexprs, arch=arch, num_warps=4)
 

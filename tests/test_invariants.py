@@ -15,11 +15,12 @@ from hypothesis import strategies as st
 
 import reference
 from geoscaffold_kernels import METHODS, select
+from geoscaffold_kernels.presets import PRESETS
 
-# SPEC "Baseline presets": the presets whose allocation runs over regions (semantic or uniform)
-REGION_PRESETS = {"geoscaffold", "stratified_random", "region_semantic", "region_stride",
-                  "region_stride_center", "region_fps_corner"}
-RANDOM_PRESETS = {"random", "stratified_random"}
+# SPEC "Baseline presets": the presets whose allocation runs over regions (semantic or uniform), and those
+# drawing random keys (tests/test_presets.py pins every record against the SPEC's table)
+REGION_PRESETS = {name for name, p in PRESETS.items() if p.regional}
+RANDOM_PRESETS = {name for name, p in PRESETS.items() if p.random}
 PATTERNS = ("softmax", "nan", "inf", "neg_inf", "zero", "onehot", "negative", "huge", "constant")
 
 HYPOTHESIS = settings(max_examples=120, deadline=None, derandomize=True, database=None,

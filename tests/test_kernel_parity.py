@@ -72,15 +72,18 @@ def _check_case(case) -> None:
 
 @pytest.mark.parametrize("unroll_heads", [False, True], ids=["head_tile", "unrolled_heads"])
 @pytest.mark.parametrize("method", ["geoscaffold", "fastv"])
-def test_kernel_both_head_loops(method, unroll_heads, monkeypatch):
-    """Phase 1 sums heads either as one 3-D tile or as unrolled 2-D loads (``GEOSCAFFOLD_UNROLL_HEADS``):
+def test_kernel_both_head_loops(method, unroll_heads):
+    """Phase 1 sums heads either as one 3-D tile or as unrolled 2-D loads (``LaunchConfig.unroll_heads``):
     whichever is the default, the other stays exact too (H = 8 and H = 3, which does not fill the tile)."""
-    from geoscaffold_kernels import launch
+    import dataclasses
 
-    monkeypatch.setattr(launch, "UNROLL_HEADS", unroll_heads)
-    for H in (8, 3):
-        _check_case(Case(method=method, grid=(16, 16), regions=(4, 4), keep=51, B=2, V=2, H=H, Tq=9,
-                         mask="ragged", dtype="bfloat16"))
+    from geoscaffold_kernels.launch_config import current_config, use_config
+
+    config = dataclasses.replace(current_config(torch.device(DEVICE)), unroll_heads=unroll_heads)
+    with use_config(config):
+        for H in (8, 3):
+            _check_case(Case(method=method, grid=(16, 16), regions=(4, 4), keep=51, B=2, V=2, H=H, Tq=9,
+                             mask="ragged", dtype="bfloat16"))
 
 
 @pytest.mark.parametrize(

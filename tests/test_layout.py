@@ -94,3 +94,33 @@ def test_layout_on_device_copies_and_caches() -> None:
     a = view_layout_on((5, 7), (2, 5), torch.device("cpu"))
     assert a is view_layout_on((5, 7), (2, 5), "cpu")
     assert torch.equal(a.region, view_layout((5, 7), (2, 5)).region)
+
+
+def test_device_copies_builds_once_and_copies_once_per_device() -> None:
+    from geoscaffold_kernels.device_cache import device_copies
+
+    built = []
+
+    @device_copies
+    def table(n: int) -> torch.Tensor:
+        built.append(n)
+        return torch.arange(n)
+
+    a = table(3, "cpu")
+    assert a is table(3, torch.device("cpu")) and torch.equal(a, torch.arange(3))
+    table(4, "cpu")
+    assert built == [3, 4]
+    assert table(3, "meta").device.type == "meta" and built == [3, 4]  # another device: a copy, no rebuild
+
+
+def test_kernel_table_packs_the_layout() -> None:
+    from geoscaffold_kernels.layout import KERNEL_TABLE_ROWS, kernel_table_on
+
+    layout = view_layout((5, 7), (2, 3))
+    table = kernel_table_on((5, 7), (2, 3), "cpu")
+    assert table.dtype == torch.int32 and table.shape == (8, 35)
+    assert torch.equal(table[KERNEL_TABLE_ROWS.index("center_rank")].long(), layout.center_rank)
+    assert torch.equal(table[KERNEL_TABLE_ROWS.index("capacity")].long(), layout.capacity[layout.region])
+    assert torch.equal(table[KERNEL_TABLE_ROWS.index("seed_local")].long(), layout.seed_local[layout.region])
+    assert torch.equal(table[7, :6].long(), layout.capacity) and not table[7, 6:].any()
+    assert kernel_table_on((5, 7), (2, 3), torch.device("cpu")) is table

@@ -19,3 +19,9 @@ def test_the_wheel_holds_only_the_package():
     shipped = {f.relative_to(ROOT).as_posix() for p in packages for f in (ROOT / p.replace(".", "/")).glob("*.py")}
     for development_only in ("results_table.py", "offline.py", "bench.py"):
         assert not any(f.endswith("/" + development_only) for f in shipped), development_only
+
+
+def test_the_launch_configurations_ship_with_the_package():
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert "launch_configs.json" in config["package-data"]["geoscaffold_kernels"]
+    assert (ROOT / "geoscaffold_kernels" / "launch_configs.json").is_file()

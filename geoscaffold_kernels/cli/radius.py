@@ -32,7 +32,6 @@ from geoscaffold_kernels.cli._common import (
 )
 
 DEFAULT_RATIOS = "0.7:0.95:0.025"
-RANDOM_PRESETS = ("random", "stratified_random")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -113,6 +112,7 @@ def compute(
 
     from geoscaffold_kernels import coverage_radius, keep_count, select
     from geoscaffold_kernels.cli.progress import Progress
+    from geoscaffold_kernels.presets import PRESETS
 
     T = grid[0] * grid[1]
     attn = synthetic_attention(seeds, grid, kind=attention, seed=seed)
@@ -148,7 +148,7 @@ def compute(
         "attention": attention,
         "ratios": ratios,
         "keep": keeps,
-        "presets": {n: {"random": n in RANDOM_PRESETS, **v} for n, v in out.items()},
+        "presets": {n: {"random": PRESETS[n].random, **v} for n, v in out.items()},
     }
 
 

@@ -28,7 +28,8 @@ Pointers / arguments:
   counter_ptr         int32 [>= B*V], zero between launches
   out_ptr             int64 [B, V*keep] output
   H, Tq, T, V, keep, M, S, QC   sizes; QC queries per chunk (a multiple of BLOCK_Q)
-Constexprs: METHOD (preset id, see ``presets.METHODS``), HAS_MASK, BLOCK_T >= T, BLOCK_H (heads per
+Constexprs: SCORES, ALLOCATION, WITHIN, SEED (the preset's record fields as ints, see ``presets.Preset`` and
+``launch.kernel_switches``), HAS_MASK, BLOCK_T >= T, BLOCK_H (heads per
 tile), BLOCK_Q (query rows per tile), BLOCK_TQ >= Tq, BLOCK_M >= M, BLOCK_SEL (chosen rows per gather
 tile), CHUNK (tokens per rank tile of region_semantic), REGION_CHUNK (tokens per region-sum tile),
 RADIX_BITS_Q / RADIX_BITS_T (bits per radix-select pass over queries / tokens), UNROLL_HEADS (phase 1 sums
@@ -41,15 +42,19 @@ from __future__ import annotations
 import triton
 import triton.language as tl
 
-# preset ids: positions in presets.METHODS (checked by the launcher)
-GEOSCAFFOLD = tl.constexpr(0)
-FASTV = tl.constexpr(1)
-STRIDE = tl.constexpr(3)
-GLOBAL_FPS = tl.constexpr(4)
-REGION_SEMANTIC = tl.constexpr(6)
-REGION_STRIDE = tl.constexpr(7)
-REGION_STRIDE_CENTER = tl.constexpr(8)
-REGION_FPS_CORNER = tl.constexpr(9)
+from ..presets import Allocation, Scores, Seed, Within
+
+# the values of the preset record's fields, as the kernel compares its constexpr switches against them
+SCORES_NONE = tl.constexpr(Scores.NONE.value)
+SCORES_SEMANTIC = tl.constexpr(Scores.SEMANTIC.value)
+SCORES_ALL_QUERIES = tl.constexpr(Scores.ALL_QUERIES.value)
+ALLOCATION_NONE = tl.constexpr(Allocation.NONE.value)
+ALLOCATION_SEMANTIC = tl.constexpr(Allocation.SEMANTIC.value)
+WITHIN_FPS = tl.constexpr(Within.FPS.value)
+WITHIN_TOP_SCORE = tl.constexpr(Within.TOP_SCORE.value)
+WITHIN_LINSPACE = tl.constexpr(Within.LINSPACE.value)
+SEED_CENTER = tl.constexpr(Seed.CENTER.value)
+SEED_CORNER = tl.constexpr(Seed.CORNER.value)
 
 
 @triton.jit
@@ -156,7 +161,7 @@ def geoscaffold_select_kernel(
     mask_ptr, stride_mb, stride_mq,
     tables_ptr, qkeep_ptr, nu_ptr, sel_ptr, a_ptr, part_ptr, score_ptr, rank_ptr, budget_ptr, counter_ptr, out_ptr,
     H, Tq, T, V, keep, M, S, QC,
-    METHOD: tl.constexpr, HAS_MASK: tl.constexpr,
+    SCORES: tl.constexpr, ALLOCATION: tl.constexpr, WITHIN: tl.constexpr, SEED: tl.constexpr, HAS_MASK: tl.constexpr,
     BLOCK_T: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_TQ: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_SEL: tl.constexpr, CHUNK: tl.constexpr, REGION_CHUNK: tl.constexpr,
     RADIX_BITS_Q: tl.constexpr, RADIX_BITS_T: tl.constexpr, UNROLL_HEADS: tl.constexpr,
@@ -165,11 +170,10 @@ def geoscaffold_select_kernel(
     chunk = tl.program_id(1)
     b = pid // V
     v = pid % V
-    SEMANTIC: tl.constexpr = (
-        (METHOD == GEOSCAFFOLD) | (METHOD == REGION_SEMANTIC) | (METHOD == REGION_STRIDE)
-        | (METHOD == REGION_STRIDE_CENTER) | (METHOD == REGION_FPS_CORNER)
-    )
-    READS_ATTN: tl.constexpr = SEMANTIC | (METHOD == FASTV)
+    SEMANTIC: tl.constexpr = SCORES == SCORES_SEMANTIC
+    READS_ATTN: tl.constexpr = SCORES != SCORES_NONE
+    # a region split with FPS inside: the pick is a lookup in the center- or corner-seeded order table
+    REGION_FPS: tl.constexpr = (ALLOCATION != ALLOCATION_NONE) & (WITHIN == WITHIN_FPS)
     # small grids gather the per-token budgets from registers (a [BLOCK_M, BLOCK_T] match tile of at most
     # 4096 elements: 16 regions of 16x16, no extra registers per the offline report); large ones via scratch
     BUDGET_IN_REGISTERS: tl.constexpr = BLOCK_M * BLOCK_T <= 4096
@@ -223,7 +227,7 @@ def geoscaffold_select_kernel(
                 else:
                     q_valid = q_ok
                 col_sum += tl.sum(tl.where(q_valid[:, None], a, 0.0), axis=0)
-        if METHOD == FASTV:
+        if SCORES == SCORES_ALL_QUERIES:
             tl.store(part_ptr + (pid.to(tl.int64) * S + chunk) * T + t, col_sum, mask=t_ok)
         # every thread's workspace stores precede the arrival (acq_rel atomic after a CTA barrier)
         tl.debug_barrier()
@@ -236,10 +240,12 @@ def geoscaffold_select_kernel(
     if is_last:
         # the static per-token tables of the final pick, loaded now so that their latency hides behind the
         # selection instead of adding a round trip at its end
-        if METHOD == GEOSCAFFOLD:
-            pick_rank = tl.load(tables_ptr + T + t, mask=t_ok, other=0)
-        elif METHOD == REGION_FPS_CORNER:
-            pick_rank = tl.load(tables_ptr + 2 * T + t, mask=t_ok, other=0)
+        if REGION_FPS:
+            if SEED == SEED_CENTER:
+                pick_rank = tl.load(tables_ptr + T + t, mask=t_ok, other=0)
+            else:
+                tl.static_assert(SEED == SEED_CORNER)
+                pick_rank = tl.load(tables_ptr + 2 * T + t, mask=t_ok, other=0)
         if READS_ATTN:
             # reset for the next launch: a plain store (nothing in this launch reads the counter again, and
             # the kernel boundary orders it before the next launch's atomics)
@@ -296,25 +302,31 @@ def geoscaffold_select_kernel(
                 total += tl.sum(a, axis=0)
             score = tl.where(t_ok, _finite_or_zero(total / m.to(tl.float32)), 0.0)
 
-        if METHOD == FASTV:
+        if SCORES == SCORES_ALL_QUERIES:
             total = tl.zeros((BLOCK_T,), dtype=tl.float32)
             for c in range(S):
                 total += tl.load(part_ptr + (pid.to(tl.int64) * S + c) * T + t, mask=t_ok, other=0.0,
                                  cache_modifier=".cg")
             score = tl.where(t_ok, _finite_or_zero(total / tl.maximum(n_valid, 1).to(tl.float32)), 0.0)
-            key_t = _order_key(score)
-            thr = _kth_largest_key(key_t, t_ok, keep, RADIX_BITS_T)
-            above = (key_t > thr) & t_ok
-            tie = (key_t == thr) & t_ok
-            ties_needed = keep - tl.sum(above.to(tl.int32), axis=0)
-            keep_mask = above | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
-        elif METHOD == STRIDE:
-            keep_mask = t_ok & _linspace_hit(t, T, keep)
-        elif METHOD == GLOBAL_FPS:
-            rank_g = tl.load(tables_ptr + 6 * T + t, mask=t_ok, other=2147483647)
-            keep_mask = t_ok & (rank_g < keep)
+
+        if ALLOCATION == ALLOCATION_NONE:  # one region, the whole view: it keeps `keep` tokens
+            if WITHIN == WITHIN_TOP_SCORE:
+                key_t = _order_key(score)
+                thr = _kth_largest_key(key_t, t_ok, keep, RADIX_BITS_T)
+                above = (key_t > thr) & t_ok
+                tie = (key_t == thr) & t_ok
+                ties_needed = keep - tl.sum(above.to(tl.int32), axis=0)
+                keep_mask = above | (tie & (tl.cumsum(tie.to(tl.int32), axis=0) - 1 < ties_needed))
+            elif WITHIN == WITHIN_LINSPACE:
+                tl.static_assert(SEED == SEED_CORNER)
+                keep_mask = t_ok & _linspace_hit(t, T, keep)
+            else:
+                tl.static_assert((WITHIN == WITHIN_FPS) & (SEED == SEED_CENTER))  # the global order table
+                rank_g = tl.load(tables_ptr + 6 * T + t, mask=t_ok, other=2147483647)
+                keep_mask = t_ok & (rank_g < keep)
         else:
             # ---- regions: weights, allocation (SPEC step 3), per-token budget ----
+            tl.static_assert((ALLOCATION == ALLOCATION_SEMANTIC) & (SCORES == SCORES_SEMANTIC))
             region = tl.load(tables_ptr + t, mask=t_ok, other=-1)
             r = tl.arange(0, BLOCK_M)
             r_ok = r < M
@@ -360,9 +372,9 @@ def geoscaffold_select_kernel(
                 tl.debug_barrier()
                 per_token = tl.load(budget_ptr + pid.to(tl.int64) * M + region, mask=t_ok, other=0,
                                     cache_modifier=".cg")
-            if (METHOD == GEOSCAFFOLD) | (METHOD == REGION_FPS_CORNER):  # center- / corner-seeded FPS order
+            if WITHIN == WITHIN_FPS:  # center- / corner-seeded FPS order
                 keep_mask = t_ok & (pick_rank < per_token)
-            elif METHOD == REGION_SEMANTIC:
+            elif WITHIN == WITHIN_TOP_SCORE:
                 # rank of each token inside its region by score (ties: lower token), CHUNK rows at a time;
                 # the scores are in score_ptr already (region sums above)
                 for i0 in range(0, T, CHUNK):
@@ -378,9 +390,10 @@ def geoscaffold_select_kernel(
                 rank_s = tl.load(rank_ptr + base + t, mask=t_ok, other=0, cache_modifier=".cg")
                 keep_mask = t_ok & (rank_s < per_token)
             else:
+                tl.static_assert(WITHIN == WITHIN_LINSPACE)
                 local = tl.load(tables_ptr + 3 * T + t, mask=t_ok, other=0)
                 cap_t = tl.load(tables_ptr + 4 * T + t, mask=t_ok, other=1)
-                if METHOD == REGION_STRIDE_CENTER:
+                if SEED == SEED_CENTER:
                     seed = tl.load(tables_ptr + 5 * T + t, mask=t_ok, other=0)
                     local = (local - seed + cap_t) % cap_t
                 keep_mask = t_ok & _linspace_hit(local, cap_t, per_token)
