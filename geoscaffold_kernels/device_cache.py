@@ -29,11 +29,16 @@ def device_copies(build: Callable[..., T]) -> Callable[..., T]:
 
     @functools.wraps(build)
     def on_device(*key_and_device):
-        *key, device = key_and_device
-        full_key = (*key, torch.device(device))
-        found = copies.get(full_key)
+        # on the launch path: one dict lookup with the arguments as given (building a torch.device from
+        # them costs more than the rest of the lookup); normalized only on a miss
+        found = copies.get(key_and_device)
         if found is None:
-            found = copies[full_key] = host(*key).to(full_key[-1])
+            *key, device = key_and_device
+            normalized = (*key, torch.device(device))
+            found = copies.get(normalized)
+            if found is None:
+                found = copies[normalized] = host(*key).to(normalized[-1])
+            copies[key_and_device] = found
         return found
 
     return on_device

@@ -49,6 +49,11 @@ class LaunchConfig:
             value = getattr(self, name)
             if value & (value - 1):
                 raise ValueError(f"LaunchConfig.{name} must be a power of two, got {value}")
+        # a key of the launcher's plan cache, hashed at every launch: hash the fields once
+        object.__setattr__(self, "_hash", hash(dataclasses.astuple(self)))
+
+    def __hash__(self) -> int:
+        return self._hash
 
     def tile_for(self, block_t: int) -> int:
         """Work-tile size for a grid padded to ``block_t`` tokens."""
@@ -110,11 +115,18 @@ def use_config(config: LaunchConfig) -> Iterator[LaunchConfig]:
         _chosen.reset(token)
 
 
-@functools.cache
-def _device_default(device: torch.device) -> LaunchConfig:
-    return config_for(architecture(device))
+_device_defaults: dict[torch.device, LaunchConfig] = {}
 
 
 def current_config(device: torch.device) -> LaunchConfig:
-    """The configuration a launch on ``device`` uses now: ``use_config``'s, else the device's default."""
-    return _chosen.get() or _device_default(device)
+    """The configuration a launch on ``device`` uses now: ``use_config``'s, else the device's default.
+
+    Read at every launch: a context variable and one dict lookup.
+    """
+    chosen = _chosen.get()
+    if chosen is not None:
+        return chosen
+    found = _device_defaults.get(device)
+    if found is None:
+        found = _device_defaults[device] = config_for(architecture(torch.device(device)))
+    return found
