@@ -26,6 +26,7 @@ import pytest
 import torch
 
 from geoscaffold_kernels import METHODS
+from geoscaffold_kernels.presets import PRESETS
 
 GRIDS: tuple[tuple[int, int], ...] = ((16, 16), (24, 24), (14, 18), (5, 7))
 REGIONS: tuple[tuple[int, int], ...] = ((4, 4), (3, 3), (2, 5), (1, 1))
@@ -74,7 +75,7 @@ class Case:
 
     @property
     def is_random(self) -> bool:
-        return self.method in ("random", "stratified_random")
+        return PRESETS[self.method].random
 
     @property
     def id(self) -> str:

@@ -10,6 +10,7 @@ import torch._dynamo.testing
 import geoscaffold_kernels
 import reference
 from geoscaffold_kernels import select
+from geoscaffold_kernels.presets import PRESETS
 
 OP = torch.ops.geoscaffold.select
 
@@ -44,7 +45,7 @@ OPCHECK_CASES = [
 def _op_args(case):
     B, H, Tq, V, grid, regions, keep, method, use_mask, rho = case
     attn, mask, keys = _inputs(B, H, Tq, V, grid)
-    random = method in ("random", "stratified_random")
+    random = PRESETS[method].random
     return (attn, mask if use_mask else None, keys if random else None, keep, grid[0], grid[1], V, method,
             regions[0], regions[1], float(rho), "torch")
 
