@@ -20,10 +20,10 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 os.environ.pop("TRITON_INTERPRET", None)  # the compiler cannot take interpreter kernels
 
+from benchmarks.offline import compile_ptx, register_report  # noqa: E402
 from geoscaffold_kernels import keep_count, launch  # noqa: E402
 from geoscaffold_kernels.launch_config import config_for  # noqa: E402
 from geoscaffold_kernels.presets import PRESETS  # noqa: E402
-from benchmarks.offline import compile_ptx, register_report  # noqa: E402
 
 SHAPES = [(1, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
 SETTINGS = [(w, t, u) for t in (8192, 4096, 2048) for u in (False, True) for w in (4, 8)]  # (warps, tile, unrolled heads)

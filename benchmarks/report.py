@@ -172,14 +172,19 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="report.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--run", action="store_true",
                    help="GPU: run the benchmarks first (else only regenerate the tables from existing results)")
-    p.add_argument("--only", choices=tuple(SCRIPTS), default=None, help="with --run: run only one of the benchmarks")
-    p.add_argument("--root", type=Path, default=ROOT, help="repository checkout holding benchmarks/ and README.md")
-    p.add_argument("--results", type=Path, default=None, help="results folder (default ROOT/benchmarks/results)")
+    p.add_argument("--only", choices=tuple(SCRIPTS), default=None,
+                   help="with --run: run only one of the benchmarks")
+    p.add_argument("--root", type=Path, default=ROOT,
+                   help="repository checkout holding benchmarks/ and README.md")
+    p.add_argument("--results", type=Path, default=None,
+                   help="results folder (default ROOT/benchmarks/results)")
     p.add_argument("--readme", type=Path, default=None, help="README to update (default ROOT/README.md)")
     p.add_argument("--no-readme", action="store_true", help="print the tables, do not touch the README")
     p.add_argument("--quick", action="store_true", help="with --run: pass --quick to the benchmarks")
-    p.add_argument("--kernel-args", default="", help="with --run: extra arguments for bench_kernel.py (one string)")
-    p.add_argument("--policy-args", default="", help="with --run: extra arguments for bench_policy.py (one string)")
+    p.add_argument("--kernel-args", default="",
+                   help="with --run: extra arguments for bench_kernel.py (one string)")
+    p.add_argument("--policy-args", default="",
+                   help="with --run: extra arguments for bench_policy.py (one string)")
     return p
 
 
@@ -192,7 +197,7 @@ def _run_benchmarks(args: argparse.Namespace, root: Path, results: Path) -> None
     names = [args.only] if args.only else list(SCRIPTS)
     for name in names:
         if not (root / SCRIPTS[name]).is_file():
-            raise ResultsError(f"{root / SCRIPTS[name]} not found (pass --root, a checkout of the repository)")
+            raise ResultsError(f"{root / SCRIPTS[name]} not found (pass --root: a checkout of the repository)")
     results.mkdir(parents=True, exist_ok=True)
     for name in names:
         extra = shlex.split(getattr(args, f"{name}_args") or "")
@@ -205,7 +210,7 @@ def _run_benchmarks(args: argparse.Namespace, root: Path, results: Path) -> None
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Exit code 0, or 2 after one line ``report.py: error: ...`` (bad results file, README without markers)."""
+    """Exit code 0, or 2 after one line ``report.py: error: ...`` (a bad results file, no README markers)."""
     args = _parser().parse_args(argv)
     root = args.root.expanduser()
     # absolute: the benchmark scripts run with cwd = root
@@ -219,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
         print(md)
         if not args.no_readme:
             changed = update_readme(readme, md)
-            print(f"{'updated' if changed else 'unchanged'}: {readme} ({len(tables)} table(s) from {results})")
+            state = "updated" if changed else "unchanged"
+            print(f"{state}: {readme} ({len(tables)} table(s) from {results})")
     except ResultsError as e:
         print(f"report.py: error: {e}", file=sys.stderr)
         return 2

@@ -26,7 +26,8 @@ def triton_interpreter_enabled() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
-def kernel_supports(*, grid: tuple[int, int], regions: tuple[int, int], num_queries: int, method: str) -> bool:
+def kernel_supports(*, grid: tuple[int, int], regions: tuple[int, int], num_queries: int,
+                    method: str) -> bool:
     """Whether the fused kernel handles this configuration (else "auto" uses the PyTorch path)."""
     M = regions[0] * regions[1] if PRESETS[method].regional else 1
     return (

@@ -29,7 +29,7 @@ RADIX_TILE_ELEMENTS = 4096
 
 
 def kernel_switches(preset: Preset) -> dict[str, int]:
-    """The kernel's constexpr switches of ``preset``: its record fields as ints (one compiled variant each)."""
+    """The kernel's constexpr switches of ``preset``: its record fields as ints (a compiled variant each)."""
     return {"SCORES": int(preset.scores), "ALLOCATION": int(preset.allocation), "WITHIN": int(preset.within),
             "SEED": int(preset.seed)}
 
@@ -104,8 +104,8 @@ def _launch_plan(method: str, B: int, H: int, Tq: int, T: int, V: int, M: int, h
         BLOCK_SEL=max(1, min(block_tq, tile // block_t)),
         CHUNK=max(1, min(64, tile // block_t)),
         REGION_CHUNK=max(1, min(block_t, REGION_TILE_ELEMENTS // max(2, _pow2(M)))),
-        RADIX_BITS_Q=_radix_bits(block_tq), RADIX_BITS_T=_radix_bits(block_t), UNROLL_HEADS=config.unroll_heads,
-        num_warps=config.num_warps,
+        RADIX_BITS_Q=_radix_bits(block_tq), RADIX_BITS_T=_radix_bits(block_t),
+        UNROLL_HEADS=config.unroll_heads, num_warps=config.num_warps,
     )
     return S, qc, constexprs
 
@@ -150,15 +150,16 @@ def select_triton(
     M = region_split[0] * region_split[1]
     tables = kernel_table_on(grid, region_split, device)
     qkeep = query_keep_table_on(rho, Tq, torch.int32, device)
-    S, qc, constexprs = _launch_plan(method, B, H, Tq, T, V, M, query_mask is not None, _multiprocessors(device),
-                                     config or current_config(device))
+    S, qc, constexprs = _launch_plan(method, B, H, Tq, T, V, M, query_mask is not None,
+                                     _multiprocessors(device), config or current_config(device))
     dummy = _dummy(device)
     semantic = preset.scores is Scores.SEMANTIC
     f32 = torch.float32
     nu = torch.empty(B * V * Tq, dtype=f32, device=device) if semantic else dummy
     chosen = torch.empty(B * V * Tq, dtype=torch.int32, device=device) if semantic else dummy
     rows = torch.empty(B * V * Tq * T, dtype=f32, device=device) if semantic else dummy
-    part = torch.empty(B * V * S * T, dtype=f32, device=device) if preset.scores is Scores.ALL_QUERIES else dummy
+    all_queries = preset.scores is Scores.ALL_QUERIES
+    part = torch.empty(B * V * S * T, dtype=f32, device=device) if all_queries else dummy
     regional = preset.regional
     scores = torch.empty(B * V * T, dtype=f32, device=device) if regional else dummy
     ranks_needed = regional and preset.within is Within.TOP_SCORE

@@ -24,8 +24,8 @@ class LaunchConfig:
     """How the kernel is launched; any value here gives the same indices, only the speed changes.
 
     num_warps: warps per program.
-    tile_elements: elements per [BLOCK_Q, BLOCK_H, BLOCK_T] attention load and per phase-2 work tile, for grids
-        of at most 256 tokens (enough bytes in flight per program without register spills).
+    tile_elements: elements per [BLOCK_Q, BLOCK_H, BLOCK_T] attention load and per phase-2 work tile, for
+        grids of at most 256 tokens (enough bytes in flight per program without register spills).
     large_grid_tile_elements: the same for grids of more than 256 tokens.
     programs_per_sm: phase-1 programs aimed at per SM when each view's queries are split into chunks.
     unroll_heads: sum the heads of phase 1 as unrolled 2-D loads (True) or as one 3-D tile reduced over
@@ -99,7 +99,7 @@ def config_for(arch: str) -> LaunchConfig:
     return LaunchConfig.from_dict({**table["default"], **table["architectures"].get(arch, {})})
 
 
-_chosen: contextvars.ContextVar[LaunchConfig | None] = contextvars.ContextVar("geoscaffold_launch", default=None)
+_chosen: contextvars.ContextVar[LaunchConfig | None] = contextvars.ContextVar("launch_config", default=None)
 
 
 @contextlib.contextmanager

@@ -59,7 +59,7 @@ class Preset:
 
     @property
     def random(self) -> bool:
-        """Draws random keys from the caller's generator (so the fused kernel, deterministic, cannot run it)."""
+        """Draws random keys from the caller's generator (so the deterministic fused kernel cannot run it)."""
         return self.within is Within.RANDOM
 
     @property

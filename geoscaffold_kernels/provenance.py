@@ -1,7 +1,7 @@
 """Where a number came from: the card, the library versions, the date and the command, written once.
 
-Every JSON this repository writes (``geoscaffold demo``, ``benchmarks/bench_*.py``, ``benchmarks/tune_kernel.py``)
-records these fields, so no measurement appears without its machine and software.
+Every JSON this repository writes (``geoscaffold demo``, ``benchmarks/bench_*.py``,
+``benchmarks/tune_kernel.py``) records these fields, so no measurement appears without its machine and software.
 """
 
 from __future__ import annotations
@@ -40,8 +40,9 @@ def versions() -> dict[str, str | None]:
 
 
 def provenance(device: str | torch.device | None = None, *, command: Sequence[str] | None = None) -> dict:
-    """``card``, every entry of ``versions()``, ``date`` (UTC, seconds) and ``command`` (default: this process's
-    command line): the header fields of a results file (``benchmarks/report.py`` prints them with each table)."""
+    """``card``, every entry of ``versions()``, ``date`` (UTC, seconds) and ``command`` (default: this
+    process's command line): the header fields of a results file (``benchmarks/report.py`` prints them with
+    each table)."""
     argv = list(command) if command is not None else [os.path.basename(sys.executable), *sys.argv]
     return {
         "card": card_name(device),

@@ -136,13 +136,15 @@ def select_torch(
     if preset.reads_attention:
         a = head_average(attn, V)
         valid = _valid_queries(a, query_mask)
-        scores = semantic_scores(a, valid, rho) if preset.scores is Scores.SEMANTIC else all_query_scores(a, valid)
+        semantic = preset.scores is Scores.SEMANTIC
+        scores = semantic_scores(a, valid, rho) if semantic else all_query_scores(a, valid)
     if preset.regional:
         if preset.allocation is Allocation.SEMANTIC:
             weights = region_weights(scores, layout)
         else:  # uniform: capacities as weights
             weights = torch.zeros(B, V, layout.num_regions, device=device)
-        n = allocate(weights, layout.capacity, keep, uniform=preset.allocation is Allocation.UNIFORM)  # [B, V, M]
+        uniform = preset.allocation is Allocation.UNIFORM
+        n = allocate(weights, layout.capacity, keep, uniform=uniform)  # [B, V, M]
         budget = n[..., layout.region]  # [B, V, T] tokens allowed in each token's region
     else:
         budget = layout.capacity.new_full((), keep)

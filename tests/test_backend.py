@@ -41,7 +41,8 @@ def test_auto_takes_the_kernel_on_cuda_within_its_limits():
 
 @pytest.mark.parametrize("skip_dispatcher", [True, False], ids=["eager_shortcut", "through_the_op"])
 @pytest.mark.parametrize("requested, decided", [("auto", "torch"), ("triton", "triton"), ("torch", "torch")])
-def test_select_decides_once_and_the_op_receives_the_decision(monkeypatch, requested, decided, skip_dispatcher):
+def test_select_decides_once_and_the_op_receives_the_decision(monkeypatch, requested, decided,
+                                                              skip_dispatcher):
     calls, received = [], []
     real_choose, real_run = backend.choose_backend, ops._run
 

@@ -9,7 +9,13 @@ import pytest
 import torch
 
 from geoscaffold_kernels import select
-from geoscaffold_kernels.launch_config import LaunchConfig, config_for, current_config, load_config, use_config
+from geoscaffold_kernels.launch_config import (
+    LaunchConfig,
+    config_for,
+    current_config,
+    load_config,
+    use_config,
+)
 
 # the configuration verified on the H100 (commit 9f5e187, benchmarks/NOTES.md); changing a default is a
 # measured decision, so it must show up here

@@ -16,7 +16,8 @@ def test_the_wheel_holds_only_the_package():
     packages = find_packages(ROOT, include=config["packages"]["find"]["include"])
     assert packages and all(p.split(".")[0] == "geoscaffold_kernels" for p in packages), packages
     assert "geoscaffold_kernels.viz" in packages
-    shipped = {f.relative_to(ROOT).as_posix() for p in packages for f in (ROOT / p.replace(".", "/")).glob("*.py")}
+    folders = [ROOT / p.replace(".", "/") for p in packages]
+    shipped = {f.relative_to(ROOT).as_posix() for folder in folders for f in folder.glob("*.py")}
     for development_only in ("results_table.py", "offline.py", "bench.py"):
         assert not any(f.endswith("/" + development_only) for f in shipped), development_only
 

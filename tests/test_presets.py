@@ -37,7 +37,8 @@ def test_derived_properties_and_lists():
     assert KERNEL_METHODS == tuple(n for n in METHODS if n not in ("random", "stratified_random"))
     assert {n for n, p in PRESETS.items() if not p.regional} == {"fastv", "random", "stride", "global_fps"}
     assert {n for n, p in PRESETS.items() if p.reads_attention} == {
-        "geoscaffold", "fastv", "region_semantic", "region_stride", "region_stride_center", "region_fps_corner"}
+        "geoscaffold", "fastv", "region_semantic", "region_stride", "region_stride_center",
+        "region_fps_corner"}
 
 
 def test_every_kernel_preset_compiles_its_own_variant():

@@ -253,8 +253,8 @@ def run(args: argparse.Namespace) -> int:
     cams, mi = _observation(args, policy, integ, size=size, device=device)
     text_mask = mi.get("masks", mi.get("lang_masks"))
     print(
-        f"{len(cams)} of {len(policy.config.image_features)} camera slot(s) valid, {int(text_mask.sum())} prompt "
-        f"tokens; timing: {repeats} round-robin run(s) per configuration after {warmup} warm-up round(s), "
+        f"{len(cams)} of {len(policy.config.image_features)} camera slot(s) valid, "
+        f"{int(text_mask.sum())} prompt tokens; timing: {repeats} round-robin run(s) per configuration after {warmup} warm-up round(s), "
         f"{'median' if gpu else 'fastest'} reported",
         flush=True,
     )
@@ -335,7 +335,8 @@ def _observation(args: argparse.Namespace, policy, integ, *, size: str, device: 
 def _accuracy_runs(policy, mi: dict, configs: list[tuple[str, float]], *, layer: int, views: int, integ):
     """(runs, pictures, grid): per configuration the action difference to the unpruned run, the kept tokens
     and their coverage radius (the unpruned row's diff is a second unpruned run: the noise floor); per ratio
-    what the kept-token picture needs. Only the ``views`` valid camera slots (they come first) are reported."""
+    what the kept-token picture needs. Only the ``views`` valid camera slots (they come first) are
+    reported."""
     from geoscaffold_kernels import coverage_radius
     from geoscaffold_kernels.cli.progress import Progress, track
 

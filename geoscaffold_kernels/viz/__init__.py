@@ -9,4 +9,6 @@ from .draw import PALETTE, compose, draw_heatmap, draw_tokens, font, to_pil
 from .plots import radius_plot
 from .scenes import synthetic_scene
 
-__all__ = ["PALETTE", "compose", "draw_heatmap", "draw_tokens", "font", "radius_plot", "synthetic_scene", "to_pil"]
+__all__ = [
+    "PALETTE", "compose", "draw_heatmap", "draw_tokens", "font", "radius_plot", "synthetic_scene", "to_pil",
+]

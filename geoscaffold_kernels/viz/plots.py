@@ -7,7 +7,7 @@ from collections.abc import Mapping, Sequence
 
 from PIL import Image, ImageDraw
 
-from .draw import MUTED, PALETTE, TEXT, text_size, font
+from .draw import MUTED, PALETTE, TEXT, font, text_size
 
 
 def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
