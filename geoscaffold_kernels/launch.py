@@ -41,7 +41,8 @@ def _arrival_counters(device: torch.device, size: int) -> torch.Tensor:
     """Zeroed int32 counters, one per (sample, view); the kernel leaves them zeroed again.
 
     One buffer per (device, stream), so launches on different streams never share counters. Grown
-    (and zeroed) outside the hot path; size it by warming up before CUDA-graph capture.
+    (and zeroed) outside the hot path; size it by warming up before CUDA-graph capture. A workspace the
+    kernel writes, not a derived table, hence not a ``device_cache.device_copies`` table.
     """
     stream = torch.cuda.current_stream(device).cuda_stream if device.type == "cuda" else 0
     key = (device, stream)
