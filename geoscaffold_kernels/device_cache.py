@@ -1,47 +1,80 @@
-"""Tables derived once per device (layout tables, ``m(n)``, the kernel's arrival counters), kept for the process.
+"""Device copies of host-built tables, made once per (arguments, device).
 
-Every such table is created **outside any CUDA-graph memory pool**. Inside a compiled
-``mode="reduce-overhead"`` function, cudagraph trees run the first (warm-up) call with every allocation of
-the calling thread routed into the graph's private pool; a table first created there would live in memory
-the pool reuses on later replays (cudagraph trees refuse to go on: "Detected N tensor(s) in the cudagraph
-pool not tracked as outputs"). Pools capture per thread (warm-up) or per capturing stream (recording), so a
-table is made on a short-lived worker thread, on that thread's default stream, and synchronized before
-use. During an actual capture nothing new may be created at all: the error says to run once first.
+Every derived table (layouts, order tables, ``m(n)``) is built on the CPU from plain arguments and never
+changes; the paths need it on the tensors' device. Copies happen at the first call for a device, so warm
+up once before CUDA-graph capture (a capture must not contain host-to-device copies).
+
+Every such copy (and every persistent workspace, :func:`cached_on_device`) is made **outside any CUDA-graph
+memory pool**. Inside a compiled ``mode="reduce-overhead"`` function, cudagraph trees run the first
+(warm-up) call with every allocation of the calling thread routed into the graph's private pool; a table
+first created there would live in memory the pool reuses on later replays (cudagraph trees refuse to go on:
+"Detected N tensor(s) in the cudagraph pool not tracked as outputs"). Pools capture per thread (warm-up) or
+per capturing stream (recording), so a table is made on a short-lived worker thread, on that thread's
+default stream, and synchronized before use. During an actual capture nothing new may be created at all:
+the error says to run once first.
 """
 
 from __future__ import annotations
 
+import functools
 import threading
 from collections.abc import Callable, Hashable
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import torch
 
-T = TypeVar("T")
 
-_tables: dict[tuple[Hashable, ...], Any] = {}
+class _Movable(Protocol):
+    def to(self, device): ...
+
+
+T = TypeVar("T", bound=_Movable)
+
+
+def device_copies(build: Callable[..., T]) -> Callable[..., T]:
+    """``build(*key)`` makes a host object with ``.to(device)`` (a tensor, a ``ViewLayout``); the result,
+    called as ``f(*key, device)``, returns its copy on ``device``, cached. ``build`` itself is cached too."""
+    host = functools.cache(build)
+    copies: dict[tuple[Hashable, ...], T] = {}
+
+    @functools.wraps(build)
+    def on_device(*key_and_device):
+        # on the launch path: one dict lookup with the arguments as given (building a torch.device from
+        # them costs more than the rest of the lookup); normalized only on a miss
+        found = copies.get(key_and_device)
+        if found is None:
+            *key, device = key_and_device
+            normalized = (*key, torch.device(device))
+            found = copies.get(normalized)
+            if found is None:
+                target = normalized[-1]
+                found = copies[normalized] = outside_graph_pools(lambda: host(*key).to(target), target)
+            copies[key_and_device] = found
+        return found
+
+    return on_device
+
+
+_workspaces: dict[tuple[Hashable, ...], Any] = {}
 _lock = threading.Lock()
 
 
-def cached_on_device(key: tuple[Hashable, ...], make: Callable[[], T], device: torch.device | str) -> T:
-    """``make()`` once per ``(key, device)``; later calls return the same object.
-
-    ``make`` builds the value on ``device`` (e.g. ``lambda: table_cpu.to(device)``). On CUDA it runs outside
-    every CUDA-graph memory pool (see the module docstring); called for the first time while the current
-    stream is capturing, this raises (warm up once before capture).
-    """
-    device = torch.device(device)
-    full_key = (*key, device)
-    value = _tables.get(full_key)
+def cached_on_device(key: tuple[Hashable, ...], make: Callable[[], Any], device: torch.device | str) -> Any:
+    """``make()`` once per ``(key, device)`` (a persistent workspace made on ``device``), outside every
+    CUDA-graph memory pool; later calls return the same object."""
+    full_key = (*key, torch.device(device))
+    value = _workspaces.get(full_key)
     if value is None:
         with _lock:
-            value = _tables.get(full_key)
+            value = _workspaces.get(full_key)
             if value is None:
-                value = _tables[full_key] = _make_outside_graph_pools(make, device)
+                value = _workspaces[full_key] = outside_graph_pools(make, full_key[-1])
     return value
 
 
-def _make_outside_graph_pools(make: Callable[[], T], device: torch.device) -> T:
+def outside_graph_pools(make: Callable[[], Any], device: torch.device) -> Any:
+    """``make()``, on CUDA run on a worker thread so that no CUDA-graph pool of this thread or of a capturing
+    stream receives its allocations (see the module docstring); raises while the current stream captures."""
     if device.type != "cuda":
         return make()
     if torch.cuda.is_current_stream_capturing():
@@ -66,9 +99,3 @@ def _make_outside_graph_pools(make: Callable[[], T], device: torch.device) -> T:
     if "error" in result:
         raise result["error"]
     return result["value"]
-
-
-def clear() -> None:
-    """Forget every cached table (tests)."""
-    with _lock:
-        _tables.clear()

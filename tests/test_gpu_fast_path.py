@@ -93,19 +93,20 @@ def test_lerobot_compile_model_with_pruning(mode):
 
 
 def test_select_op_under_reduce_overhead_creates_no_pool_tables():
-    """The op's device tables are made outside cudagraph trees' pool on first use inside a compiled call."""
+    """The op's device tables are made outside cudagraph trees' pool on first use inside a compiled call
+    (a grid, region split and query count no other test uses, so its tables are new here)."""
     import geoscaffold_kernels
-    from geoscaffold_kernels import device_cache
 
-    device_cache.clear()
     torch._dynamo.reset()
 
     @torch.compile(mode="reduce-overhead")
     def pick(attn):
-        return geoscaffold_kernels.select(attn, keep=51, grid=(16, 16), num_views=3, check_finite=False) + 0
+        return geoscaffold_kernels.select(attn, keep=29, grid=(13, 11), num_views=2, regions=(3, 5),
+                                          check_finite=False) + 0
 
     for seed in range(4):
-        attn = torch.rand(1, 8, 200, 768, device="cuda", generator=torch.Generator("cuda").manual_seed(seed))
-        want = geoscaffold_kernels.select(attn, keep=51, grid=(16, 16), num_views=3, backend="torch")
+        attn = torch.rand(1, 4, 37, 2 * 143, device="cuda", generator=torch.Generator("cuda").manual_seed(seed))
+        want = geoscaffold_kernels.select(attn, keep=29, grid=(13, 11), num_views=2, regions=(3, 5),
+                                          backend="torch")
         assert torch.equal(pick(attn), want)
     torch._dynamo.reset()
