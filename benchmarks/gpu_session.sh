@@ -22,6 +22,9 @@
 # machine (tests kernel; tune breakdown; policy) over one long one (benchmarks/NOTES.md).
 # GEOSCAFFOLD_SESSION_BUDGET: seconds the whole script may take (default 570, under the device tool's 600).
 # GEOSCAFFOLD_TUNE_S: seconds the tune step may sweep (default 100).
+# GEOSCAFFOLD_FASTPATH_K: pytest -k filter of the fastpath step (default: every test).
+# GEOSCAFFOLD_E2E_ARGS: extra arguments of the e2e step (e.g. "--batches 1").
+# GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 set -uo pipefail
 out="${1:-benchmarks/results}"
 shift || true
@@ -81,8 +84,9 @@ run_step() {
     breakdown) step breakdown 180 python benchmarks/prefill_breakdown.py ;;
     pybench) step pybench 90 python -m pytest -q -p no:cacheprovider benchmarks/test_bench_select.py --benchmark-enable \
                --benchmark-json "$out/pytest_benchmark.json" ;;
-    fastpath) step fastpath 420 python -m pytest -q -x -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py ;;
-    e2e) step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ;;
+    fastpath) step fastpath 420 python -m pytest -q -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
+                -k "${GEOSCAFFOLD_FASTPATH_K:-}" ;;
+    e2e) step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-} ;;
     e2e_compile) step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
                    --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding ;;
