@@ -27,7 +27,6 @@ goes on where it stopped).
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import statistics
 import sys
@@ -39,7 +38,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_policy import _card, _slug, _versions  # noqa: E402  (same provenance fields as the policy table)
+from bench_policy import _slug  # noqa: E402  (the same file-name slug as the policy table)
 
 SHAPES = {  # name -> (camera slots, masked slots, valid prompt length, padded prompt length)
     "slots3_text200": (3, (2,), 60, 200),
@@ -152,26 +151,31 @@ def main(argv: list[str] | None = None) -> int:
     from geoscaffold_kernels.integrations.lerobot.build import build_pi05
     from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
 
+    from geoscaffold_kernels.launch_config import current_config
+    from geoscaffold_kernels.provenance import provenance
+
     device = torch.device(args.device)
-    card = _card(device)
+    header = provenance(device, command=["python", "benchmarks/bench_e2e.py",
+                                         *(argv if argv is not None else sys.argv[1:])])
+    card = header["card"] if device.type == "cuda" else "cpu"
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"e2e_{_slug(card)}.json"
     rows: list[dict[str, Any]] = []
     if args.resume and path.exists():
-        rows = json.loads(path.read_text())["rows"]
+        rows = [dict(zip(COLUMNS, r)) for r in json.loads(path.read_text())["rows"]]
     done = {(r["shape"], r["batch"], r["engine"], r["method"], str(r["ratio"])) for r in rows}
     dtype = "bfloat16" if device.type == "cuda" else "float32"
+    launch_config = current_config(device).as_dict() if device.type == "cuda" else None
     engines = []
     for engine in args.engines.split(","):
         engines += [f"compile:{m}" for m in args.compile_modes.split(",")] if engine == "compile" else [engine]
 
     def save() -> None:
         meta = {"title": "pi0.5 whole action call per stage (ms): engines x pruning methods, "
-                         f"{args.steps} denoise steps, random weights, {dtype}", "card": card, **_versions(),
-                "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-                "command": "python benchmarks/bench_e2e.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-                "columns": COLUMNS, "rows": rows}
+                         f"{args.steps} denoise steps, random weights, {dtype}", **header, "card": card,
+                "launch_config": launch_config, "columns": COLUMNS,
+                "rows": [[r.get(c) for c in COLUMNS] for r in rows]}
         path.write_text(json.dumps(meta, indent=1))
 
     for engine in engines:
