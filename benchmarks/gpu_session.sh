@@ -10,6 +10,8 @@
 #   parity  only the kernel == oracle parity run (all cores)
 #   breakdown  where the pruned prefill spends time beyond the ideal loop (diagnostic)
 #   pybench the pytest-benchmark suite benchmarks/test_bench_select.py (pytest_benchmark.json)
+#   transformers  the transformers integration's CUDA-graph test, then the OpenVLA-OFT-shaped Llama-2-7B
+#           one-pass benchmark (transformers_<card>.json)
 # Step logs live outside OUT and are re-packed into OUT/logs.tgz after every step: the device tool brings back
 # at most 8 files, and a call cut short (device time running out) still returns the logs of the steps it ran.
 # Usage on the GPU machine, from the repo root, with lerobot's wheels carried in .whl (../shared/gpu/fetch-wheels.sh):
@@ -76,6 +78,8 @@ run_step() {
     breakdown) step breakdown 180 python benchmarks/prefill_breakdown.py ;;
     pybench) step pybench 90 python -m pytest -q -p no:cacheprovider benchmarks/test_bench_select.py --benchmark-enable \
                --benchmark-json "$out/pytest_benchmark.json" ;;
+    transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
+                    python benchmarks/bench_transformers.py --out '$out'" ;;
     *) echo "unknown step $1" ;;
   esac
 }

@@ -1,0 +1,196 @@
+"""One-pass latency of an OpenVLA-OFT-shaped Llama decoder, unpruned vs FastV vs GeoScaffold, against the ideal loop.
+
+A Llama-2-7B-shaped ``LlamaForCausalLM`` (32 layers, d = 4096, 32 heads, vocab 32064 as OFT pads it) with
+random bfloat16 weights, initialised directly on the GPU, reads the OFT input once:
+``[BOS, 2 x 256 patch embeddings, proprio, 40 prompt tokens, 56 action placeholders, stop]`` (S = 611) with
+``use_cache=False`` and no attention mask (all tokens valid; a 2-D mask would make transformers' SDPA mask
+code read it on the host, which no CUDA graph can contain, pruned or not). For B = 1 and 8 it times the
+forward eagerly and replayed from a CUDA graph: unpruned, FastV and GeoScaffold at R = 0.75 / 0.875
+(``geoscaffold_kernels.integrations.transformers.enable_pruning``, anchor layer K = 2, OFT's prompt as
+queries), and in the same run the *ideal* loop: the same layers with a fixed kept set (first ``keep`` tokens of
+each view + every non-visual token) given in advance, no scoring and no selection, and the same output
+(scattered back to S rows, final norm, logits of every row). ``vs_ideal_pct`` is the pruned forward's
+overhead over that loop.
+
+    python benchmarks/bench_transformers.py --out benchmarks/results     # GPU (~3 min with model init)
+    python benchmarks/bench_transformers.py --smoke --out /tmp/x         # tiny config on CPU (seconds)
+
+Writes ``<out>/transformers_<card>.json`` (the ``geoscaffold_kernels.results_table`` format, so
+``geoscaffold bench --report-only`` puts it in the README) after every batch size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_policy import _card, _graph, _print_table, _slug, _versions  # noqa: E402  (benchmarks/ is no package)
+
+RATIOS = (0.75, 0.875)
+LAYER = 2
+VIEWS, GRID = 2, (16, 16)
+PROMPT, ACTIONS = 40, 56  # OFT LIBERO: 8 x 7 action placeholders
+COLUMNS = ["batch", "method", "ratio", "mode", "tokens_after_K", "ms", "speedup_vs_unpruned", "ideal_ms",
+           "vs_ideal_pct", "max_abs_diff_vs_eager"]
+
+
+def build(smoke: bool, device: torch.device, dtype: torch.dtype) -> Any:
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    if smoke:
+        config = LlamaConfig(hidden_size=64, intermediate_size=128, num_hidden_layers=4, num_attention_heads=4,
+                             num_key_value_heads=4, vocab_size=256, max_position_embeddings=1024)
+    else:  # Llama-2-7B (OpenVLA's backbone), OFT's padded vocabulary
+        config = LlamaConfig(hidden_size=4096, intermediate_size=11008, num_hidden_layers=32, num_attention_heads=32,
+                             num_key_value_heads=32, vocab_size=32064, max_position_embeddings=2048)
+    config._attn_implementation = "sdpa"
+    torch.manual_seed(0)
+    with torch.device(device):  # weights are created on the device: no 7B CPU init
+        model = LlamaForCausalLM._from_config(config, dtype=dtype)
+    return model.eval()
+
+
+def oft_layout() -> tuple[int, int, int]:
+    """(visual_start, prompt_start, sequence length)."""
+    visual_end = 1 + VIEWS * GRID[0] * GRID[1]
+    return 1, visual_end + 1, visual_end + 1 + PROMPT + ACTIONS + 1
+
+
+def ideal_loop(model: Any, embeds: torch.Tensor, kept: torch.Tensor | None) -> torch.Tensor:
+    """The layers with a fixed kept set ``[S']`` from layer K on (None: every token), same outputs."""
+    decoder = model.model
+    length = embeds.shape[1]
+    positions = torch.arange(length, device=embeds.device)[None]
+    hidden = embeds
+    cos, sin = decoder.rotary_emb(hidden, positions)
+    residual = None
+    for i, layer in enumerate(decoder.layers):
+        if i == LAYER and kept is not None:
+            residual = hidden
+            hidden, cos, sin, positions = hidden[:, kept], cos[:, kept], sin[:, kept], positions[:, kept]
+        hidden = layer(hidden, attention_mask=None, position_ids=positions, past_key_values=None, use_cache=False,
+                       position_embeddings=(cos, sin))
+    if residual is not None:
+        hidden = residual.index_copy(1, kept, hidden)
+    return model.lm_head(decoder.norm(hidden))
+
+
+def first_keep(keep: int, length: int, device: torch.device) -> torch.Tensor:
+    tokens = GRID[0] * GRID[1]
+    visual_end = 1 + VIEWS * tokens
+    parts = [torch.arange(0, 1)] + [torch.arange(1 + v * tokens, 1 + v * tokens + keep) for v in range(VIEWS)]
+    return torch.cat(parts + [torch.arange(visual_end, length)]).to(device)
+
+
+def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.device) -> list[list]:
+    from geoscaffold_kernels import keep_count
+    from geoscaffold_kernels.integrations.lerobot.timing import measure
+    from geoscaffold_kernels.integrations.transformers import enable_pruning
+
+    visual_start, prompt_start, length = oft_layout()
+    gen = torch.Generator(device=device).manual_seed(batch)
+    embeds = torch.randn(batch, length, model.config.hidden_size, device=device, generator=gen,
+                         dtype=model.dtype)
+    embeds[:, -ACTIONS - 1:-1] = 0  # OFT zeroes the placeholders' embeddings
+    warmup, iters = (1, 2) if args.smoke else (3, 10)
+    tokens = GRID[0] * GRID[1]
+
+    def forward() -> torch.Tensor:
+        return model(inputs_embeds=embeds, use_cache=False).logits
+
+    variants: list[tuple[str, float | None]] = [("unpruned", None)] + [("ideal", r) for r in RATIOS]
+    variants += [(method, r) for method in ("fastv", "geoscaffold") for r in RATIOS]
+    results: dict[tuple[str, float | None, str], float] = {}
+    rows: list[list] = []
+    for name, ratio in variants:
+        handle = None
+        if name in ("fastv", "geoscaffold"):
+            handle = enable_pruning(model, visual_start=visual_start, num_views=VIEWS, grid=GRID, ratio=ratio,
+                                    layer=LAYER, method=name, queries=(prompt_start, -(ACTIONS + 1)))
+            fn = forward
+        elif name == "ideal":
+            kept = first_keep(keep_count(tokens, ratio), length, device)
+            fn = lambda kept=kept: ideal_loop(model, embeds, kept)  # noqa: E731
+        else:
+            fn = forward
+        after = length if ratio is None else length - VIEWS * (tokens - keep_count(tokens, ratio))
+        try:
+            with torch.no_grad():
+                eager_out = fn().float()
+                modes = [("eager", fn, 0.0)]
+                graph = None
+                if device.type == "cuda":
+                    try:
+                        graph, graph_out = _graph(fn)
+                        graph.replay()
+                        diff = float((graph_out.float() - eager_out).abs().max())
+                        modes.append(("cuda_graph", graph.replay, diff))
+                    except Exception:  # noqa: BLE001  (keep the eager row)
+                        traceback.print_exc()
+                for mode, run, diff in modes:
+                    ms = measure(run, device=device, warmup=warmup, iters=iters)
+                    results[(name, ratio, mode)] = ms
+                    base = results.get(("unpruned", None, mode), ms)
+                    ideal = results.get(("ideal", ratio, mode)) if name != "ideal" else None
+                    rows.append([batch, name, ratio, mode, after, round(ms, 3), round(base / ms, 3),
+                                 None if ideal is None else round(ideal, 3),
+                                 None if ideal is None else round(100 * (ms / ideal - 1), 2), diff])
+                    print("   ", rows[-1], flush=True)
+                del graph, eager_out
+        finally:
+            if handle is not None:
+                handle.disable()
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    parser.add_argument("--smoke", action="store_true", help="tiny random Llama on the CPU (checks the script)")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8])
+    args = parser.parse_args(argv)
+    started = time.perf_counter()
+    device = torch.device("cpu" if args.smoke or not torch.cuda.is_available() else "cuda")
+    dtype = torch.float32 if device.type == "cpu" else torch.bfloat16
+    card = _card(device)
+    size = "tiny (smoke)" if args.smoke else "Llama-2-7B-shaped"
+    print(f"card: {card}  model: {size}  dtype: {dtype}  {_versions()}", flush=True)
+    _, _, length = oft_layout()
+    title = (f"OpenVLA-OFT one-pass forward ({size} LlamaForCausalLM, {str(dtype).split('.')[-1]}, random weights, "
+             f"SDPA), S = {length}: BOS + 2 x 256 visual + proprio + {PROMPT} prompt + {ACTIONS} action + stop, "
+             f"anchor layer K = {LAYER}, queries = the prompt. ms = median forward incl. logits of every row; "
+             "ideal = fixed kept set, no scoring / selection")
+    rows: list[list] = []
+    result = {"title": title, "card": card, **_versions(),
+              "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+              "command": " ".join([Path(sys.executable).name, *sys.argv]), "columns": COLUMNS, "rows": rows}
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"transformers_{_slug(card)}.json"
+    t0 = time.perf_counter()
+    model = build(args.smoke, device, dtype)
+    print(f"model built in {time.perf_counter() - t0:.1f}s", flush=True)
+    for batch in args.batch_sizes:
+        print(f"\n== B={batch}", flush=True)
+        try:
+            rows += bench_batch(model, batch, args, device)
+        except Exception:  # noqa: BLE001  (one batch size failing must not lose the other)
+            traceback.print_exc()
+        path.write_text(json.dumps(result, indent=1))
+    _print_table(title, COLUMNS, rows)
+    print(f"\nwrote {path} in {time.perf_counter() - started:.0f}s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,29 @@
+"""``benchmarks/bench_transformers.py --smoke`` runs on the CPU and writes a results file the README generator reads."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("transformers")
+
+from geoscaffold_kernels.results_table import load_results
+
+
+def test_smoke_run_writes_a_results_table(tmp_path):
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_transformers.py"
+    spec = importlib.util.spec_from_file_location("bench_transformers", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main(["--smoke", "--batch-sizes", "1", "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "transformers_cpu.json").read_text())
+    methods = {(row[1], row[2]) for row in data["rows"]}
+    assert methods == {("unpruned", None), ("ideal", 0.75), ("ideal", 0.875), ("fastv", 0.75), ("fastv", 0.875),
+                       ("geoscaffold", 0.75), ("geoscaffold", 0.875)}
+    by_name = {(row[1], row[2]): row for row in data["rows"]}
+    assert by_name[("geoscaffold", 0.875)][4] == 1 + 2 * 32 + 1 + 40 + 56 + 1  # tokens after K
+    assert by_name[("geoscaffold", 0.875)][7] is not None  # compared with the ideal loop of the same run
+    assert len(load_results(tmp_path)) == 1
