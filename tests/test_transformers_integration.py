@@ -317,3 +317,24 @@ def test_sliding_window_decoders_are_refused():
                          max_window_layers=0)
     with pytest.raises(ValueError, match="sliding-window"):
         enable_pruning(Qwen2ForCausalLM(config), **SPAN, keep=2)
+
+
+@pytest.mark.parametrize("use_cache", [False, True], ids=["one-pass", "with-cache"])
+def test_pruned_forward_traces_in_one_graph(use_cache):
+    """torch.compile(fullgraph=True) traces the whole pruned forward: no graph break, no host sync
+    (backend="eager" checks the trace without paying for Inductor on CPU)."""
+    model = tiny_decoder("llama", "sdpa")
+    embeds, mask = oft_inputs(model)
+
+    def forward(e, m):
+        return model(inputs_embeds=e, attention_mask=m, use_cache=use_cache).logits
+
+    torch._dynamo.reset()
+    with torch.no_grad(), enable_pruning(model, **SPAN, keep=5) as handle:
+        compiled = torch.compile(forward, backend="eager", fullgraph=True)
+        for seed in range(2):
+            inputs = torch.randn(embeds.shape, generator=torch.Generator().manual_seed(seed))
+            out = compiled(inputs, mask)
+            traced_indices = handle.last_indices
+            assert torch.equal(out, forward(inputs, mask))
+            assert torch.equal(traced_indices, handle.last_indices)

@@ -64,13 +64,20 @@ class PruningConfig:
     def query_range(self, length: int) -> tuple[int, int]:
         """The text query rows ``[q0, q1)`` of a length-``length`` sequence (Python slice semantics)."""
         start, stop = self.queries if self.queries is not None else (self.visual_end, None)
-        q0, q1, _ = slice(start, stop).indices(length)
+        q0, q1 = _position(start, length, 0), _position(stop, length, length)
         if q1 <= q0:
             raise ValueError(f"queries={self.queries!r} selects no position of a {length}-token sequence")
         if q0 < self.visual_end and q1 > self.visual_start:
             raise ValueError(f"queries={self.queries!r} gives rows [{q0}, {q1}), which overlap the visual span "
                              f"[{self.visual_start}, {self.visual_end})")
         return q0, q1
+
+
+def _position(index: int | None, length: int, default: int) -> int:
+    """``index`` as a slice bound of a length-``length`` axis (``slice.indices``, which dynamo cannot trace)."""
+    if index is None:
+        return default
+    return max(0, min(length, index + length if index < 0 else index))
 
 
 def _score_mask(mask: Tensor | None, q0: int, q1: int, length: int, dtype: torch.dtype, causal: bool,
