@@ -93,7 +93,7 @@ def test_pruning_matches_masked_reference(arch, impl, kind, method):
         out = run(model, embeds, mask, kind, use_cache=True)
         indices = handle.last_indices.clone()
     dropped = pruned_mask(indices, length)
-    with masked_from_layer(model, layer, dropped):
+    with masked_from_layer(model.model.layers, layer, dropped):
         reference = run(model, embeds, mask, kind)
     kept = ~dropped
     assert out.logits.shape == reference.logits.shape  # scattered back: fixed positions keep working
@@ -120,7 +120,7 @@ def test_generation_on_pruned_cache_matches_masked_reference(impl):
         with enable_pruning(model, **SPAN, keep=5) as handle:
             pruned = model.generate(inputs_embeds=embeds, attention_mask=mask, **options)
             indices = handle.last_indices.clone()
-        with masked_from_layer(model, 2, pruned_mask(indices, embeds.shape[1])):
+        with masked_from_layer(model.model.layers, 2, pruned_mask(indices, embeds.shape[1])):
             reference = model.generate(inputs_embeds=embeds, attention_mask=mask, **options)
     assert torch.equal(pruned.sequences, reference.sequences)
     for step, (a, b) in enumerate(zip(pruned.logits, reference.logits, strict=True)):

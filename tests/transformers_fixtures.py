@@ -76,17 +76,18 @@ def bidirectional_mask(mask2d: torch.Tensor, implementation: str, dtype: torch.d
     return torch.zeros(keys.shape, dtype=dtype).masked_fill(~keys, torch.finfo(dtype).min)
 
 
-def pruned_mask(indices: torch.Tensor, length: int) -> torch.Tensor:
-    """``[B, S]`` bool, True for the visual tokens that ``indices`` (``[B, V*keep]`` visual columns) drops."""
-    vis = VIEWS * GRID[0] * GRID[1]
+def pruned_mask(indices: torch.Tensor, length: int, visual_start: int = VISUAL_START,
+                visual: int = VIEWS * GRID[0] * GRID[1]) -> torch.Tensor:
+    """``[B, S]`` bool, True for the visual tokens that ``indices`` (``[B, V*keep]`` columns of the
+    ``visual``-token span starting at ``visual_start``) drops."""
     dropped = torch.zeros(indices.shape[0], length, dtype=torch.bool)
-    dropped[:, VISUAL_START:VISUAL_START + vis] = True
-    return dropped.scatter(1, indices.cpu() + VISUAL_START, False)
+    dropped[:, visual_start:visual_start + visual] = True
+    return dropped.scatter(1, indices.cpu() + visual_start, False)
 
 
 @contextlib.contextmanager
-def masked_from_layer(model: Any, layer: int, dropped: torch.Tensor) -> Iterator[None]:
-    """Mask the ``dropped`` ``[B, S]`` tokens' keys out of every attention at layers >= ``layer``."""
+def masked_from_layer(layers: Any, layer: int, dropped: torch.Tensor) -> Iterator[None]:
+    """Mask the ``dropped`` ``[B, S]`` tokens' keys out of every attention of ``layers[layer:]``."""
 
     def hook(module: Any, args: tuple, kwargs: dict) -> tuple[tuple, dict]:
         mask = kwargs["attention_mask"]
@@ -99,7 +100,7 @@ def masked_from_layer(model: Any, layer: int, dropped: torch.Tensor) -> Iterator
         return args, kwargs
 
     handles = [block.self_attn.register_forward_pre_hook(hook, with_kwargs=True)
-               for block in model.model.layers[layer:]]
+               for block in layers[layer:]]
     try:
         yield
     finally:

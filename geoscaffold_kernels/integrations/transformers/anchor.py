@@ -117,7 +117,10 @@ def _text_queries(layer: Any, hidden: Tensor, cos: Tensor, sin: Tensor, rotate: 
     ``q_proj``, optional ``q_norm`` and its module's ``apply_rotary_pos_emb``; queries are per token, so
     only the query rows are computed)."""
     attn = layer.self_attn
-    query = attn.q_proj(layer.input_layernorm(hidden)).view(*hidden.shape[:-1], -1, attn.head_dim)
+    normed = layer.input_layernorm(hidden)
+    if isinstance(normed, tuple):  # lerobot's PiGemmaRMSNorm returns (normed, gate)
+        normed = normed[0]
+    query = attn.q_proj(normed).view(*hidden.shape[:-1], -1, attn.head_dim)
     q_norm = getattr(attn, "q_norm", None)
     if q_norm is not None:  # Qwen3 / Gemma3 normalise per head before the rotation
         query = q_norm(query)

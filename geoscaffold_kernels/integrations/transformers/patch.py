@@ -158,11 +158,11 @@ class PruningHandle:
         return forward
 
     def _norm_forward(self, original: Any) -> Any:
-        def forward(hidden_states: Tensor) -> Tensor:
+        def forward(hidden_states: Tensor, *args: Any, **kwargs: Any) -> Any:
             state, self._state = self._state, None
             if state is not None and state.residual is not None and hidden_states.shape[1] == state.run_len:
                 hidden_states = state.scatter_back(hidden_states)
-            return original(hidden_states)
+            return original(hidden_states, *args, **kwargs)
 
         return forward
 
