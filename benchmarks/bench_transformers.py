@@ -39,6 +39,9 @@ RATIOS = (0.75, 0.875)
 LAYER = 2
 VIEWS, GRID = 2, (16, 16)
 PROMPT, ACTIONS = 40, 56  # OFT LIBERO: 8 x 7 action placeholders
+FAST_CAMERAS, FAST_PROMPT, FAST_VALID, FAST_STEPS = 2, 48, 40, 256
+FAST_COLUMNS = ["batch", "method", "ratio", "prefix_tokens_after_K", "decode_steps", "first_token_ms", "total_ms",
+                "ms_per_decode_step", "first_token_speedup", "decode_step_speedup", "total_speedup"]
 COLUMNS = ["batch", "method", "ratio", "mode", "tokens_after_K", "ms", "speedup_vs_unpruned", "ideal_ms",
            "vs_ideal_pct", "max_abs_diff_vs_eager"]
 
@@ -154,11 +157,54 @@ def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.
     return rows
 
 
+def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.dtype) -> list[list]:
+    """lerobot pi0-FAST: ``sample_actions_fast_kv_cache`` (encode + prefill + greedy decode), pruned or not."""
+    from geoscaffold_kernels import keep_count
+    from geoscaffold_kernels.integrations.lerobot.build_pi0_fast import build_pi0_fast
+    from geoscaffold_kernels.integrations.lerobot.pi0_fast import enable_pruning_fast
+    from geoscaffold_kernels.integrations.lerobot.timing import measure
+
+    model = build_pi0_fast("tiny" if args.smoke else "full", dtype=str(dtype).split(".")[-1], device=str(device),
+                           num_cameras=FAST_CAMERAS, prompt_length=FAST_PROMPT)
+    steps = 4 if args.smoke else FAST_STEPS
+    vision = model.paligemma_with_expert.paligemma.config.vision_config
+    tokens = (vision.image_size // vision.patch_size) ** 2
+    prefix = FAST_CAMERAS * tokens + FAST_PROMPT + 1
+    rows: list[list] = []
+    for batch in args.batch_sizes:
+        gen = torch.Generator(device=device).manual_seed(batch)
+        masks = torch.arange(FAST_PROMPT, device=device)[None].expand(batch, -1) < FAST_VALID
+        call = {"images": [torch.rand(batch, 3, 224, 224, device=device, generator=gen) * 2 - 1
+                           for _ in range(FAST_CAMERAS)],
+                "img_masks": [torch.ones(batch, dtype=torch.bool, device=device)] * FAST_CAMERAS,
+                "tokens": torch.randint(4, 1000, (batch, FAST_PROMPT), device=device, generator=gen), "masks": masks}
+        base = None
+        for name, ratio in (("unpruned", None), ("fastv", 0.875), ("geoscaffold", 0.75), ("geoscaffold", 0.875)):
+            handle = enable_pruning_fast(model, ratio=ratio, method=name) if ratio is not None else None
+            try:
+                with torch.no_grad():
+                    first = measure(lambda: model.sample_actions_fast_kv_cache(**call, max_decoding_steps=1),
+                                    device=device, warmup=1, iters=3 if args.smoke else 5)
+                    total = measure(lambda: model.sample_actions_fast_kv_cache(**call, max_decoding_steps=steps),
+                                    device=device, warmup=1, iters=2 if args.smoke else 3)
+            finally:
+                if handle is not None:
+                    handle.disable()
+            after = prefix if ratio is None else prefix - FAST_CAMERAS * (tokens - keep_count(tokens, ratio))
+            per_step = (total - first) / (steps - 1)
+            base = base or (first, total, per_step)
+            rows.append([batch, name, ratio, after, steps, round(first, 3), round(total, 3), round(per_step, 4),
+                         round(base[0] / first, 3), round(base[2] / per_step, 3), round(base[1] / total, 3)])
+            print("   ", rows[-1], flush=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--smoke", action="store_true", help="tiny random Llama on the CPU (checks the script)")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8])
+    parser.add_argument("--skip-pi0-fast", action="store_true", help="only the OFT-shaped decoder table")
     args = parser.parse_args(argv)
     started = time.perf_counter()
     device = torch.device("cpu" if args.smoke or not torch.cuda.is_available() else "cuda")
@@ -172,9 +218,16 @@ def main(argv: list[str] | None = None) -> int:
              f"anchor layer K = {LAYER}, queries = the prompt. ms = median forward incl. logits of every row; "
              "ideal = fixed kept set, no scoring / selection")
     rows: list[list] = []
+    fast_rows: list[list] = []
+    fast_title = (f"lerobot pi0-FAST ({'tiny' if args.smoke else 'full'}, {str(dtype).split('.')[-1]}, random weights), "
+                  f"{FAST_CAMERAS} camera slots + {FAST_PROMPT}-token prompt ({FAST_VALID} valid) + BOS, "
+                  "sample_actions_fast_kv_cache, greedy. first_token = encode + prefill + 1 token; "
+                  "ms_per_decode_step = (total - first_token) / (steps - 1); anchor layer K = 2; eager")
     result = {"title": title, "card": card, **_versions(),
               "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-              "command": " ".join([Path(sys.executable).name, *sys.argv]), "columns": COLUMNS, "rows": rows}
+              "command": " ".join([Path(sys.executable).name, *sys.argv]), "columns": COLUMNS, "rows": rows,
+              "tables": [{"title": title, "columns": COLUMNS, "rows": rows},
+                         {"title": fast_title, "columns": FAST_COLUMNS, "rows": fast_rows}]}
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"transformers_{_slug(card)}.json"
     t0 = time.perf_counter()
@@ -187,7 +240,18 @@ def main(argv: list[str] | None = None) -> int:
         except Exception:  # noqa: BLE001  (one batch size failing must not lose the other)
             traceback.print_exc()
         path.write_text(json.dumps(result, indent=1))
+    del model
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+    if not args.skip_pi0_fast:
+        print("\n== pi0-FAST", flush=True)
+        try:
+            fast_rows += bench_pi0_fast(args, device, dtype)
+        except Exception:  # noqa: BLE001  (keep the decoder table)
+            traceback.print_exc()
+        path.write_text(json.dumps(result, indent=1))
     _print_table(title, COLUMNS, rows)
+    _print_table(fast_title, FAST_COLUMNS, fast_rows)
     print(f"\nwrote {path} in {time.perf_counter() - started:.0f}s")
     return 0
 

@@ -1,10 +1,5 @@
-"""A tiny random-weight lerobot pi0-FAST model (``PI0FastPytorch``, built offline) and its inputs.
-
-``PI0FastPolicy`` downloads two tokenizers at construction; the model class itself only needs the
-PaliGemma tokenizer's BOS id and the id of the end-of-action marker "|", which :class:`StubTokenizer`
-provides. The architecture is shrunk by ``build.lerobot_architecture("tiny")`` (4 Gemma layers of width
-64, one SigLIP layer; 224 px images, so 16 x 16 = 256 tokens per camera slot).
-"""
+"""A tiny random-weight lerobot pi0-FAST model (``build_pi0_fast("tiny")``: offline, 4 Gemma layers, 224 px
+images, so 16 x 16 = 256 tokens per camera slot) and its inputs."""
 
 from __future__ import annotations
 
@@ -22,37 +17,12 @@ STEPS = 5  # decoded FAST tokens per call
 END_OF_ACTION = 3  # id of "|": greedy KV-cache decoding stops once every sample emitted it
 
 
-class StubTokenizer:
-    bos_token_id = 2
-
-    def convert_tokens_to_ids(self, token: str) -> int:
-        return END_OF_ACTION
-
-
 @functools.cache
 def tiny_pi0_fast() -> Any:
     """A cached tiny pi0-FAST in float32 (tests must leave it unpatched: use ``with enable_pruning_fast``)."""
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.policies.pi0_fast.configuration_pi0_fast import PI0FastConfig
-    from lerobot.policies.pi0_fast.modeling_pi0_fast import PI0FastPytorch
+    from geoscaffold_kernels.integrations.lerobot.build_pi0_fast import build_pi0_fast
 
-    from geoscaffold_kernels.integrations.lerobot.build import lerobot_architecture
-
-    features = {f"observation.images.camera{i}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 224, 224))
-                for i in range(CAMERAS)}
-    features["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(8,))
-    config = PI0FastConfig(device="cpu", dtype="float32", input_features=features, tokenizer_max_length=PROMPT,
-                           output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(7,))})
-    torch.manual_seed(0)
-    with lerobot_architecture("tiny"):
-        model = PI0FastPytorch(config, paligemma_tokenizer=StubTokenizer())
-    # the default std 0.02 leaves a 4-layer model's attention near uniform: widen the projections
-    generator = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for name, param in model.named_parameters():
-            if param.dim() == 2 and "embed" not in name:
-                param.copy_(torch.randn(param.shape, generator=generator) / param.shape[1] ** 0.5)
-    return model.eval()
+    return build_pi0_fast("tiny", num_cameras=CAMERAS, prompt_length=PROMPT, end_of_action=END_OF_ACTION)
 
 
 def backbone(model: Any) -> Any:

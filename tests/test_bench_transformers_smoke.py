@@ -1,4 +1,4 @@
-"""``benchmarks/bench_transformers.py --smoke`` runs on the CPU and writes a results file the README generator reads."""
+"""``benchmarks/bench_transformers.py --smoke`` runs on the CPU and writes both tables in the README generator's format."""
 
 from __future__ import annotations
 
@@ -26,4 +26,9 @@ def test_smoke_run_writes_a_results_table(tmp_path):
     by_name = {(row[1], row[2]): row for row in data["rows"]}
     assert by_name[("geoscaffold", 0.875)][4] == 1 + 2 * 32 + 1 + 40 + 56 + 1  # tokens after K
     assert by_name[("geoscaffold", 0.875)][7] is not None  # compared with the ideal loop of the same run
-    assert len(load_results(tmp_path)) == 1
+    tables = load_results(tmp_path)
+    assert len(tables) == 2
+    fast = {(row[1], row[2]): row for row in tables[1]["rows"]}
+    if importlib.util.find_spec("lerobot") is not None:  # the pi0-FAST table needs lerobot
+        assert set(fast) == {("unpruned", None), ("fastv", 0.875), ("geoscaffold", 0.75), ("geoscaffold", 0.875)}
+        assert fast[("geoscaffold", 0.875)][3] == 2 * 32 + 48 + 1  # prefix tokens after K

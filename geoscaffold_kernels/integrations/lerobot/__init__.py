@@ -8,6 +8,7 @@ lerobot is imported lazily: importing this package does not import lerobot.
 """
 
 from .patch import PruningHandle, enable_pruning
+from .pi0_fast import Pi0FastPruningHandle, enable_pruning_fast
 from .prefill import DropPlan
 
-__all__ = ["DropPlan", "PruningHandle", "enable_pruning"]
+__all__ = ["DropPlan", "Pi0FastPruningHandle", "PruningHandle", "enable_pruning", "enable_pruning_fast"]
