@@ -33,7 +33,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_policy import _card, _graph, _print_table, _slug, _versions  # noqa: E402  (benchmarks/ is no package)
+from bench_policy import _card, _graph, _print_table, _slug, _versions  # benchmarks/ is no package
 
 RATIOS = (0.75, 0.875)
 LAYER = 2
@@ -122,7 +122,7 @@ def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.
             fn = forward
         elif name == "ideal":
             kept = first_keep(keep_count(tokens, ratio), length, device)
-            fn = lambda kept=kept: ideal_loop(model, embeds, kept)  # noqa: E731
+            fn = lambda kept=kept: ideal_loop(model, embeds, kept)
         else:
             fn = forward
         after = length if ratio is None else length - VIEWS * (tokens - keep_count(tokens, ratio))
@@ -183,10 +183,11 @@ def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.
             handle = enable_pruning_fast(model, ratio=ratio, method=name) if ratio is not None else None
             try:
                 with torch.no_grad():
-                    first = measure(lambda: model.sample_actions_fast_kv_cache(**call, max_decoding_steps=1),
-                                    device=device, warmup=1, iters=3 if args.smoke else 5)
-                    total = measure(lambda: model.sample_actions_fast_kv_cache(**call, max_decoding_steps=steps),
-                                    device=device, warmup=1, iters=2 if args.smoke else 3)
+                    def decode(n: int, call: dict = call) -> Any:
+                        return model.sample_actions_fast_kv_cache(**call, max_decoding_steps=n)
+
+                    first = measure(lambda: decode(1), device=device, warmup=1, iters=3 if args.smoke else 5)
+                    total = measure(lambda: decode(steps), device=device, warmup=1, iters=2 if args.smoke else 3)
             finally:
                 if handle is not None:
                     handle.disable()

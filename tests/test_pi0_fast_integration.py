@@ -69,7 +69,7 @@ def test_pruning_matches_masked_reference(model, impl, path):
     dropped = pruned_mask(indices, prefix, visual_start=0, visual=CAMERAS * tokens_per_view(model))
     with masked_from_layer(backbone(model).layers, layer, dropped):
         reference, reference_logits = sample(model, path, batch)
-    unpruned, unpruned_logits = sample(model, path, batch)
+    _, unpruned_logits = sample(model, path, batch)
     assert torch.equal(tokens, reference)
     for step, (a, b) in enumerate(zip(logits, reference_logits, strict=True)):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=0, msg=f"decode step {step}")

@@ -1,4 +1,4 @@
-"""Physical pruning inside transformers decoders (Llama, Qwen2, Gemma) on an OpenVLA-OFT-shaped input,
+"""Physical pruning inside transformers decoders (Llama, Qwen2, Gemma, Qwen3) on an OpenVLA-OFT-shaped input,
 against independent references (CPU, tiny random models)."""
 
 from __future__ import annotations
@@ -29,12 +29,12 @@ from transformers_fixtures import tiny_decoder as _tiny_decoder
 from geoscaffold_kernels import select
 from geoscaffold_kernels.integrations.transformers import PruningHandle, enable_pruning
 
-ARCHS = ["llama", "qwen2", "gemma"]
+ARCHS = ["llama", "qwen2", "gemma", "qwen3"]
 IMPLS = ["eager", "sdpa"]
 MASKS = ["causal", "bidirectional"]  # stock causal decoder / OFT's bidirectional fork, as a 4-D mask
 TOKENS = GRID[0] * GRID[1]
 VISUAL_END = VISUAL_START + VIEWS * TOKENS
-SPAN = dict(visual_start=VISUAL_START, num_views=VIEWS, grid=GRID)
+SPAN = {"visual_start": VISUAL_START, "num_views": VIEWS, "grid": GRID}
 _MODELS: dict[tuple[str, str], object] = {}
 
 
@@ -114,8 +114,8 @@ def test_pruning_matches_masked_reference(arch, impl, kind, method):
 def test_generation_on_pruned_cache_matches_masked_reference(impl):
     model = tiny_decoder("llama", impl)
     embeds, mask = oft_inputs(model)
-    options = dict(max_new_tokens=4, do_sample=False, return_dict_in_generate=True, output_logits=True,
-                   pad_token_id=0)
+    options = {"max_new_tokens": 4, "do_sample": False, "return_dict_in_generate": True, "output_logits": True,
+                   "pad_token_id": 0}
     with torch.no_grad():
         with enable_pruning(model, **SPAN, keep=5) as handle:
             pruned = model.generate(inputs_embeds=embeds, attention_mask=mask, **options)
@@ -159,7 +159,7 @@ def test_queries_restrict_the_scoring_rows():
 
 def test_sdpa_without_mask_equals_eager():
     """B = 1 without padding: SDPA gets no mask at all (is_causal), eager a materialized one."""
-    embeds, mask = oft_inputs(tiny_decoder("llama", "eager"), batch=1)
+    embeds, _ = oft_inputs(tiny_decoder("llama", "eager"), batch=1)
     results = []
     for impl in IMPLS:
         model = tiny_decoder("llama", impl)
@@ -269,20 +269,20 @@ def test_accepts_the_decoder_or_a_wrapper():
 
 
 @pytest.mark.parametrize(("kwargs", "error", "match"), [
-    (dict(ratio=0.5, keep=3), ValueError, "exactly one"),
-    (dict(), ValueError, "exactly one"),
-    (dict(ratio=1.0), ValueError, "ratio"),
-    (dict(keep=TOKENS + 1), ValueError, "keep"),
-    (dict(keep=2.0), TypeError, "keep"),
-    (dict(keep=2, layer=0), ValueError, "layer"),
-    (dict(keep=2, layer=4), ValueError, "layer"),
-    (dict(keep=2, layer=True), TypeError, "layer"),
-    (dict(keep=2, visual_start=-1), ValueError, "visual_start"),
-    (dict(keep=2, num_views=0), ValueError, "num_views"),
-    (dict(keep=2, grid=(4,)), TypeError, "grid"),
-    (dict(keep=2, method="nope"), ValueError, "method"),
-    (dict(keep=2, rho=0.0), ValueError, "rho"),
-    (dict(keep=2, queries=(1.5, None)), TypeError, "queries"),
+    ({"ratio": 0.5, "keep": 3}, ValueError, "exactly one"),
+    ({}, ValueError, "exactly one"),
+    ({"ratio": 1.0}, ValueError, "ratio"),
+    ({"keep": TOKENS + 1}, ValueError, "keep"),
+    ({"keep": 2.0}, TypeError, "keep"),
+    ({"keep": 2, "layer": 0}, ValueError, "layer"),
+    ({"keep": 2, "layer": 4}, ValueError, "layer"),
+    ({"keep": 2, "layer": True}, TypeError, "layer"),
+    ({"keep": 2, "visual_start": -1}, ValueError, "visual_start"),
+    ({"keep": 2, "num_views": 0}, ValueError, "num_views"),
+    ({"keep": 2, "grid": (4,)}, TypeError, "grid"),
+    ({"keep": 2, "method": "nope"}, ValueError, "method"),
+    ({"keep": 2, "rho": 0.0}, ValueError, "rho"),
+    ({"keep": 2, "queries": (1.5, None)}, TypeError, "queries"),
 ], ids=lambda x: x if isinstance(x, str) else None)
 def test_bad_arguments_name_themselves(kwargs, error, match):
     model = tiny_decoder("llama", "eager")
@@ -297,9 +297,9 @@ def test_bad_models_and_calls():
         enable_pruning(torch.nn.Linear(2, 2), **SPAN, keep=2)
     model = tiny_decoder("llama", "eager")
     embeds, mask = oft_inputs(model)
-    with enable_pruning(model, **SPAN, keep=2, queries=(0, VISUAL_START + 3)):
-        with pytest.raises(ValueError, match="overlap the visual span"):
-            run(model, embeds, mask)
+    with enable_pruning(model, **SPAN, keep=2, queries=(0, VISUAL_START + 3)), \
+            pytest.raises(ValueError, match="overlap the visual span"):
+        run(model, embeds, mask)
     with enable_pruning(model, **SPAN, keep=2):
         model.config._attn_implementation = "flex_attention"
         try:

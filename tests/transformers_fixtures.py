@@ -31,15 +31,27 @@ HIDDEN = 64
 
 
 def tiny_decoder(arch: str = "llama", implementation: str = "eager", seed: int = 0) -> Any:
-    """A tiny random-weight ``*ForCausalLM`` in float32, eval mode (GQA: 4 query heads, 2 key heads)."""
-    from transformers import GemmaConfig, GemmaForCausalLM, LlamaConfig, LlamaForCausalLM, Qwen2Config, \
-        Qwen2ForCausalLM
+    """A tiny random-weight ``*ForCausalLM`` in float32, eval mode (GQA: 4 query heads, 2 key heads).
 
-    common = dict(hidden_size=HIDDEN, intermediate_size=96, num_hidden_layers=LAYERS, num_attention_heads=4,
-                  num_key_value_heads=2, vocab_size=VOCAB, max_position_embeddings=256)
-    config_class, model_class = {"llama": (LlamaConfig, LlamaForCausalLM), "qwen2": (Qwen2Config, Qwen2ForCausalLM),
-                                 "gemma": (GemmaConfig, GemmaForCausalLM)}[arch]
-    extra = {"head_dim": 16} if arch == "gemma" else {}
+    Llama (plain), Qwen2 (q/k/v biases), Gemma (scaled embeddings, ``1 + w`` norms), Qwen3 (per-head q/k norms).
+    """
+    from transformers import (
+        GemmaConfig,
+        GemmaForCausalLM,
+        LlamaConfig,
+        LlamaForCausalLM,
+        Qwen2Config,
+        Qwen2ForCausalLM,
+        Qwen3Config,
+        Qwen3ForCausalLM,
+    )
+
+    common = {"hidden_size": HIDDEN, "intermediate_size": 96, "num_hidden_layers": LAYERS, "num_attention_heads": 4,
+                  "num_key_value_heads": 2, "vocab_size": VOCAB, "max_position_embeddings": 256}
+    classes = {"llama": (LlamaConfig, LlamaForCausalLM), "qwen2": (Qwen2Config, Qwen2ForCausalLM),
+               "gemma": (GemmaConfig, GemmaForCausalLM), "qwen3": (Qwen3Config, Qwen3ForCausalLM)}
+    config_class, model_class = classes[arch]
+    extra = {"head_dim": 16} if arch in ("gemma", "qwen3") else {}
     config = config_class(**common, **extra)
     config._attn_implementation = implementation
     torch.manual_seed(seed)

@@ -24,6 +24,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from geoscaffold_kernels.api import keep_count
+from geoscaffold_kernels.text_visual_attention import text_visual_attention
+
 from .gather import gather_mask, gather_tokens
 
 # A mask entry at or below this is "masked" when reading query validity off an additive mask's diagonal
@@ -57,8 +60,6 @@ class PruningConfig:
         return self.visual_start + self.num_views * self.tokens_per_view
 
     def keep_per_view(self) -> int:
-        from geoscaffold_kernels import keep_count
-
         return self.keep if self.keep is not None else keep_count(self.tokens_per_view, self.ratio)
 
     def query_range(self, length: int) -> tuple[int, int]:
@@ -142,8 +143,6 @@ def anchor_scores(config: PruningConfig, layer: Any, rotate: Any, hidden: Tensor
 
     Returns: ``attn`` float32 ``[B, Tq, V*T]`` (head-averaged) and ``query_mask`` ``[B, Tq]`` or None.
     """
-    from geoscaffold_kernels.text_visual_attention import text_visual_attention
-
     batch, length = hidden.shape[:2]
     q0, q1 = config.query_range(length)
     cos, sin = position_embeddings

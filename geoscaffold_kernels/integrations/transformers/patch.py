@@ -23,9 +23,13 @@ import sys
 import weakref
 from typing import Any, Self
 
+import torch
 from torch import Tensor
 
+from geoscaffold_kernels.api import select
+
 from .anchor import ForwardState, PruningConfig, anchor_scores, kept_columns
+from .gather import gather_tokens
 
 _MISSING = object()
 _FLAG = "_geoscaffold_transformers_pruning"
@@ -87,6 +91,10 @@ class PruningHandle:
         self.last_attention: Tensor | None = None
         self.last_query_mask: Tensor | None = None
         self._rotate = _rotary_function(decoder.layers[config.layer - 1])
+        # resolved here, not in the forward: imports inside traced code are graph breaks for torch.compile
+        from transformers.cache_utils import DynamicCache, DynamicLayer
+
+        self._cache_types = (DynamicCache, DynamicLayer)
         self._anchor: tuple[Tensor, Tensor, Tensor | None, tuple[Tensor, Tensor]] | None = None
         self._state: ForwardState | None = None
         self._cache: weakref.ref | None = None  # the cache of the last pruned prefill
@@ -169,15 +177,11 @@ class PruningHandle:
     def _run(self, original: Any, hidden: Tensor, kwargs: dict[str, Any]) -> Tensor:
         state = self._state
         if state.rows is not None:
-            from .gather import gather_tokens
-
             hidden = gather_tokens(hidden, state.rows)
         return original(hidden, **state.layer_inputs(kwargs))
 
     # -- one pruned prefill ---------------------------------------------------------------------------
     def _prune(self, hidden: Tensor, anchor: tuple, cache: Any) -> ForwardState:
-        from geoscaffold_kernels import select
-
         config = self.config
         implementation = self.decoder.config._attn_implementation
         if implementation not in ("eager", "sdpa"):
@@ -203,10 +207,9 @@ class PruningHandle:
         return ForwardState(cols=cols, rows=cols, run_len=cols.shape[1], residual=hidden)
 
     def _check_cache(self, cache: Any) -> None:
-        from transformers.cache_utils import DynamicCache, DynamicLayer
-
+        dynamic_cache, dynamic_layer = self._cache_types
         layers = getattr(cache, "layers", [])
-        if not isinstance(cache, DynamicCache) or not all(type(layer) is DynamicLayer for layer in layers):
+        if not isinstance(cache, dynamic_cache) or not all(type(layer) is dynamic_layer for layer in layers):
             raise ValueError(f"a pruned forward needs a DynamicCache of full-attention layers (its layers >= K "
                              f"hold fewer entries), got {type(cache).__name__} with "
                              f"{sorted({type(layer).__name__ for layer in layers})}")
@@ -227,8 +230,6 @@ class PruningHandle:
         return True
 
     def _decode_state(self, mask: Tensor | None, new_tokens: int) -> ForwardState:
-        import torch
-
         full, _, cols = self._cache_layout
         if isinstance(mask, Tensor):
             later = torch.arange(full, mask.shape[-1], device=cols.device).expand(cols.shape[0], -1)
