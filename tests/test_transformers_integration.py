@@ -300,6 +300,8 @@ def test_bad_models_and_calls():
     with enable_pruning(model, **SPAN, keep=2, queries=(0, VISUAL_START + 3)), \
             pytest.raises(ValueError, match="overlap the visual span"):
         run(model, embeds, mask)
+    with enable_pruning(model, **SPAN, keep=2), pytest.raises(TypeError, match="position_embeddings"):
+        model.model.layers[1](embeds, attention_mask=None)  # an older loop: rotary left to the attention
     with enable_pruning(model, **SPAN, keep=2):
         model.config._attn_implementation = "flex_attention"
         try:

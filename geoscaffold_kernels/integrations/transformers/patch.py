@@ -132,6 +132,9 @@ class PruningHandle:
             cache = kwargs.get("past_key_values")
             if args or hidden_states.shape[1] <= self.config.visual_end or not self._prefill_cache(cache):
                 return original(hidden_states, *args, **kwargs)
+            if not isinstance(kwargs.get("position_embeddings"), tuple):
+                raise TypeError(f"{type(self.decoder).__name__} does not pass position_embeddings=(cos, sin) to its "
+                                "layers (transformers < 5 computes rotary inside the attention): unsupported")
             recorder = None
             if cache is None:
                 recorder = kwargs["past_key_values"] = _KeyRecorder()
@@ -145,6 +148,8 @@ class PruningHandle:
     def _first_pruned_forward(self, original: Any) -> Any:
         def forward(hidden_states: Tensor, *args: Any, **kwargs: Any) -> Tensor:
             anchor, self._anchor, self._state = self._anchor, None, None
+            if args:  # decoder loops pass everything but the hidden states by name; anything else runs as is
+                return original(hidden_states, *args, **kwargs)
             cache = kwargs.get("past_key_values")
             if anchor is not None and anchor[0].shape[1] == hidden_states.shape[1]:
                 self._state = self._prune(hidden_states, anchor, cache)
