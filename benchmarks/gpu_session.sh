@@ -14,6 +14,8 @@
 #   fastpath  GPU tests of the whole-call graph and lerobot's compile_model with pruning (tests/test_gpu_fast_path.py)
 #   e2e     whole action call per engine (eager, our whole-call graph) x method (e2e_<card>.json)
 #   e2e_compile  the same rows for lerobot's compile_model=True, reduce-overhead, B=1 (appends to e2e_<card>.json)
+#   transformers  the transformers integration's CUDA-graph test, then the OpenVLA-OFT-shaped Llama-2-7B
+#           one-pass benchmark (transformers_<card>.json)
 # Step logs live outside OUT and are re-packed into OUT/logs.tgz after every step: the device tool brings back
 # at most 8 files, and a call cut short (device time running out) still returns the logs of the steps it ran.
 # Usage on the GPU machine, from the repo root, with lerobot's wheels carried in .whl (../shared/gpu/fetch-wheels.sh):
@@ -90,6 +92,8 @@ run_step() {
     e2e_compile) step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
                    --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding ;;
+    transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
+                    python benchmarks/bench_transformers.py --out '$out'" ;;
     *) echo "unknown step $1" ;;
   esac
 }

@@ -12,9 +12,10 @@ lerobot is imported lazily: importing this package does not import lerobot.
 from .config import PruningConfig
 from .graphs import WholeCallGraph, capture_sample_actions
 from .padding import DropPlan
+from .pi0_fast import Pi0FastPruningHandle, enable_pruning_fast
 from .seam import PruningHandle, enable_pruning, pruning_handle
 
 __all__ = [
-    "DropPlan", "PruningConfig", "PruningHandle", "WholeCallGraph", "capture_sample_actions", "enable_pruning",
-    "pruning_handle",
+    "DropPlan", "Pi0FastPruningHandle", "PruningConfig", "PruningHandle", "WholeCallGraph", "capture_sample_actions",
+    "enable_pruning", "enable_pruning_fast", "pruning_handle",
 ]

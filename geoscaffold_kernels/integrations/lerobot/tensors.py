@@ -1,4 +1,5 @@
-"""Shape-static tensor helpers shared by the pruned prefill and the pruned denoise (no host sync anywhere)."""
+"""Shape-static tensor helpers of the pruned prefill and the pruned denoise (no host sync anywhere); the token
+and mask gathers are the integrations' shared ones (``integrations/gather.py``)."""
 
 from __future__ import annotations
 
@@ -9,19 +10,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..gather import gather_mask, gather_tokens
 
-def gather_tokens(x: Tensor, cols: Tensor) -> Tensor:
-    """``x[b, cols[b]]`` along dim 1 for ``x: [B, P, ...]``, ``cols: [B, P']`` -> ``[B, P', ...]``."""
-    index = cols.reshape(*cols.shape, *([1] * (x.dim() - 2))).expand(*cols.shape, *x.shape[2:])
-    return torch.gather(x, 1, index)
-
-
-def gather_mask(mask: Tensor, rows: Tensor | None, cols: Tensor) -> Tensor:
-    """Gather an additive ``[B, 1, Q, S]`` mask's query axis by ``rows: [B, Q']`` (None: all rows) and its
-    key axis by ``cols: [B, S']``."""
-    if rows is not None:
-        mask = torch.gather(mask, 2, rows[:, None, :, None].expand(-1, mask.shape[1], -1, mask.shape[3]))
-    return torch.gather(mask, 3, cols[:, None, None, :].expand(-1, mask.shape[1], mask.shape[2], -1))
+__all__ = ["attn_implementation", "final_norm", "gather_mask", "gather_tokens", "input_dtype", "mask_for",
+           "valid_tokens"]
 
 
 def valid_tokens(mask: Tensor) -> Tensor:

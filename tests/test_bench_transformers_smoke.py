@@ -1,0 +1,34 @@
+"""``benchmarks/bench_transformers.py --smoke`` runs on the CPU and writes both tables in the README generator's format."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("transformers")
+
+from geoscaffold_kernels.results_table import load_results
+
+
+def test_smoke_run_writes_a_results_table(tmp_path):
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_transformers.py"
+    spec = importlib.util.spec_from_file_location("bench_transformers", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main(["--smoke", "--batch-sizes", "1", "--out", str(tmp_path)]) == 0
+    data = json.loads((tmp_path / "transformers_cpu.json").read_text())
+    methods = {(row[1], row[2]) for row in data["rows"]}
+    assert methods == {("unpruned", None), ("ideal", 0.75), ("ideal", 0.875), ("fastv", 0.75), ("fastv", 0.875),
+                       ("geoscaffold", 0.75), ("geoscaffold", 0.875)}
+    by_name = {(row[1], row[2]): row for row in data["rows"]}
+    assert by_name[("geoscaffold", 0.875)][4] == 1 + 2 * 32 + 1 + 40 + 56 + 1  # tokens after K
+    assert by_name[("geoscaffold", 0.875)][7] is not None  # compared with the ideal loop of the same run
+    tables = load_results(tmp_path)
+    assert len(tables) == 2
+    fast = {(row[1], row[2]): row for row in tables[1]["rows"]}
+    if importlib.util.find_spec("lerobot") is not None:  # the pi0-FAST table needs lerobot
+        assert set(fast) == {("unpruned", None), ("fastv", 0.875), ("geoscaffold", 0.75), ("geoscaffold", 0.875)}
+        assert fast[("geoscaffold", 0.875)][3] == 2 * 32 + 48 + 1  # prefix tokens after K
