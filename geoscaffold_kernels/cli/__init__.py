@@ -8,6 +8,9 @@ imported by the subcommands that need it):
 - ``radius`` coverage radius of every preset over a range of pruning ratios (table + plot).
 - ``viz``    kept-token layouts of chosen presets at one ratio, on a grid or over image files.
 - ``bench``  run the kernel / policy benchmarks (GPU) and regenerate the README results table.
+- ``wrap-checkpoint``  a pi0.5 / pi0 checkpoint as a pruned plugin type that lerobot-eval & co. load.
+- ``serve``  lerobot's async policy server, accepting the plugin types.
+- ``libero-table``  the paper's Table 1: LIBERO success per suite x method x ratio, with latencies.
 
 Errors the user can fix (bad arguments, missing files, wrong checkpoints) are raised as
 :class:`CLIError` and printed as one line ``geoscaffold: error: ...`` with exit code 2.
@@ -34,6 +37,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "radius": ("radius", "coverage radius of every preset over pruning ratios (table + PNG plot)"),
     "viz": ("viz", "pictures of the kept tokens of chosen presets at one ratio"),
     "bench": ("bench", "run the benchmarks (GPU) and regenerate the README results table"),
+    "wrap-checkpoint": ("wrap_checkpoint", "turn a pi0.5 / pi0 checkpoint into a pruned one lerobot's commands load"),
+    "serve": ("serve", "lerobot's async policy server, accepting the pruned plugin types"),
+    "libero-table": ("libero_table", "LIBERO success per suite x method x ratio (the paper's Table 1) + latency"),
 }
 
 
