@@ -53,9 +53,9 @@ def tokens_per_view(policy: Any) -> int:
     return (vision.image_size // vision.patch_size) ** 2
 
 
-def pruned_mask(policy: Any, indices: torch.Tensor, prefix_len: int) -> torch.Tensor:
+def pruned_mask(policy: Any, indices: torch.Tensor, prefix_len: int, views: int = CAMERAS) -> torch.Tensor:
     """``[B, P]`` bool, True for the visual tokens that ``indices`` (``[B, V*keep]``) does not keep."""
-    vis = CAMERAS * tokens_per_view(policy)
+    vis = views * tokens_per_view(policy)
     pruned = torch.zeros(indices.shape[0], prefix_len, dtype=torch.bool)
     pruned[:, :vis] = True
     return pruned.scatter(1, indices.cpu(), False)

@@ -24,6 +24,7 @@ CAMERAS = ("image", "image2")
 STATE_DIM = 8
 ACTION_DIM = 7
 MAX_LENGTH = 32  # tokenizer_max_length of the tiny checkpoints: short prompts keep the prefix small
+NUM_STEPS = 3  # num_inference_steps of the tiny checkpoints (lerobot's 10 would triple every test's time)
 WORDS = ("task", "state", "action", "pick", "up", "the", "cube", "put", "it", "in", "basket", "push", ",", ";", ":")
 
 
@@ -74,7 +75,7 @@ def save_tiny_checkpoint(folder: Path, kind: str = "pi05", seed: int = 0, **conf
     inputs, outputs = _features()
     build = build_pi05 if kind == "pi05" else build_pi0
     policy = build("tiny", seed=seed, num_cameras=len(CAMERAS), input_features=inputs, output_features=outputs,
-                   tokenizer_max_length=MAX_LENGTH, **config)
+                   tokenizer_max_length=MAX_LENGTH, **{"num_inference_steps": NUM_STEPS, **config})
     module = processor_pi05 if kind == "pi05" else processor_pi0
 
     def local_tokenizer(**kwargs: Any) -> Any:
@@ -128,3 +129,32 @@ class _Meta:
 
     def __bool__(self) -> bool:
         return True
+
+
+def observation(policy: Any, seed: int = 0, batch_size: int = 2,
+                masked: tuple[int, ...] = ()) -> tuple[dict[str, Any], torch.Tensor]:
+    """A lerobot batch for ``predict_action_chunk`` (two prompts of different lengths) and its noise;
+    the camera slots in ``masked`` are missing from it (lerobot then feeds a masked slot)."""
+    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+
+    batch = make_batch(policy, batch_size, masked_cameras=masked, prompt_lengths=(7, 15)[:batch_size], seed=seed,
+                       max_length=MAX_LENGTH)
+    return batch["observation"], batch["noise"]
+
+
+def chunk(policy: Any, seed: int = 0, masked: tuple[int, ...] = (), **kwargs: Any) -> torch.Tensor:
+    """``predict_action_chunk`` with fixed noise: ``[B, chunk, ACTION_DIM]``."""
+    obs, noise = observation(policy, seed, masked=masked)
+    return policy.predict_action_chunk(obs, noise=noise, **kwargs)
+
+
+def pruned_length(views: int, keep: int, text: int = MAX_LENGTH, multiple: int = 8) -> int:
+    """Prefix length of the layers from K on: kept visual tokens + text, rounded up to ``multiple``."""
+    return -(-(views * keep + text) // multiple) * multiple
+
+
+def hide_plugin_logs() -> None:
+    """lerobot prints banners and key notes while loading; keep test output readable."""
+    import logging
+
+    logging.getLogger().setLevel(logging.ERROR)

@@ -1,0 +1,98 @@
+"""``geoscaffold wrap-checkpoint`` / ``wrap_checkpoint``: SRC's config kept, weights linked, bad input named."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+pytest.importorskip("lerobot")
+pytest.importorskip("lerobot_policy_geoscaffold", reason="pip install -e plugins/lerobot_policy_geoscaffold")
+
+from lerobot_plugin_fixtures import save_tiny_checkpoint
+
+from geoscaffold_kernels.cli import main
+
+pytestmark = pytest.mark.lerobot
+
+PRUNING = ("pruning_ratio", "pruning_keep", "pruning_layer", "pruning_method", "pruning_regions", "pruning_rho",
+           "pruning_drop_padding")
+
+
+@pytest.fixture(scope="module")
+def stock(tmp_path_factory):
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("wrap") / "stock", "pi0", seed=7)
+
+
+def _config(folder):
+    return json.loads((folder / "config.json").read_text())
+
+
+def test_every_field_kept_and_nothing_copied(stock, tmp_path):
+    dst = tmp_path / "gs"
+    assert main(["wrap-checkpoint", str(stock), str(dst), "--ratio", "0.875", "--method", "fastv",
+                 "--regions", "2x4", "--drop-padding"]) == 0
+    source, wrapped = _config(stock), _config(dst)
+    assert wrapped["type"] == "pi0_geoscaffold"
+    assert {k: v for k, v in wrapped.items() if k != "type" and k not in PRUNING} == \
+        {k: v for k, v in source.items() if k != "type"}
+    assert [wrapped[k] for k in PRUNING] == [0.875, None, 2, "fastv", [2, 4], 0.2, True]
+    entries = sorted(os.listdir(dst))
+    assert entries == sorted(os.listdir(stock))
+    for name in entries:
+        if name != "config.json":
+            assert (dst / name).is_symlink() and (dst / name).resolve() == (stock / name).resolve()
+
+    # lerobot reads the fields back as its config (what --policy.path does)
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config = PreTrainedConfig.from_pretrained(str(dst), local_files_only=True)
+    assert (config.type, config.pruning_ratio, config.pruning_regions, config.pruning_drop_padding) == (
+        "pi0_geoscaffold", 0.875, (2, 4), True)
+    assert config.chunk_size == source["chunk_size"] and config.tokenizer_max_length == source["tokenizer_max_length"]
+
+
+def test_rewrap_keeps_unnamed_fields_and_hardlinks(stock, tmp_path):
+    first, second = tmp_path / "a", tmp_path / "b"
+    assert main(["wrap-checkpoint", str(stock), str(first), "--ratio", "0.8", "--method", "stride"]) == 0
+    assert main(["wrap-checkpoint", str(first), str(second), "--ratio", "0.9", "--hardlink"]) == 0
+    config = _config(second)
+    assert (config["type"], config["pruning_ratio"], config["pruning_method"]) == ("pi0_geoscaffold", 0.9, "stride")
+    weights = second / "model.safetensors"
+    assert not weights.is_symlink() and os.stat(weights).st_ino == os.stat(stock / "model.safetensors").st_ino
+    # --keep replaces a wrapped SRC's ratio
+    assert main(["wrap-checkpoint", str(first), str(second), "--keep", "30", "--force"]) == 0
+    assert (_config(second)["pruning_ratio"], _config(second)["pruning_keep"]) == (0.0, 30)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--ratio", "1.5"], "out of range"),
+    (["--method", "nope"], "invalid choice"),
+    (["--rho", "0"], "pruning_rho"),
+    (["--layer", "0"], "pruning_layer"),
+])
+def test_bad_pruning_arguments_are_named(stock, tmp_path, capsys, extra, message):
+    assert main(["wrap-checkpoint", str(stock), str(tmp_path / "x"), *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_refuses_to_overwrite_or_wrap_what_it_should_not(stock, tmp_path, capsys):
+    assert main(["wrap-checkpoint", str(stock), str(stock)]) == 2
+    assert "DST must differ from SRC" in capsys.readouterr().err
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    assert main(["wrap-checkpoint", str(stock), str(busy)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert main(["wrap-checkpoint", str(stock), str(busy), "--force"]) == 2  # not ours: never cleared
+    assert "not a wrapped checkpoint" in capsys.readouterr().err
+    assert (busy / "notes.txt").read_text() == "mine"
+    other = tmp_path / "act"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps({"type": "act"}))
+    assert main(["wrap-checkpoint", str(other), str(tmp_path / "y")]) == 2
+    assert "takes pi05 or pi0 checkpoints" in capsys.readouterr().err
+    assert main(["wrap-checkpoint", str(tmp_path / "missing"), str(tmp_path / "z")]) == 2
+    assert "no config.json" in capsys.readouterr().err
