@@ -25,7 +25,23 @@ STATE_DIM = 8
 ACTION_DIM = 7
 MAX_LENGTH = 32  # tokenizer_max_length of the tiny checkpoints: short prompts keep the prefix small
 NUM_STEPS = 3  # num_inference_steps of the tiny checkpoints (lerobot's 10 would triple every test's time)
-WORDS = ("task", "state", "action", "pick", "up", "the", "cube", "put", "it", "in", "basket", "push", ",", ";", ":")
+WORDS = (
+    "task",
+    "state",
+    "action",
+    "pick",
+    "up",
+    "the",
+    "cube",
+    "put",
+    "it",
+    "in",
+    "basket",
+    "push",
+    ",",
+    ";",
+    ":",
+)
 
 
 def save_tokenizer(folder: Path) -> Path:
@@ -38,9 +54,12 @@ def save_tokenizer(folder: Path) -> Path:
         vocab.setdefault(word, len(vocab))
     core = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
     core.normalizer = normalizers.Lowercase()
-    core.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()])
-    tokenizer = PreTrainedTokenizerFast(tokenizer_object=core, pad_token="<pad>", unk_token="<unk>",
-                                        bos_token="<bos>", eos_token="<eos>")
+    core.pre_tokenizer = pre_tokenizers.Sequence(
+        [pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()]
+    )
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=core, pad_token="<pad>", unk_token="<unk>", bos_token="<bos>", eos_token="<eos>"
+    )
     tokenizer.save_pretrained(folder)
     return folder
 
@@ -48,17 +67,26 @@ def save_tokenizer(folder: Path) -> Path:
 def _features() -> tuple[dict[str, Any], dict[str, Any]]:
     from lerobot.configs.types import FeatureType, PolicyFeature
 
-    inputs = {f"observation.images.{name}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 224, 224))
-              for name in CAMERAS}
+    inputs = {
+        f"observation.images.{name}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 224, 224))
+        for name in CAMERAS
+    }
     inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))
     return inputs, {"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))}
 
 
 def _stats() -> dict[str, dict[str, torch.Tensor]]:
     def stats(dim: int) -> dict[str, torch.Tensor]:
-        return {"mean": torch.zeros(dim), "std": torch.ones(dim), "min": -torch.ones(dim), "max": torch.ones(dim),
-                "q01": -torch.ones(dim), "q99": torch.ones(dim), "q10": -0.8 * torch.ones(dim),
-                "q90": 0.8 * torch.ones(dim)}
+        return {
+            "mean": torch.zeros(dim),
+            "std": torch.ones(dim),
+            "min": -torch.ones(dim),
+            "max": torch.ones(dim),
+            "q01": -torch.ones(dim),
+            "q99": torch.ones(dim),
+            "q10": -0.8 * torch.ones(dim),
+            "q90": 0.8 * torch.ones(dim),
+        }
 
     return {"observation.state": stats(STATE_DIM), "action": stats(ACTION_DIM)}
 
@@ -74,8 +102,15 @@ def save_tiny_checkpoint(folder: Path, kind: str = "pi05", seed: int = 0, **conf
     tokenizer_dir = save_tokenizer(folder / "tokenizer")
     inputs, outputs = _features()
     build = build_pi05 if kind == "pi05" else build_pi0
-    policy = build("tiny", seed=seed, num_cameras=len(CAMERAS), input_features=inputs, output_features=outputs,
-                   tokenizer_max_length=MAX_LENGTH, **{"num_inference_steps": NUM_STEPS, **config})
+    policy = build(
+        "tiny",
+        seed=seed,
+        num_cameras=len(CAMERAS),
+        input_features=inputs,
+        output_features=outputs,
+        tokenizer_max_length=MAX_LENGTH,
+        **{"num_inference_steps": NUM_STEPS, **config},
+    )
     module = processor_pi05 if kind == "pi05" else processor_pi0
 
     def local_tokenizer(**kwargs: Any) -> Any:
@@ -122,23 +157,34 @@ class _Meta:
 
     def __init__(self) -> None:
         inputs, outputs = _features()
-        self.features = {key: {"dtype": "image" if ft.type.name == "VISUAL" else "float32",
-                               "shape": (224, 224, 3) if ft.type.name == "VISUAL" else ft.shape,
-                               "names": ["height", "width", "channels"] if ft.type.name == "VISUAL" else None}
-                         for key, ft in {**inputs, **outputs}.items()}
+        self.features = {
+            key: {
+                "dtype": "image" if ft.type.name == "VISUAL" else "float32",
+                "shape": (224, 224, 3) if ft.type.name == "VISUAL" else ft.shape,
+                "names": ["height", "width", "channels"] if ft.type.name == "VISUAL" else None,
+            }
+            for key, ft in {**inputs, **outputs}.items()
+        }
 
     def __bool__(self) -> bool:
         return True
 
 
-def observation(policy: Any, seed: int = 0, batch_size: int = 2,
-                masked: tuple[int, ...] = ()) -> tuple[dict[str, Any], torch.Tensor]:
+def observation(
+    policy: Any, seed: int = 0, batch_size: int = 2, masked: tuple[int, ...] = ()
+) -> tuple[dict[str, Any], torch.Tensor]:
     """A lerobot batch for ``predict_action_chunk`` (two prompts of different lengths) and its noise;
     the camera slots in ``masked`` are missing from it (lerobot then feeds a masked slot)."""
     from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
 
-    batch = make_batch(policy, batch_size, masked_cameras=masked, prompt_lengths=(7, 15)[:batch_size], seed=seed,
-                       max_length=MAX_LENGTH)
+    batch = make_batch(
+        policy,
+        batch_size,
+        masked_cameras=masked,
+        prompt_lengths=(7, 15)[:batch_size],
+        seed=seed,
+        max_length=MAX_LENGTH,
+    )
     return batch["observation"], batch["noise"]
 
 

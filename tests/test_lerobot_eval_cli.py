@@ -56,9 +56,17 @@ def test_lerobot_eval_runs_a_wrapped_checkpoint_with_cli_overrides(stock, env, t
     wrapped = tmp_path / "gs"
     assert main(["wrap-checkpoint", str(stock), str(wrapped), "--ratio", "0.8"]) == 0
     out = tmp_path / "eval"
-    command = [*lerobot_eval(), f"--policy.path={wrapped}", "--policy.pruning_ratio=0.875",
-               "--policy.pruning_method=fastv", "--policy.device=cpu", "--env.type=geoscaffold_test",
-               "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={out}"]
+    command = [
+        *lerobot_eval(),
+        f"--policy.path={wrapped}",
+        "--policy.pruning_ratio=0.875",
+        "--policy.pruning_method=fastv",
+        "--policy.device=cpu",
+        "--env.type=geoscaffold_test",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        f"--output_dir={out}",
+    ]
     run = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)
     log = run.stdout + run.stderr
     assert run.returncode == 0, log[-3000:]
@@ -70,20 +78,46 @@ def test_lerobot_eval_runs_a_wrapped_checkpoint_with_cli_overrides(stock, env, t
 def test_libero_table_writes_the_grid_and_resumes(stock, env, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("PYTHONPATH", env["PYTHONPATH"])
     out = tmp_path / "table"
-    argv = ["-q", "libero-table", str(stock), "--out", str(out), "--suites", "suite_a", "--methods", "geoscaffold",
-            "--ratios", "0.8", "--episodes", "1", "--device", "cpu", "--env-type", "geoscaffold_test",
-            "--lerobot-eval", shlex.join(lerobot_eval()), "--latency-iters", "1"]
+    argv = [
+        "-q",
+        "libero-table",
+        str(stock),
+        "--out",
+        str(out),
+        "--suites",
+        "suite_a",
+        "--methods",
+        "geoscaffold",
+        "--ratios",
+        "0.8",
+        "--episodes",
+        "1",
+        "--device",
+        "cpu",
+        "--env-type",
+        "geoscaffold_test",
+        "--lerobot-eval",
+        shlex.join(lerobot_eval()),
+        "--latency-iters",
+        "1",
+    ]
     assert main(argv) == 0
     first = capsys.readouterr().out
     assert first.count("lerobot-eval --policy.path=") == 2  # unpruned + geoscaffold R = 0.8
     table = json.loads((out / "table.json").read_text())
     assert table["columns"] == ["method", "ratio", "suite_a", "average", "prefill_ms", "total_ms"]
-    assert [row[:4] for row in table["rows"]] == [["unpruned", 0.0, 100.0, 100.0], ["geoscaffold", 0.8, 100.0, 100.0]]
+    assert [row[:4] for row in table["rows"]] == [
+        ["unpruned", 0.0, 100.0, 100.0],
+        ["geoscaffold", 0.8, 100.0, 100.0],
+    ]
     assert all(row[4] > 0 and row[5] > 0 for row in table["rows"])
     assert "| geoscaffold | 0.8 | 100 | 100 |" in (out / "table.md").read_text()
     config = json.loads((out / "checkpoints" / "geoscaffold_r0.8" / "config.json").read_text())
-    assert (config["type"], config["pruning_ratio"], config["pruning_method"]) == ("pi05_geoscaffold", 0.8,
-                                                                                  "geoscaffold")
+    assert (config["type"], config["pruning_ratio"], config["pruning_method"]) == (
+        "pi05_geoscaffold",
+        0.8,
+        "geoscaffold",
+    )
 
     # interrupted: one cell's result is missing (its partial run folder is left behind)
     (out / "cells" / "suite_a" / "geoscaffold_r0.8" / "result.json").unlink()

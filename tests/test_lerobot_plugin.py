@@ -1,4 +1,4 @@
-"""The lerobot plugin ``lerobot_policy_geoscaffold``: discovery, ``make_policy``, config fields, checkpoints."""
+"""The lerobot plugin ``lerobot_policy_geoscaffold``: discovery, ``make_policy``, its fields, checkpoints."""
 
 from __future__ import annotations
 
@@ -45,12 +45,17 @@ before = set(PreTrainedConfig.get_known_choices())
 register_third_party_plugins()
 from lerobot.policies.factory import get_policy_class
 after = set(PreTrainedConfig.get_known_choices())
-print(json.dumps({"before": sorted(before & {"pi05_geoscaffold", "pi0_geoscaffold"}),
-                  "new": sorted(after - before),
-                  "classes": [get_policy_class(t).__name__ for t in ("pi05_geoscaffold", "pi0_geoscaffold")]}))
+ours = ("pi05_geoscaffold", "pi0_geoscaffold")
+print(json.dumps({"before": sorted(before & set(ours)), "new": sorted(after - before),
+                  "classes": [get_policy_class(t).__name__ for t in ours]}))
 """
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "PYTHONPATH": os.getcwd()})
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONPATH": os.getcwd()},
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     found = json.loads(out.stdout.strip().splitlines()[-1])
     assert found["before"] == []
@@ -92,11 +97,22 @@ def test_ratio_zero_is_the_stock_policy_exactly(checkpoints):
 
 def test_cli_overrides_reach_the_policy(checkpoints):
     stock, wrapped = checkpoints
-    policy = load(wrapped, pruning_ratio=0.9, pruning_method="fastv", pruning_layer=1, pruning_regions=(2, 2),
-                  pruning_rho=0.5)
+    policy = load(
+        wrapped,
+        pruning_ratio=0.9,
+        pruning_method="fastv",
+        pruning_layer=1,
+        pruning_regions=(2, 2),
+        pruning_rho=0.5,
+    )
     config = policy.config
-    assert (config.pruning_ratio, config.pruning_method, config.pruning_layer, config.pruning_regions,
-            config.pruning_rho) == (0.9, "fastv", 1, (2, 2), 0.5)
+    assert (
+        config.pruning_ratio,
+        config.pruning_method,
+        config.pruning_layer,
+        config.pruning_regions,
+        config.pruning_rho,
+    ) == (0.9, "fastv", 1, (2, 2), 0.5)
     actions = chunk(policy)
     kept = pruned_length(len(CAMERAS), keep_count(T, 0.9))
     assert policy.pruning.last_lengths == [FULL, kept, kept, kept]
@@ -118,7 +134,10 @@ def test_save_and_reload_keep_the_pruning_fields(checkpoints, tmp_path):
     policy.save_pretrained(tmp_path)
     saved = json.loads((tmp_path / "config.json").read_text())
     assert (saved["type"], saved["pruning_ratio"], saved["pruning_method"]) == (
-        policy.config.type, 0.875, "stride")
+        policy.config.type,
+        0.875,
+        "stride",
+    )
     for name in ("model.safetensors",):
         assert (tmp_path / name).is_file()
     for name in os.listdir(wrapped):  # the processors travel separately in lerobot; link them for make_policy

@@ -48,7 +48,9 @@ def test_rtc_at_ratio_zero_is_stock_rtc_exactly(wrapped):
     assert stock.pruning is None
     reference = rtc_chunk(with_rtc(load(wrapped.parent / "stock")))
     assert torch.equal(rtc_chunk(stock), reference)
-    keep_all = with_rtc(load(wrapped, pruning_ratio=0.0, pruning_keep=T))  # the pruned path, keeping every token
+    keep_all = with_rtc(
+        load(wrapped, pruning_ratio=0.0, pruning_keep=T)
+    )  # the pruned path, keeping every token
     torch.testing.assert_close(rtc_chunk(keep_all), reference, atol=1e-5, rtol=0)
     assert keep_all.pruning.last_lengths[-1] >= len(CAMERAS) * T + MAX_LENGTH
 

@@ -1,4 +1,4 @@
-"""``geoscaffold serve``: lerobot's async policy server, accepting the plugin types, serving a pruned chunk."""
+"""``geoscaffold serve``: lerobot's async policy server accepting the plugin types, serving a pruned chunk."""
 
 from __future__ import annotations
 
@@ -34,11 +34,19 @@ class _Request:
 
 def _features() -> dict[str, dict]:
     """The dataset-style features a robot client sends (``hw_to_dataset_features`` of a robot)."""
-    features = {"observation.state": {"dtype": "float32", "shape": (STATE_DIM,),
-                                      "names": [f"joint{i}.pos" for i in range(STATE_DIM)]}}
+    features = {
+        "observation.state": {
+            "dtype": "float32",
+            "shape": (STATE_DIM,),
+            "names": [f"joint{i}.pos" for i in range(STATE_DIM)],
+        }
+    }
     for name in CAMERAS:
-        features[f"observation.images.{name}"] = {"dtype": "image", "shape": (48, 64, 3),
-                                                   "names": ["height", "width", "channels"]}
+        features[f"observation.images.{name}"] = {
+            "dtype": "image",
+            "shape": (48, 64, 3),
+            "names": ["height", "width", "channels"],
+        }
     return features
 
 
@@ -54,10 +62,17 @@ def test_serve_accepts_the_plugin_types_and_serves_a_pruned_chunk(tmp_path, monk
     from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation
 
     assert {"pi05_geoscaffold", "pi0_geoscaffold"} <= set(SUPPORTED_POLICIES)
-    wrapped = wrap_checkpoint(save_tiny_checkpoint(tmp_path / "stock", "pi05"), tmp_path / "wrapped", ratio=0.8)
+    wrapped = wrap_checkpoint(
+        save_tiny_checkpoint(tmp_path / "stock", "pi05"), tmp_path / "wrapped", ratio=0.8
+    )
     server = server_module.PolicyServer(PolicyServerConfig())
-    specs = RemotePolicyConfig(policy_type="pi05_geoscaffold", pretrained_name_or_path=str(wrapped),
-                               lerobot_features=_features(), actions_per_chunk=4, device="cpu")
+    specs = RemotePolicyConfig(
+        policy_type="pi05_geoscaffold",
+        pretrained_name_or_path=str(wrapped),
+        lerobot_features=_features(),
+        actions_per_chunk=4,
+        device="cpu",
+    )
     with lerobot_architecture("tiny"), contextlib.redirect_stdout(io.StringIO()):
         server.SendPolicyInstructions(_Request(specs), _Context())
     assert type(server.policy).__name__ == "PI05GeoScaffoldPolicy"
@@ -66,7 +81,9 @@ def test_serve_accepts_the_plugin_types_and_serves_a_pruned_chunk(tmp_path, monk
     raw = {f"joint{i}.pos": float(rng.uniform(-1, 1)) for i in range(STATE_DIM)}
     raw.update({name: rng.integers(0, 256, (48, 64, 3), dtype=np.uint8) for name in CAMERAS})
     raw["task"] = "pick up the cube"
-    actions = server._predict_action_chunk(TimedObservation(timestamp=time.time(), timestep=0, observation=raw))
+    actions = server._predict_action_chunk(
+        TimedObservation(timestamp=time.time(), timestep=0, observation=raw)
+    )
     assert len(actions) == 4 and tuple(actions[0].get_action().shape) == (ACTION_DIM,)
     kept = pruned_length(len(CAMERAS), keep_count(256, 0.8))
     assert server.policy.pruning.last_lengths[-1] == kept < server.policy.pruning.last_lengths[0]

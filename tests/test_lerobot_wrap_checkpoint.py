@@ -1,4 +1,4 @@
-"""``geoscaffold wrap-checkpoint`` / ``wrap_checkpoint``: SRC's config kept, weights linked, bad input named."""
+"""``geoscaffold wrap-checkpoint`` / ``wrap_checkpoint``: config kept, weights linked, bad input named."""
 
 from __future__ import annotations
 
@@ -16,8 +16,15 @@ from geoscaffold_kernels.cli import main
 
 pytestmark = pytest.mark.lerobot
 
-PRUNING = ("pruning_ratio", "pruning_keep", "pruning_layer", "pruning_method", "pruning_regions", "pruning_rho",
-           "pruning_drop_padding")
+PRUNING = (
+    "pruning_ratio",
+    "pruning_keep",
+    "pruning_layer",
+    "pruning_method",
+    "pruning_regions",
+    "pruning_rho",
+    "pruning_drop_padding",
+)
 
 
 @pytest.fixture(scope="module")
@@ -31,12 +38,28 @@ def _config(folder):
 
 def test_every_field_kept_and_nothing_copied(stock, tmp_path):
     dst = tmp_path / "gs"
-    assert main(["wrap-checkpoint", str(stock), str(dst), "--ratio", "0.875", "--method", "fastv",
-                 "--regions", "2x4", "--drop-padding"]) == 0
+    assert (
+        main(
+            [
+                "wrap-checkpoint",
+                str(stock),
+                str(dst),
+                "--ratio",
+                "0.875",
+                "--method",
+                "fastv",
+                "--regions",
+                "2x4",
+                "--drop-padding",
+            ]
+        )
+        == 0
+    )
     source, wrapped = _config(stock), _config(dst)
     assert wrapped["type"] == "pi0_geoscaffold"
-    assert {k: v for k, v in wrapped.items() if k != "type" and k not in PRUNING} == \
-        {k: v for k, v in source.items() if k != "type"}
+    assert {k: v for k, v in wrapped.items() if k != "type" and k not in PRUNING} == {
+        k: v for k, v in source.items() if k != "type"
+    }
     assert [wrapped[k] for k in PRUNING] == [0.875, None, 2, "fastv", [2, 4], 0.2, True]
     entries = sorted(os.listdir(dst))
     assert entries == sorted(os.listdir(stock))
@@ -49,8 +72,15 @@ def test_every_field_kept_and_nothing_copied(stock, tmp_path):
 
     config = PreTrainedConfig.from_pretrained(str(dst), local_files_only=True)
     assert (config.type, config.pruning_ratio, config.pruning_regions, config.pruning_drop_padding) == (
-        "pi0_geoscaffold", 0.875, (2, 4), True)
-    assert config.chunk_size == source["chunk_size"] and config.tokenizer_max_length == source["tokenizer_max_length"]
+        "pi0_geoscaffold",
+        0.875,
+        (2, 4),
+        True,
+    )
+    assert (
+        config.chunk_size == source["chunk_size"]
+        and config.tokenizer_max_length == source["tokenizer_max_length"]
+    )
 
 
 def test_rewrap_keeps_unnamed_fields_and_hardlinks(stock, tmp_path):
@@ -58,7 +88,11 @@ def test_rewrap_keeps_unnamed_fields_and_hardlinks(stock, tmp_path):
     assert main(["wrap-checkpoint", str(stock), str(first), "--ratio", "0.8", "--method", "stride"]) == 0
     assert main(["wrap-checkpoint", str(first), str(second), "--ratio", "0.9", "--hardlink"]) == 0
     config = _config(second)
-    assert (config["type"], config["pruning_ratio"], config["pruning_method"]) == ("pi0_geoscaffold", 0.9, "stride")
+    assert (config["type"], config["pruning_ratio"], config["pruning_method"]) == (
+        "pi0_geoscaffold",
+        0.9,
+        "stride",
+    )
     weights = second / "model.safetensors"
     assert not weights.is_symlink() and os.stat(weights).st_ino == os.stat(stock / "model.safetensors").st_ino
     # --keep replaces a wrapped SRC's ratio
@@ -66,12 +100,15 @@ def test_rewrap_keeps_unnamed_fields_and_hardlinks(stock, tmp_path):
     assert (_config(second)["pruning_ratio"], _config(second)["pruning_keep"]) == (0.0, 30)
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--ratio", "1.5"], "out of range"),
-    (["--method", "nope"], "invalid choice"),
-    (["--rho", "0"], "pruning_rho"),
-    (["--layer", "0"], "pruning_layer"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--ratio", "1.5"], "out of range"),
+        (["--method", "nope"], "invalid choice"),
+        (["--rho", "0"], "pruning_rho"),
+        (["--layer", "0"], "pruning_layer"),
+    ],
+)
 def test_bad_pruning_arguments_are_named(stock, tmp_path, capsys, extra, message):
     assert main(["wrap-checkpoint", str(stock), str(tmp_path / "x"), *extra]) == 2
     assert message in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""Run one of lerobot's console commands on tiny checkpoints: ``python tests/tiny_lerobot.py lerobot-eval ...``.
+"""Run a lerobot console command on tiny checkpoints: ``python tests/tiny_lerobot.py lerobot-eval ...``.
 
 lerobot hard-codes pi0 / pi0.5's Gemma sizes, so a tiny random checkpoint (``lerobot_plugin_fixtures``)
 only loads while ``lerobot_architecture("tiny")`` shrinks them. This launcher enters that block and then

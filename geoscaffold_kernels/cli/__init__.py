@@ -37,9 +37,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "radius": ("radius", "coverage radius of every preset over pruning ratios (table + PNG plot)"),
     "viz": ("viz", "pictures of the kept tokens of chosen presets at one ratio"),
     "bench": ("bench", "run the benchmarks (GPU) and regenerate the README results table"),
-    "wrap-checkpoint": ("wrap_checkpoint", "turn a pi0.5 / pi0 checkpoint into a pruned one lerobot's commands load"),
+    "wrap-checkpoint": ("wrap_checkpoint", "a pi0.5 / pi0 checkpoint as a pruned one for lerobot-eval & co."),
     "serve": ("serve", "lerobot's async policy server, accepting the pruned plugin types"),
-    "libero-table": ("libero_table", "LIBERO success per suite x method x ratio (the paper's Table 1) + latency"),
+    "libero-table": ("libero_table", "Table 1: LIBERO success per suite x method x ratio, with latencies"),
 }
 
 

@@ -49,28 +49,71 @@ BASELINE = "unpruned"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("checkpoint", type=checkpoint_dir, metavar="CHECKPOINT",
-                   help="a local pi05 / pi0 checkpoint folder (fine-tuned on LIBERO)")
+    p.add_argument(
+        "checkpoint",
+        type=checkpoint_dir,
+        metavar="CHECKPOINT",
+        help="a local pi05 / pi0 checkpoint folder (fine-tuned on LIBERO)",
+    )
     p.add_argument("--out", default="./geoscaffold-out/libero-table", help="output folder (and resume state)")
-    p.add_argument("--suites", type=_names, default=list(SUITES), metavar="S[,S..]",
-                   help=f"LIBERO suites, lerobot's --env.task (default {','.join(SUITES)})")
-    p.add_argument("--methods", type=presets_arg, default=["geoscaffold", "fastv"], metavar="NAME[,NAME..]",
-                   help="selection presets (default geoscaffold,fastv)")
-    p.add_argument("--ratios", type=ratios_arg, default=[0.8, 0.875, 0.9], metavar="R[,R..]",
-                   help="pruning ratios (default 0.8,0.875,0.9)")
+    p.add_argument(
+        "--suites",
+        type=_names,
+        default=list(SUITES),
+        metavar="S[,S..]",
+        help=f"LIBERO suites, lerobot's --env.task (default {','.join(SUITES)})",
+    )
+    p.add_argument(
+        "--methods",
+        type=presets_arg,
+        default=["geoscaffold", "fastv"],
+        metavar="NAME[,NAME..]",
+        help="selection presets (default geoscaffold,fastv)",
+    )
+    p.add_argument(
+        "--ratios",
+        type=ratios_arg,
+        default=[0.8, 0.875, 0.9],
+        metavar="R[,R..]",
+        help="pruning ratios (default 0.8,0.875,0.9)",
+    )
     p.add_argument("--no-baseline", dest="baseline", action="store_false", help="no unpruned row")
-    p.add_argument("--episodes", type=_positive, default=50, metavar="N",
-                   help="episodes per task of a suite (lerobot's --eval.n_episodes; default 50)")
-    p.add_argument("--batch-size", type=_positive, default=1, metavar="B",
-                   help="parallel envs (lerobot's --eval.batch_size; default 1)")
+    p.add_argument(
+        "--episodes",
+        type=_positive,
+        default=50,
+        metavar="N",
+        help="episodes per task of a suite (lerobot's --eval.n_episodes; default 50)",
+    )
+    p.add_argument(
+        "--batch-size",
+        type=_positive,
+        default=1,
+        metavar="B",
+        help="parallel envs (lerobot's --eval.batch_size; default 1)",
+    )
     p.add_argument("--device", default="auto", help="cuda / cpu / auto (default: cuda if available)")
     p.add_argument("--env-type", default="libero", help="lerobot --env.type (default libero)")
-    p.add_argument("--lerobot-eval", default="lerobot-eval", metavar="CMD",
-                   help="the evaluation command, split like a shell line (default lerobot-eval)")
-    p.add_argument("--eval-arg", action="append", default=[], metavar="ARG",
-                   help="one more lerobot-eval argument, e.g. --eval-arg=--env.max_parallel_tasks=1 (repeatable)")
-    p.add_argument("--latency-iters", type=_positive, default=10, metavar="N",
-                   help="timed runs per row for the latencies (default 10)")
+    p.add_argument(
+        "--lerobot-eval",
+        default="lerobot-eval",
+        metavar="CMD",
+        help="the evaluation command, split like a shell line (default lerobot-eval)",
+    )
+    p.add_argument(
+        "--eval-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="one more lerobot-eval argument, e.g. --eval-arg=--env.max_parallel_tasks=1 (repeatable)",
+    )
+    p.add_argument(
+        "--latency-iters",
+        type=_positive,
+        default=10,
+        metavar="N",
+        help="timed runs per row for the latencies (default 10)",
+    )
 
 
 def _names(text: str) -> list[str]:
@@ -112,20 +155,36 @@ def run_cell(args: argparse.Namespace, checkpoint: Path, suite: str, row: str, c
     run_dir = cell / "run"
     shutil.rmtree(run_dir, ignore_errors=True)  # an interrupted earlier attempt
     cell.mkdir(parents=True, exist_ok=True)
-    command = [*shlex.split(args.lerobot_eval), f"--policy.path={checkpoint}", f"--policy.device={args.device}",
-               f"--env.type={args.env_type}", f"--env.task={suite}", f"--eval.n_episodes={args.episodes}",
-               f"--eval.batch_size={args.batch_size}", f"--output_dir={run_dir}", f"--job_name={suite}_{row}",
-               *args.eval_arg]
+    command = [
+        *shlex.split(args.lerobot_eval),
+        f"--policy.path={checkpoint}",
+        f"--policy.device={args.device}",
+        f"--env.type={args.env_type}",
+        f"--env.task={suite}",
+        f"--eval.n_episodes={args.episodes}",
+        f"--eval.batch_size={args.batch_size}",
+        f"--output_dir={run_dir}",
+        f"--job_name={suite}_{row}",
+        *args.eval_arg,
+    ]
     print(f"[{suite} / {row}] {shlex.join(command)}", flush=True)
     with open(cell / "eval.log", "w") as log:
         code = subprocess.call(command, stdout=log, stderr=subprocess.STDOUT)
     info_path = run_dir / "eval_info.json"
     if code != 0 or not info_path.is_file():
-        raise CLIError(f"lerobot-eval failed on {suite} / {row} (exit {code}); its log: {cell / 'eval.log'}",
-                       prog="geoscaffold libero-table")
+        raise CLIError(
+            f"lerobot-eval failed on {suite} / {row} (exit {code}); its log: {cell / 'eval.log'}",
+            prog="geoscaffold libero-table",
+        )
     overall = json.loads(info_path.read_text())["overall"]
-    result = {"suite": suite, "row": row, "pc_success": overall["pc_success"],
-              "n_episodes": overall["n_episodes"], "eval_s": overall.get("eval_s"), "command": shlex.join(command)}
+    result = {
+        "suite": suite,
+        "row": row,
+        "pc_success": overall["pc_success"],
+        "n_episodes": overall["n_episodes"],
+        "eval_s": overall.get("eval_s"),
+        "command": shlex.join(command),
+    }
     _write_atomic(cell / "result.json", result)
     return result
 
@@ -134,8 +193,11 @@ def measure_latency(args: argparse.Namespace, rows: list[dict[str, Any]], out: P
     """``{row: {"prefill_ms", "total_ms", ...}}``, measured once per row and cached in ``out/latency``."""
     cache = out / "latency"
     cache.mkdir(exist_ok=True)
-    latency = {r["row"]: json.loads((cache / f"{r['row']}.json").read_text())
-               for r in rows if (cache / f"{r['row']}.json").is_file()}
+    latency = {
+        r["row"]: json.loads((cache / f"{r['row']}.json").read_text())
+        for r in rows
+        if (cache / f"{r['row']}.json").is_file()
+    }
     todo = [r for r in rows if r["row"] not in latency]
     if not todo:
         return latency
@@ -166,8 +228,12 @@ def _device_name(device: str) -> str:
     return torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
 
 
-def build_table(rows: list[dict[str, Any]], suites: list[str], results: dict[tuple[str, str], dict],
-                latency: dict[str, dict]) -> tuple[list[str], list[list[Any]]]:
+def build_table(
+    rows: list[dict[str, Any]],
+    suites: list[str],
+    results: dict[tuple[str, str], dict],
+    latency: dict[str, dict],
+) -> tuple[list[str], list[list[Any]]]:
     """Columns and rows of the table: success % per suite, their average, prefill / total ms."""
     columns = ["method", "ratio", *suites, "average", "prefill_ms", "total_ms"]
     table = []
@@ -176,8 +242,16 @@ def build_table(rows: list[dict[str, Any]], suites: list[str], results: dict[tup
         done = [v for v in success if v is not None]
         average = sum(done) / len(done) if len(done) == len(suites) else None
         lat = latency.get(r["row"], {})
-        table.append([r["method"] or BASELINE, r["ratio"], *success, average, lat.get("prefill_ms"),
-                      lat.get("total_ms")])
+        table.append(
+            [
+                r["method"] or BASELINE,
+                r["ratio"],
+                *success,
+                average,
+                lat.get("prefill_ms"),
+                lat.get("total_ms"),
+            ]
+        )
     return columns, table
 
 
@@ -208,11 +282,14 @@ def run(args: argparse.Namespace) -> int:
     columns, table = build_table(rows, args.suites, results, latency)
     summary = {
         "title": f"{args.env_type} success (%) per suite, {args.episodes} episodes per task; latency of one "
-                 "sample_actions call (ms, batch 1)",
-        "card": _device_name(args.device), "checkpoint": str(args.checkpoint.resolve()),
+        "sample_actions call (ms, batch 1)",
+        "card": _device_name(args.device),
+        "checkpoint": str(args.checkpoint.resolve()),
         "command": shlex.join(["geoscaffold", *getattr(args, "_argv", sys.argv[1:])]),
-        "columns": columns, "rows": table,
-        "cells": [results[(s, r["row"])] for s in args.suites for r in rows], "latency": latency,
+        "columns": columns,
+        "rows": table,
+        "cells": [results[(s, r["row"])] for s in args.suites for r in rows],
+        "latency": latency,
     }
     (out / "table.md").write_text(render_table(summary) + "\n")
     write_json(out / "table.json", summary)

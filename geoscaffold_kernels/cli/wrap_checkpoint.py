@@ -19,40 +19,73 @@ from geoscaffold_kernels.cli._common import CLIError, grid_arg, methods, ratio_a
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("src", type=Path, metavar="SRC", help="a local pi05 / pi0 checkpoint folder (save_pretrained)")
+    p.add_argument(
+        "src", type=Path, metavar="SRC", help="a local pi05 / pi0 checkpoint folder (save_pretrained)"
+    )
     p.add_argument("dst", type=Path, metavar="DST", help="the folder to write (must not exist or be empty)")
     budget = p.add_mutually_exclusive_group()
-    budget.add_argument("--ratio", type=ratio_arg, default=None, metavar="R",
-                        help="pruning ratio R in [0, 1) (default 0: lerobot's stock policy until overridden)")
+    budget.add_argument(
+        "--ratio",
+        type=ratio_arg,
+        default=None,
+        metavar="R",
+        help="pruning ratio R in [0, 1) (default 0: lerobot's stock policy until overridden)",
+    )
     budget.add_argument("--keep", type=int, default=None, metavar="N", help="tokens kept per camera instead")
     p.add_argument("--method", choices=methods(), default=None, help="selection preset (default geoscaffold)")
     p.add_argument("--layer", type=int, default=None, metavar="K", help="anchor layer K (default 2)")
     p.add_argument("--regions", type=grid_arg, default=None, metavar="RxC", help="region grid (default 4x4)")
     p.add_argument("--rho", type=float, default=None, help="GeoScaffold query fraction (default 0.2)")
-    p.add_argument("--drop-padding", action=argparse.BooleanOptionalAction, default=None,
-                   help="also drop masked camera slots and language padding (lossless; one host read a call)")
-    p.add_argument("--hardlink", action="store_true",
-                   help="hard links instead of absolute symlinks (same filesystem; survives SRC moving)")
+    p.add_argument(
+        "--drop-padding",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also drop masked camera slots and language padding (lossless; one host read a call)",
+    )
+    p.add_argument(
+        "--hardlink",
+        action="store_true",
+        help="hard links instead of absolute symlinks (same filesystem; survives SRC moving)",
+    )
     p.add_argument("--force", action="store_true", help="replace DST if it is a wrapped checkpoint")
 
 
 def run(args: argparse.Namespace) -> int:
     checkpoint = _checkpoint_module()
-    fields = {"ratio": args.ratio, "keep": args.keep, "method": args.method, "layer": args.layer,
-              "regions": args.regions, "rho": args.rho, "drop_padding": args.drop_padding}
+    fields = {
+        "ratio": args.ratio,
+        "keep": args.keep,
+        "method": args.method,
+        "layer": args.layer,
+        "regions": args.regions,
+        "rho": args.rho,
+        "drop_padding": args.drop_padding,
+    }
     if args.keep is not None:
         fields["ratio"] = 0.0  # keep replaces the ratio (a wrapped SRC may carry one)
     try:
-        dst = checkpoint.wrap_checkpoint(args.src, args.dst, link="hardlink" if args.hardlink else "symlink",
-                                         overwrite=args.force, **{k: v for k, v in fields.items() if v is not None})
+        dst = checkpoint.wrap_checkpoint(
+            args.src,
+            args.dst,
+            link="hardlink" if args.hardlink else "symlink",
+            overwrite=args.force,
+            **{k: v for k, v in fields.items() if v is not None},
+        )
     except (FileNotFoundError, FileExistsError, ValueError, TypeError, OSError) as error:
         raise CLIError(str(error), prog="geoscaffold wrap-checkpoint") from None
     config = checkpoint.read_config(dst)
-    budget = f"keep={config['pruning_keep']}" if config["pruning_keep"] is not None else \
-        f"ratio={config['pruning_ratio']}"
-    print(f"wrote {dst}: type {config['type']}, {budget}, method {config['pruning_method']}, "
-          f"layer {config['pruning_layer']} (weights linked from {args.src.resolve()})")
-    print(f"run: lerobot-eval --policy.path={dst} [--policy.pruning_ratio=R] --env.type=libero --env.task=...")
+    budget = (
+        f"keep={config['pruning_keep']}"
+        if config["pruning_keep"] is not None
+        else f"ratio={config['pruning_ratio']}"
+    )
+    print(
+        f"wrote {dst}: type {config['type']}, {budget}, method {config['pruning_method']}, "
+        f"layer {config['pruning_layer']} (weights linked from {args.src.resolve()})"
+    )
+    print(
+        f"run: lerobot-eval --policy.path={dst} [--policy.pruning_ratio=R] --env.type=libero --env.task=..."
+    )
     return 0
 
 

@@ -51,8 +51,14 @@ def _link(target: Path, link: Path, mode: LinkMode) -> None:
         os.link(target, link)
 
 
-def wrap_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, link: LinkMode = "symlink",
-                    overwrite: bool = False, **pruning: Any) -> Path:
+def wrap_checkpoint(
+    src: str | os.PathLike,
+    dst: str | os.PathLike,
+    *,
+    link: LinkMode = "symlink",
+    overwrite: bool = False,
+    **pruning: Any,
+) -> Path:
     """Write DST: SRC's checkpoint as the plugin type, with the given pruning fields.
 
     Args:
@@ -83,8 +89,10 @@ def wrap_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, link: Lin
         raise ValueError(f"{src} holds a {kind!r} policy; wrap-checkpoint takes pi05 or pi0 checkpoints")
     unknown = sorted(set(pruning) - {name.removeprefix("pruning_") for name in PRUNING_FIELD_NAMES})
     if unknown:
-        raise ValueError(f"unknown pruning field(s) {', '.join(unknown)}; expected "
-                         f"{', '.join(n.removeprefix('pruning_') for n in PRUNING_FIELD_NAMES)}")
+        raise ValueError(
+            f"unknown pruning field(s) {', '.join(unknown)}; expected "
+            f"{', '.join(n.removeprefix('pruning_') for n in PRUNING_FIELD_NAMES)}"
+        )
     # a wrapped SRC keeps its own values for the fields not named; a stock one starts from the defaults
     current = {name: source.get(name, getattr(PruningFields, name)) for name in PRUNING_FIELD_NAMES}
     values = PruningFields(**{**current, **{f"pruning_{k}": v for k, v in pruning.items()}})
@@ -94,8 +102,9 @@ def wrap_checkpoint(src: str | os.PathLike, dst: str | os.PathLike, *, link: Lin
         raise ValueError("DST must differ from SRC")
     if dst.exists() and any(dst.iterdir()):
         if not overwrite:
-            raise FileExistsError(f"{dst} exists and is not empty (pass overwrite / --force to replace a "
-                                  "wrapped checkpoint)")
+            raise FileExistsError(
+                f"{dst} exists and is not empty (pass overwrite / --force to replace a wrapped checkpoint)"
+            )
         _clear_wrapped(dst)
     dst.mkdir(parents=True, exist_ok=True)
     for entry in sorted(src.iterdir()):

@@ -1,4 +1,4 @@
-"""``pi05_geoscaffold`` / ``pi0_geoscaffold``: lerobot's ``PI05Config`` / ``PI0Config`` plus the pruning fields.
+"""``pi05_geoscaffold`` / ``pi0_geoscaffold``: lerobot's ``PI05Config`` / ``PI0Config`` + the pruning fields.
 
 lerobot's factory resolves the policy class and processors by naming convention from this module's path:
 ``<X>Config`` here -> ``<X>Policy`` in ``modeling_geoscaffold`` and ``make_<type>_pre_post_processors`` in

@@ -1,4 +1,4 @@
-"""``PI05GeoScaffoldPolicy`` / ``PI0GeoScaffoldPolicy``: lerobot's policies with pruning enabled at construction.
+"""``PI05GeoScaffoldPolicy`` / ``PI0GeoScaffoldPolicy``: lerobot's policies, pruning enabled at construction.
 
 lerobot's ``from_pretrained`` builds the policy with ``cls(config)`` and then loads the weights into it, so
 pruning (two instance attributes of the inner model, see ``enable_pruning``) is in place before the first

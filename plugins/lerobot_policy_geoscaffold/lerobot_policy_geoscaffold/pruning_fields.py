@@ -35,8 +35,11 @@ class PruningFields:
         ``enable_pruning`` when the policy is built."""
         from geoscaffold_kernels.validation import check_method, check_pair, check_ratio, check_rho
 
-        for name, check in (("pruning_ratio", check_ratio), ("pruning_rho", check_rho),
-                            ("pruning_method", check_method)):
+        for name, check in (
+            ("pruning_ratio", check_ratio),
+            ("pruning_rho", check_rho),
+            ("pruning_method", check_method),
+        ):
             try:
                 check(getattr(self, name))
             except (TypeError, ValueError) as error:
@@ -47,11 +50,15 @@ class PruningFields:
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
                 raise TypeError(f"{name} must be an int, got {value!r}")
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be at least 1, got {value}")
         if not isinstance(self.pruning_drop_padding, bool):
             raise TypeError(f"pruning_drop_padding must be a bool, got {self.pruning_drop_padding!r}")
         if self.pruning_keep is not None and self.pruning_ratio != 0:
-            raise ValueError(f"give pruning_ratio or pruning_keep, not both (pruning_ratio={self.pruning_ratio}, "
-                             f"pruning_keep={self.pruning_keep}): set pruning_ratio=0 to use pruning_keep")
+            raise ValueError(
+                f"give pruning_ratio or pruning_keep, not both (pruning_ratio={self.pruning_ratio}, "
+                f"pruning_keep={self.pruning_keep}): set pruning_ratio=0 to use pruning_keep"
+            )
 
     @property
     def pruning_enabled(self) -> bool:
@@ -59,7 +66,14 @@ class PruningFields:
 
     def pruning_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of ``enable_pruning`` for these fields."""
-        budget = {"keep": self.pruning_keep} if self.pruning_keep is not None else {"ratio": self.pruning_ratio}
-        return {**budget, "layer": self.pruning_layer, "method": self.pruning_method,
-                "regions": tuple(self.pruning_regions), "rho": self.pruning_rho,
-                "drop_padding": self.pruning_drop_padding}
+        budget = (
+            {"keep": self.pruning_keep} if self.pruning_keep is not None else {"ratio": self.pruning_ratio}
+        )
+        return {
+            **budget,
+            "layer": self.pruning_layer,
+            "method": self.pruning_method,
+            "regions": tuple(self.pruning_regions),
+            "rho": self.pruning_rho,
+            "drop_padding": self.pruning_drop_padding,
+        }

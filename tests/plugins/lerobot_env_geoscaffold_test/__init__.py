@@ -34,11 +34,14 @@ class PlumbingEnv(gym.Env):
         self.task = self.task_description = task
         self._max_episode_steps = episode_length
         self._shape = (height, width, 3)
-        self.observation_space = gym.spaces.Dict({
-            "pixels": gym.spaces.Dict({name: gym.spaces.Box(0, 255, self._shape, np.uint8)
-                                       for name in ("image", "image2")}),
-            "agent_pos": gym.spaces.Box(-1, 1, (STATE_DIM,), np.float32),
-        })
+        self.observation_space = gym.spaces.Dict(
+            {
+                "pixels": gym.spaces.Dict(
+                    {name: gym.spaces.Box(0, 255, self._shape, np.uint8) for name in ("image", "image2")}
+                ),
+                "agent_pos": gym.spaces.Box(-1, 1, (STATE_DIM,), np.float32),
+            }
+        )
         self.action_space = gym.spaces.Box(-1, 1, (ACTION_DIM,), np.float32)
         self._pattern = np.zeros(self._shape, np.uint8)
         self._steps = 0
@@ -49,7 +52,10 @@ class PlumbingEnv(gym.Env):
         shift = int(np.nan_to_num(self._last[0]) * 4)
         image = np.roll(self._pattern, shift, axis=1)
         state = np.concatenate([np.tanh(np.nan_to_num(self._last)), [self._steps / self._max_episode_steps]])
-        return {"pixels": {"image": image, "image2": image[::-1].copy()}, "agent_pos": state.astype(np.float32)}
+        return {
+            "pixels": {"image": image, "image2": image[::-1].copy()},
+            "agent_pos": state.astype(np.float32),
+        }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -61,7 +67,9 @@ class PlumbingEnv(gym.Env):
     def step(self, action):
         action = np.asarray(action)
         self._valid &= action.shape == (ACTION_DIM,) and bool(np.isfinite(action).all())
-        self._last = action.astype(np.float32).reshape(-1)[:ACTION_DIM] if action.size >= ACTION_DIM else self._last
+        self._last = (
+            action.astype(np.float32).reshape(-1)[:ACTION_DIM] if action.size >= ACTION_DIM else self._last
+        )
         self._steps += 1
         done = self._steps >= self._max_episode_steps
         success = done and self._valid
@@ -80,10 +88,14 @@ class GeoScaffoldTestEnv(EnvConfig):
     observation_height: int = 32
     observation_width: int = 32
     features: dict[str, PolicyFeature] = field(default_factory=dict)
-    features_map: dict[str, str] = field(default_factory=lambda: {
-        "action": "action", "agent_pos": "observation.state",
-        "pixels/image": "observation.images.image", "pixels/image2": "observation.images.image2",
-    })
+    features_map: dict[str, str] = field(
+        default_factory=lambda: {
+            "action": "action",
+            "agent_pos": "observation.state",
+            "pixels/image": "observation.images.image",
+            "pixels/image2": "observation.images.image2",
+        }
+    )
 
     def __post_init__(self) -> None:
         shape = (self.observation_height, self.observation_width, 3)
@@ -96,9 +108,15 @@ class GeoScaffoldTestEnv(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        return {"task": self.task, "episode_length": self.episode_length,
-                "height": self.observation_height, "width": self.observation_width}
+        return {
+            "task": self.task,
+            "episode_length": self.episode_length,
+            "height": self.observation_height,
+            "width": self.observation_width,
+        }
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         envs = [lambda: PlumbingEnv(**self.gym_kwargs) for _ in range(n_envs)]
         return {SUITE: {0: gym.vector.SyncVectorEnv(envs)}}
