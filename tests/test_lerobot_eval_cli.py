@@ -127,3 +127,7 @@ def test_libero_table_writes_the_grid_and_resumes(stock, env, tmp_path, monkeypa
     assert ran == ["[suite_a / geoscaffold_r0.8"]
     assert "[latency" not in second  # cached
     assert json.loads((out / "table.json").read_text())["rows"] == table["rows"]
+
+    # a different grid setting never mixes into the finished cells
+    assert main([*argv[:-2], "--episodes", "2"]) == 2
+    assert "was run with" in capsys.readouterr().err

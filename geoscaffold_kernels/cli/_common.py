@@ -86,6 +86,20 @@ def grid_arg(text: str) -> tuple[int, int]:
     return dims  # type: ignore[return-value]
 
 
+PAPER_RATIOS = (0.8, 0.875, 0.9)  # the pruning ratios of the paper's tables
+
+
+def add_paper_ratios_argument(p: argparse.ArgumentParser) -> None:
+    """``--ratios``, defaulting to the paper's R = 0.8 / 0.875 / 0.9 (demo, libero-table)."""
+    p.add_argument(
+        "--ratios",
+        type=ratios_arg,
+        default=list(PAPER_RATIOS),
+        metavar="R[,R..]",
+        help="pruning ratios (default " + ",".join(map(str, PAPER_RATIOS)) + ")",
+    )
+
+
 def add_layout_arguments(p, *, grid_default: tuple[int, int] | None, grid_help: str) -> None:
     """``--grid``, ``--regions``, ``--rho`` and ``--seed``, shared by the drawing subcommands."""
     p.add_argument("--grid", type=grid_arg, default=grid_default, metavar="HxW", help=grid_help)

@@ -30,12 +30,12 @@ from typing import Any
 
 from geoscaffold_kernels.cli._common import (
     CLIError,
+    add_paper_ratios_argument,
     checkpoint_dir,
     existing_file,
     format_table,
     out_dir,
     presets_arg,
-    ratios_arg,
     resolve_device,
     resolve_dtype,
     write_json,
@@ -60,13 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="CHECKPOINT",
         help="local pi0 / pi0.5 checkpoint folder to load instead of random weights",
     )
-    p.add_argument(
-        "--ratios",
-        type=ratios_arg,
-        default=[0.8, 0.875, 0.9],
-        metavar="R[,R..]",
-        help="pruning ratios (default 0.8,0.875,0.9)",
-    )
+    add_paper_ratios_argument(p)
     p.add_argument(
         "--methods",
         type=presets_arg,

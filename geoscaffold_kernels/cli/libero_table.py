@@ -35,11 +35,11 @@ from typing import Any
 
 from geoscaffold_kernels.cli._common import (
     CLIError,
+    add_paper_ratios_argument,
     checkpoint_dir,
     format_table,
     out_dir,
     presets_arg,
-    ratios_arg,
     resolve_device,
     write_json,
 )
@@ -70,13 +70,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME[,NAME..]",
         help="selection presets (default geoscaffold,fastv)",
     )
-    p.add_argument(
-        "--ratios",
-        type=ratios_arg,
-        default=[0.8, 0.875, 0.9],
-        metavar="R[,R..]",
-        help="pruning ratios (default 0.8,0.875,0.9)",
-    )
+    add_paper_ratios_argument(p)
     p.add_argument("--no-baseline", dest="baseline", action="store_false", help="no unpruned row")
     p.add_argument(
         "--episodes",
@@ -184,8 +178,24 @@ def run_cell(args: argparse.Namespace, checkpoint: Path, suite: str, row: str, c
         "n_episodes": overall["n_episodes"],
         "eval_s": overall.get("eval_s"),
         "command": shlex.join(command),
+        "settings": _settings(args),
     }
     _write_atomic(cell / "result.json", result)
+    return result
+
+
+def _settings(args: argparse.Namespace) -> dict[str, Any]:
+    """What a finished cell must share with this run to be reused."""
+    checkpoint = str(args.checkpoint.resolve())
+    return {"episodes": args.episodes, "env_type": args.env_type, "checkpoint": checkpoint}
+
+
+def _finished(args: argparse.Namespace, path: Path) -> dict[str, Any]:
+    result = json.loads(path.read_text())
+    if result.get("settings") != _settings(args):
+        raise CLIError(f"{path} was run with {result.get('settings')}, this run asks for {_settings(args)}: "
+                       "use another --out (or delete that folder) to start a new table",
+                       prog="geoscaffold libero-table")
     return result
 
 
@@ -193,11 +203,12 @@ def measure_latency(args: argparse.Namespace, rows: list[dict[str, Any]], out: P
     """``{row: {"prefill_ms", "total_ms", ...}}``, measured once per row and cached in ``out/latency``."""
     cache = out / "latency"
     cache.mkdir(exist_ok=True)
-    latency = {
-        r["row"]: json.loads((cache / f"{r['row']}.json").read_text())
-        for r in rows
-        if (cache / f"{r['row']}.json").is_file()
-    }
+    device = _device_name(args.device)
+    latency = {}
+    for r in rows:  # a cached row is reused only if it was measured on this device
+        path = cache / f"{r['row']}.json"
+        if path.is_file() and (measured := json.loads(path.read_text())).get("device") == device:
+            latency[r["row"]] = measured
     todo = [r for r in rows if r["row"] not in latency]
     if not todo:
         return latency
@@ -217,7 +228,7 @@ def measure_latency(args: argparse.Namespace, rows: list[dict[str, Any]], out: P
         finally:
             if handle is not None:
                 handle.disable()
-        latency[r["row"]] = {**stages, "device": _device_name(args.device), "dtype": dtype, "batch": 1}
+        latency[r["row"]] = {**stages, "device": device, "dtype": dtype, "batch": 1}
         _write_atomic(cache / f"{r['row']}.json", latency[r["row"]])
     return latency
 
@@ -274,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
         for r in rows:
             cell = out / "cells" / suite / r["row"]
             if (cell / "result.json").is_file():
-                results[(suite, r["row"])] = json.loads((cell / "result.json").read_text())
+                results[(suite, r["row"])] = _finished(args, cell / "result.json")
             else:
                 results[(suite, r["row"])] = run_cell(args, wrapped[r["row"]], suite, r["row"], cell)
     from geoscaffold_kernels.results_table import render_table
