@@ -56,7 +56,10 @@ def test_rtc_at_ratio_zero_is_stock_rtc_exactly(wrapped):
 
 
 def test_rtc_pruned_at_0_8_equals_the_masked_reference(wrapped):
+    from lerobot.rollout.inference.rtc import supports_rtc_inference
+
     policy = with_rtc(load(wrapped, pruning_ratio=0.8))
+    assert supports_rtc_inference(policy)  # lerobot-rollout's gate for --inference.type=rtc
     actions = rtc_chunk(policy)
     lengths = policy.pruning.last_lengths
     assert lengths[-1] < lengths[0]  # the prefix really is shorter from layer K on
