@@ -186,6 +186,8 @@ def test_config_errors_name_the_field():
             config_cls(pruning_layer=0)
         with pytest.raises(TypeError, match="pruning_regions"):
             config_cls(pruning_regions=(4,))
+        with pytest.raises(TypeError, match="pruning_regions"):
+            config_cls(pruning_regions=4)
         assert not config_cls().pruning_enabled
         assert config_cls(pruning_drop_padding=True).pruning_enabled
 

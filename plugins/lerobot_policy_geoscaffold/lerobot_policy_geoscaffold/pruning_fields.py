@@ -45,7 +45,7 @@ class PruningFields:
             except (TypeError, ValueError) as error:
                 raise type(error)(f"{name}: {error}") from None
         # draccus decodes a JSON list; the config keeps the tuple form either way
-        self.pruning_regions = check_pair("pruning_regions", tuple(self.pruning_regions))
+        self.pruning_regions = check_pair("pruning_regions", self.pruning_regions)
         for name in ("pruning_layer", "pruning_keep"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
