@@ -10,7 +10,8 @@ both because nothing may be downloaded here:
 - the tokenizer step points at a local word-level tokenizer instead of PaliGemma's (ids < the tiny vocab).
 
 The cameras and state are LIBERO's (``observation.images.image`` / ``image2``, an 8-dim state, 7-dim
-actions), so the same checkpoint runs under the test env plugin (``tests/plugins/lerobot_env_geoscaffold_test``).
+actions), so the same checkpoint runs under the test env plugin
+(``tests/plugins/lerobot_env_geoscaffold_test``).
 """
 
 from __future__ import annotations
