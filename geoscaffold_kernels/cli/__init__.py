@@ -7,6 +7,9 @@ imported by the subcommands that need it):
   kept-token pictures and a JSON of every number.
 - ``radius`` coverage radius of every preset over a range of pruning ratios (table + plot).
 - ``viz``    kept-token layouts of chosen presets at one ratio, on a grid or over image files.
+- ``wrap-checkpoint``  a pi0.5 / pi0 checkpoint as a pruned plugin type that lerobot-eval & co. load.
+- ``serve``  lerobot's async policy server, accepting the plugin types.
+- ``libero-table``  the paper's Table 1: LIBERO success per suite x method x ratio, with latencies.
 
 Errors the user can fix (bad arguments, missing files, wrong checkpoints) are raised as
 :class:`CLIError` and printed as one line ``geoscaffold: error: ...`` with exit code 2.
@@ -32,6 +35,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     ),
     "radius": ("radius", "coverage radius of every preset over pruning ratios (table + PNG plot)"),
     "viz": ("viz", "pictures of the kept tokens of chosen presets at one ratio"),
+    "wrap-checkpoint": ("wrap_checkpoint", "a pi0.5 / pi0 checkpoint as a pruned one for lerobot-eval & co."),
+    "serve": ("serve", "lerobot's async policy server, accepting the pruned plugin types"),
+    "libero-table": ("libero_table", "Table 1: LIBERO success per suite x method x ratio, with latencies"),
 }
 
 
