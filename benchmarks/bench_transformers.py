@@ -15,14 +15,13 @@ overhead over that loop.
     python benchmarks/bench_transformers.py --out benchmarks/results     # GPU (~3 min with model init)
     python benchmarks/bench_transformers.py --smoke --out /tmp/x         # tiny config on CPU (seconds)
 
-Writes ``<out>/transformers_<card>.json`` (the ``geoscaffold_kernels.results_table`` format, so
-``geoscaffold bench --report-only`` puts it in the README) after every batch size.
+Writes ``<out>/transformers_<card>.json`` (the ``benchmarks/report.py`` format, so
+``python benchmarks/report.py`` puts it in the README) after every batch size.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import sys
 import time
@@ -33,7 +32,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_policy import _card, _graph, _print_table, _slug, _versions  # benchmarks/ is no package
+from bench_policy import _graph, _print_table, _slug  # benchmarks/ is no package
 
 RATIOS = (0.75, 0.875)
 LAYER = 2
@@ -210,9 +209,13 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     device = torch.device("cpu" if args.smoke or not torch.cuda.is_available() else "cuda")
     dtype = torch.float32 if device.type == "cpu" else torch.bfloat16
-    card = _card(device)
+    from geoscaffold_kernels.provenance import provenance
+
+    header = provenance(device, command=["python", "benchmarks/bench_transformers.py",
+                                         *(argv if argv is not None else sys.argv[1:])])
+    card = header["card"] if device.type == "cuda" else "cpu"
     size = "tiny (smoke)" if args.smoke else "Llama-2-7B-shaped"
-    print(f"card: {card}  model: {size}  dtype: {dtype}  {_versions()}", flush=True)
+    print(f"card: {card}  model: {size}  dtype: {dtype}  torch {header['torch']}", flush=True)
     _, _, length = oft_layout()
     title = (f"OpenVLA-OFT one-pass forward ({size} LlamaForCausalLM, {str(dtype).split('.')[-1]}, random weights, "
              f"SDPA), S = {length}: BOS + 2 x 256 visual + proprio + {PROMPT} prompt + {ACTIONS} action + stop, "
@@ -224,9 +227,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{FAST_CAMERAS} camera slots + {FAST_PROMPT}-token prompt ({FAST_VALID} valid) + BOS, "
                   "sample_actions_fast_kv_cache, greedy. first_token = encode + prefill + 1 token; "
                   "ms_per_decode_step = (total - first_token) / (steps - 1); anchor layer K = 2; eager")
-    result = {"title": title, "card": card, **_versions(),
-              "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-              "command": " ".join([Path(sys.executable).name, *sys.argv]), "columns": COLUMNS, "rows": rows,
+    result = {"title": title, **header, "card": card, "columns": COLUMNS, "rows": rows,
               "tables": [{"title": title, "columns": COLUMNS, "rows": rows},
                          {"title": fast_title, "columns": FAST_COLUMNS, "rows": fast_rows}]}
     args.out.mkdir(parents=True, exist_ok=True)

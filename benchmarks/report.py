@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import shlex
 import subprocess
 import sys
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
+
+from geoscaffold_kernels.markdown import render_table
 
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
@@ -37,28 +38,6 @@ SCRIPTS = {"kernel": "benchmarks/bench_kernel.py", "policy": "benchmarks/bench_p
 
 class ResultsError(ValueError):
     """A results file or the README is not in the expected form (message names the file)."""
-
-
-def _fmt(v: Any) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            return str(v)
-        if v.is_integer() and abs(v) < 1e15:
-            return str(int(v))
-        if abs(v) >= 1000:
-            return f"{v:.0f}"
-        return f"{v:.4g}" if abs(v) >= 1 else f"{v:.3g}"
-    return str(v).replace("|", "\\|").replace("\n", " ")
-
-
-def _numeric_column(values: list[Any]) -> bool:
-    """Right-align a column whose cells are all numbers (missing cells allowed)."""
-    present = [v for v in values if v is not None]
-    return bool(present) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in present)
 
 
 def _tables_of(data: dict, source: str) -> list[dict]:
@@ -107,38 +86,6 @@ def load_results(results_dir: str | Path) -> list[dict]:
             raise ResultsError(f"{f}: not valid JSON ({e})") from None
         tables += _tables_of(data, f.name)
     return tables
-
-
-def render_table(t: dict, *, level: int = 3) -> str:
-    """One table as markdown: a heading, a provenance line, the command, the grid."""
-    lines = []
-    title = t.get("title") or t.get("_source", "results")
-    lines.append(f"{'#' * level} {title}")
-    meta = []
-    if t.get("card"):
-        meta.append(str(t["card"]))
-    for k, label in (("torch", "torch"), ("triton", "triton"), ("cuda", "CUDA")):
-        if t.get(k):
-            meta.append(f"{label} {t[k]}")
-    if t.get("date"):
-        meta.append(str(t["date"]))
-    lines.append("")
-    if meta:
-        lines.append(", ".join(meta))
-    if t.get("command"):
-        lines.append("")
-        lines.append(f"`{t['command']}`")
-    if t.get("launch_config"):
-        lines.append("")
-        lines.append("launch config: " + ", ".join(f"{k}={v}" for k, v in t["launch_config"].items()))
-    lines.append("")
-    cols = [_fmt(c) for c in t["columns"]]
-    lines.append("| " + " | ".join(cols) + " |")
-    numeric = [_numeric_column([r[i] for r in t["rows"]]) for i in range(len(cols))]
-    lines.append("|" + "|".join("---:" if n else "---" for n in numeric) + "|")
-    for r in t["rows"]:
-        lines.append("| " + " | ".join(_fmt(v) for v in r) + " |")
-    return "\n".join(lines)
 
 
 def render_markdown(tables: Iterable[dict], *, level: int = 3) -> str:

@@ -10,7 +10,7 @@ import pytest
 
 pytest.importorskip("transformers")
 
-from geoscaffold_kernels.results_table import load_results
+from benchmarks.report import load_results
 
 
 def test_smoke_run_writes_a_results_table(tmp_path):

@@ -288,7 +288,7 @@ def run(args: argparse.Namespace) -> int:
                 results[(suite, r["row"])] = _finished(args, cell / "result.json")
             else:
                 results[(suite, r["row"])] = run_cell(args, wrapped[r["row"]], suite, r["row"], cell)
-    from geoscaffold_kernels.results_table import render_table
+    from geoscaffold_kernels.markdown import render_table
 
     columns, table = build_table(rows, args.suites, results, latency)
     summary = {
