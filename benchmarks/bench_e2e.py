@@ -59,7 +59,7 @@ def _parse_method(name: str) -> tuple[str, float | None, bool]:
 
 
 def _median_ms(fn: Any, device: torch.device, iters: int, warmup: int = 1) -> float:
-    from geoscaffold_kernels.integrations.lerobot.timing import measure
+    from geoscaffold_kernels.lerobot_tools.timing import measure
 
     return measure(fn, device=device, warmup=warmup, iters=iters)
 
@@ -68,7 +68,7 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
                   iters: int) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise)."""
     from geoscaffold_kernels.integrations.lerobot.graphs import record_graph
-    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
     runner = StageRunner(model, inputs, num_steps)
     encode, prefix, _, keep_a = record_graph(runner.encode, device)
@@ -84,7 +84,7 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
 def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_steps: int, device: torch.device,
              iters: int) -> tuple[dict[str, Any], torch.Tensor]:
     from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
-    from geoscaffold_kernels.integrations.lerobot.timing import time_stages
+    from geoscaffold_kernels.lerobot_tools.timing import time_stages
 
     model = policy.model
     name, ratio, drop = _parse_method(method)
@@ -148,8 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="skip rows already in the results file")
     args = parser.parse_args(argv)
 
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
 
     from geoscaffold_kernels.launch_config import current_config
     from geoscaffold_kernels.provenance import provenance

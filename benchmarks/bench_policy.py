@@ -74,8 +74,8 @@ def _graph(fn: Any, warmup: int = 3) -> tuple[torch.cuda.CUDAGraph, Any]:
 # ---------------------------------------------------------------------------------------------------------
 def bench_policy(policy: Any, batch_size: int, args: argparse.Namespace, device: torch.device) -> list[list]:
     from geoscaffold_kernels.integrations.lerobot import enable_pruning
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
-    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner, measure, time_stages
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner, measure, time_stages
 
     text_len = min(200, policy.config.tokenizer_max_length)
     batch = make_batch(policy, batch_size, 3, (2,), [min(60, text_len)] * batch_size, seed=0, max_length=text_len)
@@ -141,9 +141,9 @@ def bench_ideal(policy: Any, batch_size: int, args: argparse.Namespace, device: 
     from transformers.cache_utils import DynamicCache
 
     from geoscaffold_kernels import keep_count
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
     from geoscaffold_kernels.integrations.lerobot.config import LENGTH_MULTIPLE
-    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner, measure
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner, measure
 
     model = policy.model
     backbone = model.paligemma_with_expert.paligemma.model.language_model
@@ -216,7 +216,7 @@ def bench_ideal(policy: Any, batch_size: int, args: argparse.Namespace, device: 
 # ---------------------------------------------------------------------------------------------------------
 def bench_select(batch_size: int, args: argparse.Namespace, device: torch.device) -> list[list]:
     from geoscaffold_kernels import keep_count, select
-    from geoscaffold_kernels.integrations.lerobot.timing import measure
+    from geoscaffold_kernels.lerobot_tools.timing import measure
 
     shape = (batch_size, 8, 200, 3 * 256)
     attn = torch.rand(shape, device=device).softmax(-1)
@@ -304,7 +304,7 @@ def run(args: argparse.Namespace, device: torch.device, config: Any) -> int:
     for batch_size in args.batch_sizes:
         select_rows += _section(f"selection op B={batch_size}", bench_select, batch_size, args, device) or []
     save()
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
 
     policy = _section("build pi0.5", build_pi05, args.size, dtype=args.dtype, device=str(device), seed=0)
     if policy is not None:

@@ -95,7 +95,7 @@ def first_keep(keep: int, length: int, device: torch.device) -> torch.Tensor:
 
 def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.device) -> list[list]:
     from geoscaffold_kernels import keep_count
-    from geoscaffold_kernels.integrations.lerobot.timing import measure
+    from geoscaffold_kernels.lerobot_tools.timing import measure
     from geoscaffold_kernels.integrations.transformers import enable_pruning
 
     visual_start, prompt_start, length = oft_layout()
@@ -159,9 +159,9 @@ def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.
 def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.dtype) -> list[list]:
     """lerobot pi0-FAST: ``sample_actions_fast_kv_cache`` (encode + prefill + greedy decode), pruned or not."""
     from geoscaffold_kernels import keep_count
-    from geoscaffold_kernels.integrations.lerobot.build_pi0_fast import build_pi0_fast
+    from geoscaffold_kernels.lerobot_tools.build_pi0_fast import build_pi0_fast
     from geoscaffold_kernels.integrations.lerobot.pi0_fast import enable_pruning_fast
-    from geoscaffold_kernels.integrations.lerobot.timing import measure
+    from geoscaffold_kernels.lerobot_tools.timing import measure
 
     model = build_pi0_fast("tiny" if args.smoke else "full", dtype=str(dtype).split(".")[-1], device=str(device),
                            num_cameras=FAST_CAMERAS, prompt_length=FAST_PROMPT)

@@ -34,9 +34,9 @@ def main() -> None:
 
     from geoscaffold_kernels import keep_count, select
     from geoscaffold_kernels.integrations.lerobot import prefill as pf
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
-    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner, measure
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner, measure
     from geoscaffold_kernels.text_visual_attention import text_visual_attention
 
     device = torch.device(args.device)

@@ -25,7 +25,7 @@ MASKED = (1,)  # the camera slot whose image mask is False for the whole batch
 @functools.cache
 def tiny_policy(kind: str = "pi05", dtype: str = "float32") -> Any:
     """A cached tiny random-weight policy (tests must leave it unpatched: use ``with enable_pruning``)."""
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi0, build_pi05
+    from geoscaffold_kernels.lerobot_tools.build import build_pi0, build_pi05
 
     build = build_pi05 if kind == "pi05" else build_pi0
     return build("tiny", dtype=dtype, num_cameras=CAMERAS, seed=0 if kind == "pi05" else 1)
@@ -33,7 +33,7 @@ def tiny_policy(kind: str = "pi05", dtype: str = "float32") -> Any:
 
 def batch_for(policy: Any, seed: int = 0, batch_size: int = 2, prompts: tuple[int, ...] = PROMPTS,
               masked: tuple[int, ...] = MASKED) -> dict[str, Any]:
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
 
     return make_batch(policy, batch_size, CAMERAS, masked, prompts, seed, max_length=MAX_LENGTH)
 

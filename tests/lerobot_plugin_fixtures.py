@@ -98,7 +98,7 @@ def save_tiny_checkpoint(folder: Path, kind: str = "pi05", seed: int = 0, **conf
     from lerobot.policies.pi05 import processor_pi05
     from lerobot.processor import TokenizerProcessorStep
 
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi0, build_pi05
+    from geoscaffold_kernels.lerobot_tools.build import build_pi0, build_pi05
 
     tokenizer_dir = save_tokenizer(folder / "tokenizer")
     inputs, outputs = _features()
@@ -135,7 +135,7 @@ def load(path: Path, **cli_overrides: Any) -> Any:
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_policy
 
-    from geoscaffold_kernels.integrations.lerobot.build import lerobot_architecture
+    from geoscaffold_kernels.lerobot_tools.build import lerobot_architecture
 
     overrides = [f"--{k}={_cli(v)}" for k, v in cli_overrides.items()]
     config = PreTrainedConfig.from_pretrained(str(path), cli_overrides=overrides, local_files_only=True)
@@ -176,7 +176,7 @@ def observation(
 ) -> tuple[dict[str, Any], torch.Tensor]:
     """A lerobot batch for ``predict_action_chunk`` (two prompts of different lengths) and its noise;
     the camera slots in ``masked`` are missing from it (lerobot then feeds a masked slot)."""
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
 
     batch = make_batch(
         policy,

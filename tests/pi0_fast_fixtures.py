@@ -20,7 +20,7 @@ END_OF_ACTION = 3  # id of "|": greedy KV-cache decoding stops once every sample
 @functools.cache
 def tiny_pi0_fast() -> Any:
     """A cached tiny pi0-FAST in float32 (tests must leave it unpatched: use ``with enable_pruning_fast``)."""
-    from geoscaffold_kernels.integrations.lerobot.build_pi0_fast import build_pi0_fast
+    from geoscaffold_kernels.lerobot_tools.build_pi0_fast import build_pi0_fast
 
     return build_pi0_fast("tiny", num_cameras=CAMERAS, prompt_length=PROMPT, end_of_action=END_OF_ACTION)
 

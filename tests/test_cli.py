@@ -347,7 +347,7 @@ def test_demo_tiny_end_to_end(capsys, tmp_path):
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
     pytest.importorskip("lerobot")
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
 
     path = tmp_path_factory.mktemp("ckpt") / "pi05_tiny"
     build_pi05("tiny", seed=3).save_pretrained(path)

@@ -17,13 +17,13 @@ pytest.importorskip("lerobot")
 
 
 def _policy(**kwargs):
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
 
     return build_pi05("tiny", device="cuda", **kwargs)
 
 
 def _inputs(policy, seed, masked=(1,)):
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
 
     return make_batch(policy, 2, 3, masked, (7, 15), seed=seed, max_length=24)["model_inputs"]
 
@@ -55,7 +55,7 @@ def test_whole_call_graph_replays_equal_eager(pruning):
         assert graphs.stats.last == "replay"
         assert not torch.equal(a, b)  # fresh noise on every replay
         policy.reset()
-        from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+        from geoscaffold_kernels.lerobot_tools.inputs import make_batch
 
         observation = make_batch(policy, 1, 3, (1,), (9,), seed=5, max_length=24)["observation"]
         policy.select_action(observation)

@@ -309,7 +309,7 @@ def test_bfloat16():
 
 
 def test_save_and_reload_prunes_the_same(tmp_path):
-    from geoscaffold_kernels.integrations.lerobot.build import load_policy
+    from geoscaffold_kernels.lerobot_tools.build import load_policy
 
     policy = tiny_policy("pi05")
     policy.save_pretrained(tmp_path)
@@ -395,7 +395,7 @@ def test_errors(policy, monkeypatch):
 
 @pytest.mark.parametrize(("cameras", "masked"), [(1, ()), (2, (0,))], ids=["V1", "V2-slot0-masked"])
 def test_other_camera_counts(cameras, masked):
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
 
     policy = tiny_policy("pi05")
     batch = make_batch(policy, 2, cameras, masked, (4, 20), seed=53, max_length=24)
@@ -413,7 +413,7 @@ def test_other_camera_counts(cameras, masked):
 
 
 def test_grid_mismatch_is_a_clear_error():
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
 
     policy = tiny_policy("pi05")
     batch = make_batch(policy, 1, 1, (), (5,), seed=59, max_length=24)
@@ -426,9 +426,9 @@ def test_grid_mismatch_is_a_clear_error():
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_pruned_prefill_replays_in_a_cuda_graph():
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
-    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
     policy = build_pi05("tiny", device="cuda")
     batch = make_batch(policy, 2, 3, (1,), (7, 15), seed=61, max_length=24)
@@ -455,9 +455,9 @@ def test_pruned_prefill_replays_in_a_cuda_graph():
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_drop_padding_replays_in_a_cuda_graph_under_a_pinned_plan():
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
-    from geoscaffold_kernels.integrations.lerobot.inputs import make_batch
-    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
     policy = build_pi05("tiny", device="cuda")
     batch = make_batch(policy, 2, 3, (1,), (7, 15), seed=63, max_length=24)
@@ -485,7 +485,7 @@ def test_drop_padding_replays_in_a_cuda_graph_under_a_pinned_plan():
 
 def test_stage_runner_prunes_every_prefill_and_denoise():
     """The timing harness (and CUDA-graph capture) call the prefill repeatedly after one embed_prefix."""
-    from geoscaffold_kernels.integrations.lerobot.timing import StageRunner, time_stages
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner, time_stages
 
     policy = tiny_policy("pi05")
     batch = batch_for(policy, seed=67)
@@ -513,7 +513,7 @@ def test_lerobots_compile_model_path(monkeypatch):
     """
     from torch._dynamo.utils import counters
 
-    from geoscaffold_kernels.integrations.lerobot.build import build_pi05
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
 
     real_compile = torch.compile
     requested = []
@@ -651,3 +651,10 @@ def test_enable_time_validation(policy):
     with pytest.raises(TypeError, match="drop_padding"):
         enable_pruning(policy, ratio=0.5, drop_padding="yes")
     assert "_geoscaffold_pruning" not in policy.model.__dict__  # nothing half-installed
+
+
+def test_the_integration_does_not_import_the_tools():
+    """Builders, batches and timing live in ``lerobot_tools`` for tests / CLI / benchmarks only."""
+    code = ("import sys, geoscaffold_kernels.integrations.lerobot as m; "
+            "assert not [k for k in sys.modules if k.startswith('geoscaffold_kernels.lerobot_tools')], sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -17,7 +17,7 @@ pytest.importorskip("lerobot_policy_geoscaffold", reason="pip install -e plugins
 from lerobot_plugin_fixtures import ACTION_DIM, CAMERAS, STATE_DIM, pruned_length, save_tiny_checkpoint
 
 from geoscaffold_kernels import keep_count
-from geoscaffold_kernels.integrations.lerobot.build import lerobot_architecture
+from geoscaffold_kernels.lerobot_tools.build import lerobot_architecture
 
 pytestmark = pytest.mark.lerobot
 

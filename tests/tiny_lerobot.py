@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 from importlib.metadata import entry_points
 
-from geoscaffold_kernels.integrations.lerobot.build import lerobot_architecture
+from geoscaffold_kernels.lerobot_tools.build import lerobot_architecture
 
 
 def main() -> int:

@@ -1,7 +1,7 @@
 """Loading a local pi0 / pi0.5 checkpoint for the CLI, tokenizing a prompt offline, and reading the
 anchor-layer text -> visual attention of a checkpoint on given camera images.
 
-Checkpoints saved from the reduced random-weight sizes of ``integrations.lerobot.build`` (tiny, small) are
+Checkpoints saved from the reduced random-weight sizes of ``lerobot_tools.build`` (tiny, small) are
 recognized from their weights' widths, so they reload with the right architecture.
 """
 

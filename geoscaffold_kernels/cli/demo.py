@@ -6,7 +6,7 @@ takes a few minutes at most; tiny for CI) or loads a real pi0 / pi0.5 checkpoint
 R = 0.8, 0.875, 0.9), on the same observation and the same denoising noise, and prints:
 
 - latency per stage (image encode = lerobot's embed_prefix, prefill, denoise, total = sample_actions end to
-  end; see integrations.lerobot.timing), over --repeats round-robin rounds: the median on a GPU, the
+  end; see lerobot_tools.timing), over --repeats round-robin rounds: the median on a GPU, the
   fastest run on a CPU (a shared CPU's other load only ever adds time), and the speedups over the unpruned
   run (numbers from this machine and this run only; random weights time like real ones);
 - the action difference to the unpruned policy (relative L2 and max |da| over the action chunk);
@@ -130,14 +130,14 @@ def time_configs(
 ) -> list[dict[str, list[float]]]:
     """Every timed sample (ms) per stage for every (method, ratio) configuration ("unpruned" = none).
 
-    Each sample is one ``integrations.lerobot.timing.time_stages(..., warmup=0, iters=1)`` call (CUDA
+    Each sample is one ``lerobot_tools.timing.time_stages(..., warmup=0, iters=1)`` call (CUDA
     events on a GPU). Round robin: every round times each configuration once, so a machine whose load
     drifts (a shared CPU, GPU clocks) affects all configurations alike; the first ``warmup`` rounds are
     discarded."""
     import contextlib
 
     from geoscaffold_kernels.cli.progress import Progress
-    from geoscaffold_kernels.integrations.lerobot.timing import time_stages
+    from geoscaffold_kernels.lerobot_tools.timing import time_stages
 
     keys = {
         "image_encode": "encode_ms",

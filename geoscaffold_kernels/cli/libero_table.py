@@ -215,7 +215,7 @@ def measure_latency(args: argparse.Namespace, rows: list[dict[str, Any]], out: P
     from geoscaffold_kernels.cli._policy import integration, load_checkpoint
 
     integ = integration()
-    from geoscaffold_kernels.integrations.lerobot.timing import time_stages
+    from geoscaffold_kernels.lerobot_tools.timing import time_stages
 
     dtype = json.loads((args.checkpoint / "config.json").read_text()).get("dtype", "float32")
     policy, _ = load_checkpoint(args.checkpoint, device=args.device, dtype=dtype)
