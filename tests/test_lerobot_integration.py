@@ -658,3 +658,29 @@ def test_the_integration_does_not_import_the_tools():
     code = ("import sys, geoscaffold_kernels.integrations.lerobot as m; "
             "assert not [k for k in sys.modules if k.startswith('geoscaffold_kernels.lerobot_tools')], sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_lerobots_compile_model_with_inductor_on_cpu():
+    """lerobot's own ``compile_model=True`` with the real inductor backend (CPU: no CUDA graphs): one graph
+    across observations, no graph break, pruned actions equal the eager pruned call."""
+    from torch._dynamo.utils import counters
+
+    from geoscaffold_kernels.integrations.lerobot import DropPlan
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
+
+    torch._dynamo.reset()
+    compiled = build_pi05("tiny", compile_model=True, compile_mode="default")
+    eager = tiny_policy("pi05")
+    plan = DropPlan(tuple(v for v in range(CAMERAS) if v not in MASKED), 24)
+    with (enable_pruning(compiled, ratio=0.8, drop_padding=True, drop_plan=plan),
+          enable_pruning(eager, ratio=0.8, drop_padding=True, drop_plan=plan) as reference):
+        counters.clear()
+        for seed in (103, 107):
+            batch = batch_for(compiled, seed=seed)
+            got = compiled.model.sample_actions(**batch["model_inputs"], num_steps=2)
+            want = eager.model.sample_actions(**batch["model_inputs"], num_steps=2)
+            torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+            assert reference.last_lengths[-1] < reference.last_lengths[0]
+        assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
+        assert not counters["graph_break"], dict(counters["graph_break"])
+    torch._dynamo.reset()
