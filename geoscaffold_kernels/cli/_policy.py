@@ -8,6 +8,7 @@ recognized from their weights' widths, so they reload with the right architectur
 from __future__ import annotations
 
 import importlib
+import types
 from pathlib import Path
 from typing import Any
 
@@ -17,15 +18,15 @@ _EMBED_KEY = "model.paligemma_with_expert.paligemma.model.language_model.embed_t
 
 
 def integration() -> Any:
-    """The lerobot integration package, with its build and inputs modules imported."""
+    """What the CLI needs of lerobot: ``enable_pruning`` (the integration) and the ``build`` / ``inputs``
+    modules of ``geoscaffold_kernels.lerobot_tools``."""
     try:
         import lerobot  # noqa: F401
     except ImportError:
         raise CLIError("this needs lerobot: pip install 'geoscaffold-kernels[lerobot]'") from None
     integ = importlib.import_module("geoscaffold_kernels.integrations.lerobot")
-    for sub in ("build", "inputs"):
-        importlib.import_module(f"geoscaffold_kernels.integrations.lerobot.{sub}")
-    return integ
+    tools = {sub: importlib.import_module(f"geoscaffold_kernels.lerobot_tools.{sub}") for sub in ("build", "inputs")}
+    return types.SimpleNamespace(enable_pruning=integ.enable_pruning, **tools)
 
 
 def checkpoint_size(path: Path) -> str:
