@@ -72,7 +72,7 @@ def test_lerobot_eval_runs_a_wrapped_checkpoint_with_cli_overrides(stock, env, t
     assert run.returncode == 0, log[-3000:]
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
     assert overall["n_episodes"] == 1 and overall["pc_success"] == 100.0  # every action reached the env
-    assert "pi05_geoscaffold: PruningHandle(enabled, ratio=0.875, layer=2, method='fastv')" in log
+    assert "pi05_geoscaffold: PruningHandle(enabled, ratio=0.875 (keep=32), layer=2, method='fastv')" in log
 
 
 def test_libero_table_writes_the_grid_and_resumes(stock, env, tmp_path, monkeypatch, capsys):
