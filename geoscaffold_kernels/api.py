@@ -39,14 +39,17 @@ def select(
     """Pick ``keep`` visual tokens per view (SPEC.md).
 
     attn: [B, H, Tq, V*T] per-head or [B, Tq, V*T] head-averaged text-query -> visual-token attention
-        (float32/bfloat16/float16, any strides); view v owns columns [v*T, (v+1)*T), T = grid[0]*grid[1].
+        (float32/bfloat16/float16/float64, any strides); view v owns columns [v*T, (v+1)*T),
+        T = grid[0]*grid[1].
     keep: tokens kept per view, 1 <= keep <= T (see ``keep_count``).
     grid: (h, w) patch grid of every view, row-major.
     method: one of ``METHODS``; regions: (nr, nc) split of the grid; rho: fraction of queries kept.
     query_mask: [B, Tq] bool, True for valid text queries (default: all valid).
     generator: RNG of the random presets ("random", "stratified_random"), on attn's device.
-    check_finite: raise on NaN/Inf attention (one host sync; skipped automatically under
-        ``torch.compile`` and CUDA-graph capture, where non-finite entries read as 0).
+    check_finite: raise on NaN/Inf attention, and on ``|attn| > 2**50`` (beyond it float32 sums could
+        overflow; docs/spec-notes.md item 11). One host sync; skipped automatically where a host read is
+        impossible (``torch.compile``, CUDA-graph capture, fake / meta tensors, ``torch.vmap``), and there
+        non-finite entries read as 0.
     backend: "auto" (fused Triton kernel on CUDA, PyTorch path elsewhere), "triton" (the kernel; on CPU
         tensors needs ``TRITON_INTERPRET=1``) or "torch" (the vectorized PyTorch path).
 
@@ -56,6 +59,7 @@ def select(
         attn, keep=keep, grid=grid, num_views=num_views, method=method, regions=regions, rho=rho,
         query_mask=query_mask, generator=generator, backend=backend,
     )
+    keep, num_views, rho = int(keep), int(num_views), float(rho)  # numpy scalars -> the op schema's types
     if check_finite and sync_checks_allowed(attn):
         check_finite_attention(attn)
     random_keys = None
@@ -63,7 +67,7 @@ def select(
         random_keys = torch.rand(
             attn.shape[0], num_views, h * w, generator=generator, device=attn.device, dtype=torch.float32
         )
-    args = (attn, query_mask, random_keys, keep, h, w, num_views, method, nr, nc, float(rho), backend)
+    args = (attn, query_mask, random_keys, keep, h, w, num_views, method, nr, nc, rho, backend)
     if ops.dispatcher_can_be_skipped(attn, query_mask, random_keys):
         return ops._run(*args)  # eager: the op's own implementation, without the dispatcher's overhead
     return torch.ops.geoscaffold.select(*args)

@@ -11,7 +11,7 @@ import torch
 
 from .presets import KERNEL_METHODS
 from .torch_path import select_torch
-from .validation import triton_interpreter_enabled
+from .validation import check_op_args, triton_interpreter_enabled, under_dispatch_mode_or_transform
 
 
 def _run(
@@ -48,14 +48,7 @@ def dispatcher_can_be_skipped(*tensors: torch.Tensor | None) -> bool:
     True only for plain tensors in eager mode: not while ``torch.compile`` traces, not under a Python
     dispatch mode (FakeTensorMode, ...) or a functorch transform, where the op and its fake must be seen.
     """
-    if torch.compiler.is_compiling():
-        return False
-    try:
-        from torch.utils._python_dispatch import _get_current_dispatch_mode
-
-        if _get_current_dispatch_mode() is not None or torch._C._functorch.peek_interpreter_stack() is not None:
-            return False
-    except (ImportError, AttributeError):  # private hooks moved: always take the op
+    if torch.compiler.is_compiling() or under_dispatch_mode_or_transform():
         return False
     return all(t is None or type(t) is torch.Tensor for t in tensors)
 
@@ -79,8 +72,11 @@ def select_op(
 
     Any device: CUDA tensors run the fused Triton kernel for deterministic presets (``backend`` "auto" or
     "triton"), everything else the vectorized PyTorch path; "triton" on CPU runs the kernel in
-    Triton's interpreter when ``TRITON_INTERPRET=1``.
+    Triton's interpreter when ``TRITON_INTERPRET=1``. Every argument is checked as ``select`` checks it
+    (same messages; shapes and values only, no host sync). ``select`` additionally checks NaN/Inf.
     """
+    check_op_args(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h, regions_w,
+                  rho, backend)
     return _run(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h,
                 regions_w, rho, backend)
 
@@ -88,4 +84,25 @@ def select_op(
 @select_op.register_fake
 def _select_fake(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h,
                  regions_w, rho, backend):
+    check_op_args(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h, regions_w,
+                  rho, backend)  # so that a torch.compile trace raises what eager raises
     return attn.new_empty((attn.shape[0], num_views * keep), dtype=torch.long)
+
+
+@select_op.register_vmap
+def _select_vmap(info, in_dims, attn, query_mask, random_keys, *config):
+    """``torch.vmap`` over the op: the mapped axis joins the batch axis (samples are independent).
+
+    attn: [N, B, ...] (any mapped axis) -> [N*B, ...]; unmapped query_mask / random_keys are repeated.
+    """
+    n = info.batch_size
+
+    def fold(x: torch.Tensor | None, dim: int | None) -> torch.Tensor | None:
+        if x is None:
+            return None
+        x = x.movedim(dim, 0) if dim is not None else x.expand(n, *x.shape)
+        return x.reshape(n * x.shape[1], *x.shape[2:])
+
+    attn_dim, mask_dim, keys_dim = in_dims[:3]
+    out = select_op(fold(attn, attn_dim), fold(query_mask, mask_dim), fold(random_keys, keys_dim), *config)
+    return out.reshape(n, -1, out.shape[-1]), 0

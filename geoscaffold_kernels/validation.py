@@ -7,6 +7,7 @@ All checks here read shapes, dtypes and Python values only (no host sync), so th
 
 from __future__ import annotations
 
+import numbers
 import os
 
 import torch
@@ -16,8 +17,21 @@ from .presets import METHODS, RANDOM_METHODS
 BACKENDS = ("auto", "torch", "triton")
 
 
+# Attention dtypes the PyTorch path and the kernel read (float64 is read in float64 by the PyTorch path).
+ATTN_DTYPES = (torch.float32, torch.bfloat16, torch.float16, torch.float64)
+# Largest |attn| with an exact float32 answer, and the most tokens per view it holds for: spec-notes item 11.
+MAX_ABS_ATTENTION = 2.0**50
+MAX_TOKENS_PER_VIEW = 2**24
+
+
 def _is_int(x: object) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
+    """A Python or numpy integer, not a bool (``numbers.Integral`` covers ``np.int64`` & co.)."""
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool)
+
+
+def _is_real(x: object) -> bool:
+    """A Python or numpy real number (``np.float32`` included), not a bool."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
 def check_pair(name: str, value: object) -> tuple[int, int]:
@@ -30,7 +44,7 @@ def check_pair(name: str, value: object) -> tuple[int, int]:
 
 
 def check_ratio(ratio: object) -> float:
-    if not isinstance(ratio, (int, float)) or isinstance(ratio, bool):
+    if not _is_real(ratio):
         raise TypeError(f"ratio must be a float in [0, 1), got {ratio!r}")
     if not 0.0 <= float(ratio) < 1.0:
         raise ValueError(f"ratio must be in [0, 1), got {ratio!r}")
@@ -38,9 +52,33 @@ def check_ratio(ratio: object) -> float:
 
 
 def check_rho(rho: object) -> float:
-    if not isinstance(rho, (int, float)) or isinstance(rho, bool) or not 0.0 < float(rho) <= 1.0:
+    if not _is_real(rho):
+        raise TypeError(f"rho must be a float in (0, 1], got {type(rho).__name__} {rho!r}")
+    if not 0.0 < float(rho) <= 1.0:
         raise ValueError(f"rho must be a float in (0, 1], got {rho!r}")
     return float(rho)
+
+
+def check_positive_int(name: str, value: object) -> int:
+    if not _is_int(value):
+        raise TypeError(f"{name} must be a positive int, got {type(value).__name__} {value!r}")
+    if value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return int(value)
+
+
+def check_attn_dtype(attn: torch.Tensor) -> None:
+    """float32 / bfloat16 / float16 / float64 only: float8 & co. have no arithmetic the paths could use."""
+    if attn.dtype not in ATTN_DTYPES:
+        raise TypeError(f"attn must be a float32, bfloat16, float16 or float64 tensor, got {attn.dtype}")
+
+
+def check_tokens_per_view(h: int, w: int) -> int:
+    """``T = h * w``, at most ``MAX_TOKENS_PER_VIEW`` (the bound under which float32 sums stay exact-safe)."""
+    T = h * w
+    if T > MAX_TOKENS_PER_VIEW:
+        raise ValueError(f"grid {h}x{w} has {T} tokens per view; at most {MAX_TOKENS_PER_VIEW} are supported")
+    return T
 
 
 def check_method(method: object) -> str:
@@ -65,16 +103,14 @@ def check_select_args(
     """Validate ``select``'s arguments; returns the normalized ``(grid, regions)``."""
     if not isinstance(attn, torch.Tensor):
         raise TypeError(f"attn must be a torch.Tensor, got {type(attn).__name__}")
-    if not attn.dtype.is_floating_point:
-        raise TypeError(f"attn must be a floating tensor (float32, bfloat16, float16), got {attn.dtype}")
+    check_attn_dtype(attn)
     if attn.dim() not in (3, 4):
         raise ValueError(f"attn must be [B, H, Tq, V*T] or [B, Tq, V*T], got rank {attn.dim()} {tuple(attn.shape)}")
     if attn.shape[0] < 1 or attn.shape[-2] < 1 or (attn.dim() == 4 and attn.shape[1] < 1):
         raise ValueError(f"attn must have at least one sample, head and query, got shape {tuple(attn.shape)}")
-    if not _is_int(num_views) or num_views < 1:
-        raise ValueError(f"num_views must be a positive int, got {num_views!r}")
+    check_positive_int("num_views", num_views)
     h, w = check_pair("grid", grid)
-    T = h * w
+    T = check_tokens_per_view(h, w)
     if attn.shape[-1] != num_views * T:
         raise ValueError(
             f"grid {h}x{w} with num_views={num_views} means {num_views * T} visual tokens, "
@@ -122,19 +158,84 @@ def triton_interpreter_enabled() -> bool:
     return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
+def under_dispatch_mode_or_transform() -> bool:
+    """A Python dispatch mode (FakeTensorMode, ...) or a functorch transform (``torch.vmap``, ...) is active.
+
+    Tensors seen there are fake or batched: reading their data on the host is impossible or wrong. If the
+    private hooks moved in a future torch, this answers True (callers then take the conservative path).
+    """
+    try:
+        from torch.utils._python_dispatch import _get_current_dispatch_mode
+
+        return _get_current_dispatch_mode() is not None or torch._C._functorch.peek_interpreter_stack() is not None
+    except (ImportError, AttributeError):
+        return True
+
+
 def sync_checks_allowed(x: torch.Tensor) -> bool:
-    """False under ``torch.compile`` tracing and CUDA-graph capture, where a host read is impossible."""
+    """False wherever a host read of ``x`` is impossible: ``torch.compile`` tracing, CUDA-graph capture, fake
+    and meta tensors, ``torch.vmap`` and other functorch transforms."""
     if torch.compiler.is_compiling():
+        return False
+    if x.device.type == "meta" or type(x) is not torch.Tensor and _is_fake(x):
         return False
     if x.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
         return False
-    return True
+    return not under_dispatch_mode_or_transform()
+
+
+def _is_fake(x: torch.Tensor) -> bool:
+    try:
+        from torch._subclasses.fake_tensor import is_fake
+
+        return is_fake(x)
+    except ImportError:
+        return True
 
 
 def check_finite_attention(attn: torch.Tensor) -> None:
-    """Raise on NaN/Inf in ``attn`` (one host sync); callers skip it where syncs are impossible."""
-    if not bool(torch.isfinite(attn).all()):
+    """Raise on NaN/Inf in ``attn``, or on ``|attn| > MAX_ABS_ATTENTION`` (one host sync: one reduction
+    gives both answers); callers skip it where syncs are impossible."""
+    largest = float(attn.detach().abs().amax())  # amax propagates NaN
+    if largest != largest or largest == float("inf"):
         raise ValueError(
             "attn contains NaN or Inf; pass check_finite=False to select anyway "
             "(non-finite entries then read as 0)"
         )
+    if largest > MAX_ABS_ATTENTION:
+        raise ValueError(
+            f"attn has entries of magnitude {largest:.4g}, above 2**50 = {MAX_ABS_ATTENTION:.4g}, where float32 "
+            "sums of the selection could overflow; rescale attn (the selection is scale-invariant) or pass "
+            "check_finite=False to select anyway (the indices stay valid, but need not be the exact answer)"
+        )
+
+
+def check_random_keys(random_keys: object, attn: torch.Tensor, method: str, num_views: int, tokens: int) -> None:
+    """``random_keys`` of the op: float [B, V, T] on attn's device, required by the random presets."""
+    if random_keys is None:
+        if method in RANDOM_METHODS:
+            raise ValueError(f"random_keys [B, V, T] are required by the random preset {method!r}")
+        return
+    if not isinstance(random_keys, torch.Tensor) or not random_keys.dtype.is_floating_point:
+        raise TypeError(f"random_keys must be a floating tensor [B, V, T] or None, got {random_keys!r:.80}")
+    expected = (attn.shape[0], num_views, tokens)
+    if tuple(random_keys.shape) != expected:
+        raise ValueError(f"random_keys must have shape [B, V, T] = {list(expected)}, got {list(random_keys.shape)}")
+    if random_keys.device != attn.device:
+        raise ValueError(f"random_keys is on {random_keys.device} but attn is on {attn.device}")
+
+
+def check_op_args(
+    attn: object, query_mask: object, random_keys: object, keep: object, grid_h: object, grid_w: object,
+    num_views: object, method: object, regions_h: object, regions_w: object, rho: object, backend: object,
+) -> None:
+    """The checks of ``select`` for ``torch.ops.geoscaffold.select``'s flat arguments (same messages).
+
+    Shapes, dtypes and Python values only (no host sync): the op's fake runs them too, so a
+    ``torch.compile`` trace raises them.
+    """
+    (h, w), _ = check_select_args(
+        attn, keep=keep, grid=(grid_h, grid_w), num_views=num_views, method=method,
+        regions=(regions_h, regions_w), rho=rho, query_mask=query_mask, generator=None, backend=backend,
+    )
+    check_random_keys(random_keys, attn, method, num_views, h * w)  # type: ignore[arg-type]
