@@ -14,6 +14,7 @@ import torch
 from .kernels.select_kernel import geoscaffold_select_kernel
 from .layout import query_keep_table, view_layout
 from .presets import KERNEL_METHODS, METHODS, REGION_METHODS, SEMANTIC_ALLOCATION, method_id
+from .torch_path import head_scale
 
 # Kernel limits: token and region vectors live in registers of one program.
 MAX_TOKENS = 1024  # grids up to 32x32
@@ -246,7 +247,7 @@ def select_triton(
     geoscaffold_select_kernel[(B * V, S)](
         attn, *strides, mask, *mask_strides,
         tables, qkeep, nu, chosen, rows, part, scores, ranks, budgets, counters, out,
-        H, Tq, T, V, keep, M, S, qc,
+        H, Tq, T, V, keep, M, S, qc, head_scale(H),
         **constexprs,
     )
     return out

@@ -4,14 +4,22 @@ from __future__ import annotations
 
 import torch
 
-from .validation import check_pair
+from .validation import check_pair, check_positive_int, sync_checks_allowed
+
+# Elements of one [rows, w, w] tile of the distance transform's second pass (int64: 32 MiB).
+_TILE_ELEMENTS = 1 << 22
 
 
 def coverage_radius(indices: torch.Tensor, *, grid: tuple[int, int], num_views: int = 1) -> torch.Tensor:
     """Coverage radius of kept sets (SPEC "Coverage radius"), in patch units.
 
-    indices: [B, num_views*keep] int64 as returned by ``select`` (view v's entries in ``[v*T, (v+1)*T)``).
+    indices: [B, num_views*keep] integer, as returned by ``select``: view v's entries in ``[v*T, (v+1)*T)``
+        (any order, repeats allowed). An entry outside its view raises ``ValueError`` (one host sync; where
+        a host read is impossible, under ``torch.compile`` or fake tensors, such entries are ignored).
     Returns [B, num_views] float32: ``max_x min_{s in S} ||x - s||`` over every cell x of the view grid.
+
+    Exact Euclidean distance transform in two separable passes, O(T * min(h, w)) time and O(T) memory per
+    view (the all-pairs [T, keep] distance table took 6.9 GB at 256x256).
     """
     if not isinstance(indices, torch.Tensor):
         raise TypeError(f"indices must be a torch.Tensor, got {type(indices).__name__}")
@@ -19,17 +27,53 @@ def coverage_radius(indices: torch.Tensor, *, grid: tuple[int, int], num_views: 
         raise TypeError(f"indices must be an integer tensor, got {indices.dtype}")
     if indices.dim() != 2:
         raise ValueError(f"indices must be [B, num_views*keep], got rank {indices.dim()}")
-    if not isinstance(num_views, int) or num_views < 1:
-        raise ValueError(f"num_views must be a positive int, got {num_views!r}")
+    num_views = check_positive_int("num_views", num_views)
     if indices.shape[1] % num_views or indices.shape[1] == 0:
         raise ValueError(f"indices' second axis ({indices.shape[1]}) must be a positive multiple of num_views={num_views}")
     h, w = check_pair("grid", grid)
     T = h * w
-    B = indices.shape[0]
-    keep = indices.shape[1] // num_views
-    local = indices.reshape(B, num_views, keep).long() - (torch.arange(num_views, device=indices.device) * T)[:, None]
-    cell = torch.arange(T, device=indices.device)
-    dy = (cell // w)[:, None] - (local // w)[..., None, :]  # [B, V, T, keep]
-    dx = (cell % w)[:, None] - (local % w)[..., None, :]
-    nearest = (dy * dy + dx * dx).amin(-1)  # [B, V, T]
-    return nearest.amax(-1).to(torch.float32).sqrt()
+    B, V = indices.shape[0], num_views
+    keep = indices.shape[1] // V
+    local = indices.reshape(B, V, keep).long() - (torch.arange(V, device=indices.device) * T)[:, None]
+    inside = (local >= 0) & (local < T)
+    if sync_checks_allowed(indices):
+        _check_inside(indices, inside, T=T, V=V, grid=(h, w))
+    kept = torch.zeros(B * V, T + 1, dtype=torch.bool, device=indices.device)
+    kept.scatter_(1, torch.where(inside, local, T).reshape(B * V, keep), True)  # column T: ignored entries
+    kept = kept[:, :T].reshape(B * V, h, w)
+    if w > h:  # the second pass costs T * (short side): run it along the short side
+        kept = kept.transpose(1, 2)
+    nearest = _squared_distance_to_kept(kept)  # [B*V, rows, cols]
+    return nearest.reshape(B, V, -1).amax(-1).to(torch.float32).sqrt()
+
+
+def _check_inside(indices: torch.Tensor, inside: torch.Tensor, *, T: int, V: int, grid: tuple[int, int]) -> None:
+    if bool(inside.all()):
+        return
+    b, v, j = (int(i) for i in (~inside).nonzero()[0])
+    value = int(indices[b, v * inside.shape[-1] + j])
+    hint = " (indices of several views: pass num_views)" if V == 1 and value >= T else ""
+    raise ValueError(
+        f"indices[{b}, {v * inside.shape[-1] + j}] = {value} is outside view {v}'s columns [{v * T}, {(v + 1) * T}) "
+        f"of a {grid[0]}x{grid[1]} grid with num_views={V}{hint}"
+    )
+
+
+def _squared_distance_to_kept(kept: torch.Tensor) -> torch.Tensor:
+    """kept: [N, h, w] bool, >= 1 True per image -> [N, h, w] int64 squared distance to the nearest True.
+
+    Pass 1, per column: the row distance g to the nearest kept cell of that column (h + w if none).
+    Pass 2, per row: ``min over columns c of (x - c)^2 + g(y, c)^2``, in tiles of ``_TILE_ELEMENTS``.
+    """
+    N, h, w = kept.shape
+    far = h + w
+    rows = torch.arange(h, device=kept.device)[None, :, None]
+    above = torch.where(kept, rows, -far).cummax(1).values  # last kept row at or above y
+    below = torch.where(kept, rows, 2 * far).flip(1).cummin(1).values.flip(1)  # first kept row at or below
+    g = torch.minimum(rows - above, below - rows).clamp(max=far)
+    g2 = (g * g).reshape(N * h, w)
+    cols = torch.arange(w, device=kept.device)
+    dx2 = (cols[:, None] - cols[None, :]) ** 2  # [x, c]
+    step = max(1, _TILE_ELEMENTS // (w * w))
+    out = torch.cat([(g2[i:i + step, None, :] + dx2).amin(-1) for i in range(0, N * h, step)])
+    return out.reshape(N, h, w)

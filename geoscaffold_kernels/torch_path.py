@@ -14,15 +14,24 @@ from .layout import ViewLayout, query_keep_table_on, view_layout_on
 from .presets import REGION_METHODS, SEMANTIC_ALLOCATION
 
 
+def head_scale(heads: int) -> float:
+    """2^-ceil(log2 heads): heads scaled by it sum without overflow for any finite float32 input, and, a
+    power of two, the scaled sum divided by ``heads * head_scale`` is the head mean bit for bit."""
+    return 2.0 ** -((heads - 1).bit_length())
+
+
 def head_average(attn: torch.Tensor, num_views: int) -> torch.Tensor:
     """attn: [B, H, Tq, V*T] or [B, Tq, V*T] -> A: [B, V, Tq, T] float32 (float64 stays float64).
 
-    Non-finite entries read as 0 (SPEC change notes), so garbage input still yields valid indices.
+    Non-finite entries read as 0 (SPEC change notes), so garbage input still yields valid indices. The head
+    sum runs on heads scaled by ``head_scale(H)`` (a power of two), so it cannot overflow for finite input
+    and, divided back, is the plain head mean bit for bit; the kernel does the same.
     """
     dtype = torch.float64 if attn.dtype == torch.float64 else torch.float32
     a = attn.to(dtype)
     if a.dim() == 4:
-        a = a.mean(1)
+        scale = head_scale(a.shape[1])
+        a = torch.mul(a, scale).sum(1) / (a.shape[1] * scale)
     a = torch.where(torch.isfinite(a), a, torch.zeros((), dtype=dtype, device=a.device))
     B, Tq, VT = a.shape
     return a.reshape(B, Tq, num_views, VT // num_views).permute(0, 2, 1, 3)

@@ -68,3 +68,18 @@ def test_errors_name_the_argument() -> None:
         coverage_radius(torch.zeros(1, 3, dtype=torch.long), grid=(4, 4), num_views=2)
     with pytest.raises((TypeError, ValueError), match="grid"):
         coverage_radius(torch.zeros(1, 3, dtype=torch.long), grid=(4,))
+
+
+def test_repeats_and_any_order_are_a_set() -> None:
+    idx = torch.tensor([[5, 0, 5, 0]])
+    assert torch.equal(coverage_radius(idx, grid=(3, 3)), coverage_radius(torch.tensor([[0, 5]]), grid=(3, 3)))
+
+
+@pytest.mark.parametrize("grid", [(1, 200), (200, 1), (3, 40), (40, 3)], ids=lambda g: f"g{g[0]}x{g[1]}")
+def test_thin_grids_match_the_oracle(grid) -> None:
+    """Both orientations of the separable transform (it runs its second pass along the short side)."""
+    g = torch.Generator().manual_seed(1)
+    T = grid[0] * grid[1]
+    idx = torch.stack([torch.randperm(T, generator=g)[:7] for _ in range(3)])
+    torch.testing.assert_close(coverage_radius(idx, grid=grid).double(),
+                               reference.coverage_radius(idx, grid=grid), rtol=0, atol=1e-5)

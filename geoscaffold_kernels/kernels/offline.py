@@ -25,6 +25,8 @@ POINTER_TYPES = {
     "budget_ptr": "*i32", "counter_ptr": "*i32", "out_ptr": "*i64",
 }
 
+SCALAR_TYPES = {"head_scale": "fp32"}  # every other non-constexpr argument is an i32
+
 
 def compile_ptx(constexprs: dict[str, int | bool], *, arch: int, num_warps: int = 4,
                 divisible_by_16: frozenset[str] | set[str] = frozenset()) -> str:
@@ -36,7 +38,8 @@ def compile_ptx(constexprs: dict[str, int | bool], *, arch: int, num_warps: int 
     facts decide vector loads and thus registers: leave them out and the report is pessimistic.
     """
     names = kernel.arg_names
-    signature = {n: "constexpr" if n in constexprs else POINTER_TYPES.get(n, "i32") for n in names}
+    signature = {n: "constexpr" if n in constexprs else POINTER_TYPES.get(n, SCALAR_TYPES.get(n, "i32"))
+                 for n in names}
     attrs = {(i,): [["tt.divisibility", 16]] for i, n in enumerate(names)
              if n not in constexprs and (n in POINTER_TYPES or n in divisible_by_16)}
     source = ASTSource(fn=kernel, signature=signature,

@@ -28,6 +28,8 @@ Pointers / arguments:
   counter_ptr         int32 [>= B*V], zero between launches
   out_ptr             int64 [B, V*keep] output
   H, Tq, T, V, keep, M, S, QC   sizes; QC queries per chunk (a multiple of BLOCK_Q)
+  head_scale          2^-ceil(log2 H): each head is scaled by it before the head sum, so that the sum of any
+                      finite float32 heads cannot overflow (a power of two: the head mean keeps its bits)
 Constexprs: METHOD (preset id, see ``presets.METHODS``), HAS_MASK, BLOCK_T >= T, BLOCK_H (heads per
 tile), BLOCK_Q (query rows per tile), BLOCK_TQ >= Tq, BLOCK_M >= M, BLOCK_SEL (chosen rows per gather
 tile), CHUNK (tokens per rank tile of region_semantic), REGION_CHUNK (tokens per region-sum tile),
@@ -155,7 +157,7 @@ def geoscaffold_select_kernel(
     attn_ptr, stride_b, stride_h, stride_q, stride_t,
     mask_ptr, stride_mb, stride_mq,
     tables_ptr, qkeep_ptr, nu_ptr, sel_ptr, a_ptr, part_ptr, score_ptr, rank_ptr, budget_ptr, counter_ptr, out_ptr,
-    H, Tq, T, V, keep, M, S, QC,
+    H, Tq, T, V, keep, M, S, QC, head_scale,
     METHOD: tl.constexpr, HAS_MASK: tl.constexpr,
     BLOCK_T: tl.constexpr, BLOCK_H: tl.constexpr, BLOCK_Q: tl.constexpr, BLOCK_TQ: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_SEL: tl.constexpr, CHUNK: tl.constexpr, REGION_CHUNK: tl.constexpr,
@@ -196,7 +198,8 @@ def geoscaffold_select_kernel(
                 for h0 in range(0, H, BLOCK_H):
                     for dh in tl.static_range(BLOCK_H):
                         h = h0 + dh
-                        acc += tl.load(rows + h.to(tl.int64) * stride_h, mask=ld & (h < H), other=0.0).to(tl.float32)
+                        x = tl.load(rows + h.to(tl.int64) * stride_h, mask=ld & (h < H), other=0.0)
+                        acc += x.to(tl.float32) * head_scale
             else:
                 # [BLOCK_Q, BLOCK_H, BLOCK_T] tiles: every head of the rows is in flight at once. Query axis
                 # first on purpose: Triton orders the non-contiguous axes by position, and gives the warps the
@@ -207,8 +210,9 @@ def geoscaffold_select_kernel(
                 for h0 in range(0, H, BLOCK_H):
                     ld3 = ld[:, None, :] & ((h0 + hh) < H)[None, :, None]
                     tile = tl.load(ptrs + h0 * stride_h, mask=ld3, other=0.0).to(tl.float32)
-                    acc += tl.sum(tile, axis=1)
-            a = tl.where(ld, _finite_or_zero(acc / H), 0.0)
+                    acc += tl.sum(tile * head_scale, axis=1)
+            # acc is the head sum times head_scale (exactly, barring subnormals), so this is the head mean
+            a = tl.where(ld, _finite_or_zero(acc / (H * head_scale)), 0.0)
             if SEMANTIC:
                 mean = tl.sum(a, axis=1) / T
                 dev = tl.where(ld, a - mean[:, None], 0.0)
