@@ -8,7 +8,7 @@ import torch
 
 from . import ops  # registers torch.ops.geoscaffold.select
 from .presets import RANDOM_METHODS
-from .validation import check_finite_attention, check_ratio, check_select_args, sync_checks_allowed
+from .validation import check_finite_attention, check_ratio, check_select_args, is_int, sync_checks_allowed
 
 
 def keep_count(tokens_per_view: int, ratio: float) -> int:
@@ -16,8 +16,9 @@ def keep_count(tokens_per_view: int, ratio: float) -> int:
 
     For T = 256: 0.8 -> 51, 0.85 -> 38, 0.875 -> 32, 0.9 -> 25.
     """
-    if not isinstance(tokens_per_view, int) or isinstance(tokens_per_view, bool) or tokens_per_view < 1:
+    if not is_int(tokens_per_view) or tokens_per_view < 1:
         raise ValueError(f"tokens_per_view must be a positive int, got {tokens_per_view!r}")
+    tokens_per_view = int(tokens_per_view)
     ratio = check_ratio(ratio)
     return max(1, math.floor(tokens_per_view * (1.0 - ratio) + 1e-9))
 

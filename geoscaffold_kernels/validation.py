@@ -24,7 +24,7 @@ MAX_ABS_ATTENTION = 2.0**50
 MAX_TOKENS_PER_VIEW = 2**24
 
 
-def _is_int(x: object) -> bool:
+def is_int(x: object) -> bool:
     """A Python or numpy integer, not a bool (``numbers.Integral`` covers ``np.int64`` & co.)."""
     return isinstance(x, numbers.Integral) and not isinstance(x, bool)
 
@@ -35,7 +35,7 @@ def _is_real(x: object) -> bool:
 
 
 def check_pair(name: str, value: object) -> tuple[int, int]:
-    if not (isinstance(value, (tuple, list)) and len(value) == 2 and all(_is_int(v) for v in value)):
+    if not (isinstance(value, (tuple, list)) and len(value) == 2 and all(is_int(v) for v in value)):
         raise TypeError(f"{name} must be a pair of ints (rows, cols), got {value!r}")
     a, b = int(value[0]), int(value[1])
     if a < 1 or b < 1:
@@ -60,7 +60,7 @@ def check_rho(rho: object) -> float:
 
 
 def check_positive_int(name: str, value: object) -> int:
-    if not _is_int(value):
+    if not is_int(value):
         raise TypeError(f"{name} must be a positive int, got {type(value).__name__} {value!r}")
     if value < 1:
         raise ValueError(f"{name} must be a positive int, got {value!r}")
@@ -116,7 +116,7 @@ def check_select_args(
             f"grid {h}x{w} with num_views={num_views} means {num_views * T} visual tokens, "
             f"but attn's last axis has {attn.shape[-1]}"
         )
-    if not _is_int(keep):
+    if not is_int(keep):
         raise TypeError(f"keep must be an int, got {keep!r}")
     if not 1 <= keep <= T:
         raise ValueError(f"keep must be in [1, {T}] (tokens per view), got {keep}")
