@@ -34,6 +34,35 @@ def package_version() -> str:
 
 # --------------------------------------------------------------------------------------------- parsing
 
+# Bounds on what an argument can ask for, so that no value runs for minutes or exhausts memory (each is
+# named in the --help of the options it bounds).
+MAX_RATIOS = 100  # values of one --ratios list or range
+MAX_GRID_CELLS = 65536  # --grid / --regions: 256x256
+MAX_SEED = 2**31 - 1
+
+
+def bounded_int(lo: int, hi: int):
+    """argparse type: an int in ``[lo, hi]`` (argparse prefixes the message with the option's name)."""
+
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise CLIError(f"{text!r} is not an integer") from None
+        if not lo <= n <= hi:
+            raise CLIError(f"{n} is out of range: at least {lo}, at most {hi}")
+        return n
+
+    return parse
+
+
+def device_arg(text: str) -> str:
+    """argparse type: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (whether it exists: ``resolve_device``)."""
+    kind, _, index = text.partition(":")
+    if text in ("auto", "cpu", "cuda") or (kind == "cuda" and index.isdigit()):
+        return text
+    raise CLIError(f"unknown device {text!r}: choose auto, cpu, cuda or cuda:N")
+
 
 def ratio_arg(text: str) -> float:
     """argparse type: a pruning ratio R in [0, 1)."""
@@ -63,11 +92,19 @@ def ratios_arg(text: str) -> list[float]:
         if stop < start:
             raise CLIError(f"ratio range {text!r} is empty (stop < start)")
         n = math.floor((stop - start) / step + 1e-9) + 1
+        _check_ratio_count(text, n)
         return [round(start + i * step, 6) for i in range(n)]
-    out = [ratio_arg(p) for p in text.split(",") if p.strip()]
+    parts = [p for p in text.split(",") if p.strip()]
+    _check_ratio_count(text, len(parts))
+    out = [ratio_arg(p) for p in parts]
     if not out:
         raise CLIError("no ratio given")
     return out
+
+
+def _check_ratio_count(text: str, n: int) -> None:
+    if n > MAX_RATIOS:
+        raise CLIError(f"ratios {text[:40]!r} give {n} values; at most {MAX_RATIOS} are allowed")
 
 
 def grid_arg(text: str) -> tuple[int, int]:
@@ -81,19 +118,21 @@ def grid_arg(text: str) -> tuple[int, int]:
         dims = (dims[0], dims[0])
     if len(dims) != 2 or min(dims) < 1:
         raise CLIError(f"grid {text!r} must look like ROWSxCOLS with positive sizes, e.g. 16x16")
-    if dims[0] * dims[1] > 65536:
-        raise CLIError(f"grid {text!r} is too large (at most 65536 cells)")
+    if dims[0] * dims[1] > MAX_GRID_CELLS:
+        raise CLIError(f"grid {text!r} is too large (at most {MAX_GRID_CELLS} cells)")
     return dims  # type: ignore[return-value]
 
 
 def add_layout_arguments(p, *, grid_default: tuple[int, int] | None, grid_help: str) -> None:
     """``--grid``, ``--regions``, ``--rho`` and ``--seed``, shared by the drawing subcommands."""
-    p.add_argument("--grid", type=grid_arg, default=grid_default, metavar="HxW", help=grid_help)
-    p.add_argument("--regions", type=grid_arg, default=(4, 4), metavar="RxC", help="region grid (default 4x4)")
+    p.add_argument("--grid", type=grid_arg, default=grid_default, metavar="HxW",
+                   help=f"{grid_help}; at most {MAX_GRID_CELLS} cells")
+    p.add_argument("--regions", type=grid_arg, default=(4, 4), metavar="RxC",
+                   help="region grid (default 4x4), at most the grid")
     p.add_argument("--rho", type=float, default=0.2, metavar="F",
                    help="query fraction of semantic aggregation (default 0.2)")
-    p.add_argument("--seed", type=int, default=0, metavar="N",
-                   help="seed of the synthetic attention and the random presets")
+    p.add_argument("--seed", type=bounded_int(0, MAX_SEED), default=0, metavar="N",
+                   help=f"seed of the synthetic attention and the random presets (0 .. {MAX_SEED})")
 
 
 def methods() -> tuple[str, ...]:
@@ -162,6 +201,8 @@ def out_dir(path: str | os.PathLike) -> Path:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise CLIError(f"cannot create output folder {path}: {e.strerror}") from None
+    except ValueError as e:  # e.g. an embedded NUL byte
+        raise CLIError(f"--out {path!r}: {e}") from None
     return p
 
 
@@ -171,10 +212,14 @@ def out_dir(path: str | os.PathLike) -> Path:
 def resolve_device(name: str) -> str:
     import torch
 
+    name = device_arg(name)
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise CLIError(f"--device {name}: no CUDA device is available on this machine")
+    index = name.partition(":")[2]
+    if index and int(index) >= torch.cuda.device_count():
+        raise CLIError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return name
 
 

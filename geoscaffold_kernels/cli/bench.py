@@ -43,6 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _split_args(option: str, text: str) -> list[str]:
+    try:
+        return shlex.split(text)
+    except ValueError as e:  # an unbalanced quote
+        raise CLIError(f"{option} {text!r}: {e}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     from geoscaffold_kernels.results_table import ResultsError, load_results, render_markdown, update_readme
 
@@ -68,9 +75,10 @@ def run(args: argparse.Namespace) -> int:
                 raise CLIError(
                     f"{script} not found: run bench from a checkout of the repository (or pass --root)"
                 )
+        extras = {name: _split_args(f"--{name}-args", getattr(args, f"{name}_args") or "") for name in names}
         results.mkdir(parents=True, exist_ok=True)
         for name in names:
-            extra = shlex.split(getattr(args, f"{name}_args") or "")
+            extra = extras[name]
             cmd = [
                 sys.executable,
                 str(root / SCRIPTS[name]),

@@ -29,8 +29,11 @@ from pathlib import Path
 from typing import Any
 
 from geoscaffold_kernels.cli._common import (
+    MAX_SEED,
     CLIError,
+    bounded_int,
     checkpoint_dir,
+    device_arg,
     existing_file,
     format_table,
     out_dir,
@@ -42,6 +45,12 @@ from geoscaffold_kernels.cli._common import (
 )
 
 STAGES = ("image_encode", "prefill", "denoise", "total")
+# Bounds, so that no argument makes the demo run for hours: timed and untimed rounds (each runs every
+# configuration once), the anchor layer and the prompt length (both also checked against the model).
+MAX_REPEATS = 100
+MAX_WARMUP = 20
+MAX_LAYER = 1000
+MAX_PROMPT_TOKENS = 100_000
 STAGE_LABELS = {"image_encode": "image enc", "prefill": "prefill", "denoise": "denoise", "total": "total"}
 
 
@@ -75,7 +84,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="presets to compare (default geoscaffold,fastv)",
     )
     p.add_argument(
-        "--layer", type=int, default=2, metavar="N", help="anchor layer K: layers >= K run pruned (default 2)"
+        "--layer",
+        type=bounded_int(1, MAX_LAYER),
+        default=2,
+        metavar="N",
+        help="anchor layer K: layers >= K run pruned (default 2; below the model's decoder layers)",
     )
     p.add_argument(
         "--image",
@@ -92,22 +105,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--prompt-tokens",
-        type=int,
+        type=bounded_int(1, MAX_PROMPT_TOKENS),
         default=60,
         metavar="N",
-        help="valid prompt tokens of a random-weight model (default 60 of its 200 slots)",
+        help="valid prompt tokens of a random-weight model (default 60; at most its prompt slots, 200 for "
+        "pi0.5; more is an error, not clamped)",
     )
     p.add_argument(
         "--repeats",
-        type=int,
+        type=bounded_int(1, MAX_REPEATS),
         default=None,
         metavar="N",
-        help="timed runs per configuration (default 10 GPU, 3 CPU)",
+        help=f"timed runs per configuration (default 10 GPU, 3 CPU; at most {MAX_REPEATS})",
     )
     p.add_argument(
-        "--warmup", type=int, default=None, metavar="N", help="untimed runs first (default 3 GPU, 1 CPU)"
+        "--warmup",
+        type=bounded_int(0, MAX_WARMUP),
+        default=None,
+        metavar="N",
+        help=f"untimed runs first (default 3 GPU, 1 CPU; at most {MAX_WARMUP})",
     )
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto)")
+    p.add_argument("--device", type=device_arg, default="auto", help="auto, cpu, cuda or cuda:N (default auto)")
     p.add_argument(
         "--dtype",
         choices=("auto", "float32", "bfloat16"),
@@ -118,7 +136,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--attn", choices=("eager", "sdpa"), default="eager", help="attention implementation (default eager)"
     )
     p.add_argument(
-        "--seed", type=int, default=0, metavar="N", help="seed of the weights, the observation and the noise"
+        "--seed",
+        type=bounded_int(0, MAX_SEED),
+        default=0,
+        metavar="N",
+        help=f"seed of the weights, the observation and the noise (0 .. {MAX_SEED})",
     )
     p.add_argument("--out", default="geoscaffold-out", help="output folder (default ./geoscaffold-out)")
 
@@ -208,7 +230,7 @@ def _camera_images(paths: list[Path] | None, num: int, size: tuple[int, int], se
         try:
             with Image.open(p) as im:
                 pils.append(im.convert("RGB"))
-        except (UnidentifiedImageError, OSError):
+        except (UnidentifiedImageError, OSError, Image.DecompressionBombError):
             raise CLIError(f"cannot read {p} as an image") from None
     return images_to_tensors(pils, size)
 
@@ -262,17 +284,11 @@ def run(args: argparse.Namespace) -> int:
     from geoscaffold_kernels.cli.viz import draw_layouts
 
     methods = args.methods or ["geoscaffold", "fastv"]
-    if args.layer < 1:
-        raise CLIError("--layer must be at least 1 (layer K-1's attention chooses the tokens)")
-    if args.prompt_tokens < 1:
-        raise CLIError("--prompt-tokens must be at least 1")
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
     gpu = device.startswith("cuda")
     repeats = args.repeats if args.repeats is not None else (10 if gpu else 3)
     warmup = args.warmup if args.warmup is not None else (3 if gpu else 1)
-    if repeats < 1 or warmup < 0:
-        raise CLIError("--repeats must be >= 1 and --warmup >= 0")
     out = out_dir(args.out)
     torch.manual_seed(args.seed)
 
@@ -304,11 +320,13 @@ def run(args: argparse.Namespace) -> int:
     n_cams = len(cfg.image_features)
     max_len = cfg.tokenizer_max_length
     cams = _camera_images(args.image, n_cams, tuple(cfg.image_resolution), args.seed)
+    if args.policy is None and args.prompt_tokens > max_len:
+        raise CLIError(f"--prompt-tokens {args.prompt_tokens} exceeds the model's {max_len} prompt slots")
     if args.policy is not None:
         mi = policy_inputs(policy, cams, task=args.task, path=args.policy, size=ckpt_size, seed=args.seed)
     else:
         batch = integ.inputs.make_batch(
-            policy, 1, prompt_lengths=[min(args.prompt_tokens, max_len)], seed=args.seed
+            policy, 1, prompt_lengths=[args.prompt_tokens], seed=args.seed
         )
         mi = batch["model_inputs"]
         for v in range(n_cams):  # the given images, then masked slots (pixels -1, as lerobot fills them)

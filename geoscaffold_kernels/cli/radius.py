@@ -21,8 +21,10 @@ import math
 from pathlib import Path
 
 from geoscaffold_kernels.cli._common import (
+    MAX_RATIOS,
     CLIError,
     add_layout_arguments,
+    bounded_int,
     check_regions,
     format_table,
     out_dir,
@@ -33,15 +35,26 @@ from geoscaffold_kernels.cli._common import (
 
 DEFAULT_RATIOS = "0.7:0.95:0.025"
 RANDOM_PRESETS = ("random", "stratified_random")
+MAX_SEEDS = 4096
+# Bounds of one run, so that no argument makes it take minutes or gigabytes: selections computed
+# (presets x ratios x seeds x grid cells; the default run is 10 x 11 x 32 x 256 = 901120), and the synthetic
+# attention held (seeds x grid cells, 16 queries of float32 each: 128 MiB at the bound).
+MAX_WORK = 2**23
+MAX_SAMPLE_CELLS = 2**21
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.epilog = (
+        f"Bounds: presets x ratios x --seeds x grid cells at most {MAX_WORK} (the default run: 901120),\n"
+        f"and --seeds x grid cells at most {MAX_SAMPLE_CELLS}, so that no argument makes a run take minutes\n"
+        "or gigabytes."
+    )
     p.add_argument(
         "--ratios",
         type=ratios_arg,
         default=ratios_arg(DEFAULT_RATIOS),
         metavar="R[,R..]|START:STOP:STEP",
-        help=f"pruning ratios (default {DEFAULT_RATIOS}, stop included)",
+        help=f"pruning ratios (default {DEFAULT_RATIOS}, stop included; at most {MAX_RATIOS} values)",
     )
     p.add_argument(
         "--presets",
@@ -51,7 +64,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="presets to compare (default all)",
     )
     p.add_argument(
-        "--seeds", type=int, default=32, metavar="N", help="samples per preset and ratio (default 32)"
+        "--seeds",
+        type=bounded_int(1, MAX_SEEDS),
+        default=32,
+        metavar="N",
+        help=f"samples per preset and ratio (default 32, at most {MAX_SEEDS}; see the work bound below)",
     )
     add_layout_arguments(p, grid_default=(16, 16), grid_help="patch grid of a view (default 16x16)")
     p.add_argument(
@@ -208,13 +225,28 @@ def table(result: dict) -> str:
     return format_table(cols, rows, floatfmt=".2f")
 
 
+def check_work(presets: list[str], ratios: list[float], seeds: int, grid: tuple[int, int]) -> None:
+    """Raise if the run would exceed ``MAX_WORK`` or ``MAX_SAMPLE_CELLS`` (named in --help)."""
+    cells = grid[0] * grid[1]
+    if seeds * cells > MAX_SAMPLE_CELLS:
+        raise CLIError(
+            f"--seeds {seeds} x --grid {grid[0]}x{grid[1]} = {seeds * cells} sample cells; at most "
+            f"{MAX_SAMPLE_CELLS}: use fewer seeds or a smaller grid"
+        )
+    work = len(presets) * len(ratios) * seeds * cells
+    if work > MAX_WORK:
+        raise CLIError(
+            f"{len(presets)} preset(s) x {len(ratios)} ratio(s) x --seeds {seeds} x {cells} grid cells = {work} "
+            f"token-samples; at most {MAX_WORK}: use fewer presets, ratios or seeds, or a smaller grid"
+        )
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.seeds < 1:
-        raise CLIError("--seeds must be at least 1")
     if not 0 < args.rho <= 1:
         raise CLIError(f"--rho {args.rho} is out of range (0, 1]")
     check_regions(args.regions, args.grid)
     presets = args.presets or presets_arg("all")
+    check_work(presets, args.ratios, args.seeds, args.grid)
     out = out_dir(args.out)
     res = compute(
         args.ratios,

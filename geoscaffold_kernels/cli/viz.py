@@ -18,8 +18,10 @@ from pathlib import Path
 from geoscaffold_kernels.cli._common import (
     CLIError,
     add_layout_arguments,
+    bounded_int,
     check_regions,
     checkpoint_dir,
+    device_arg,
     existing_file,
     out_dir,
     presets_arg,
@@ -30,6 +32,12 @@ from geoscaffold_kernels.cli._common import (
 )
 
 DEFAULT_PRESETS = "geoscaffold,fastv,random,stride"
+# Bounds, so that no argument asks for gigabytes of picture: the picture holds (presets + 1) x views panels
+# of grid x cell^2 pixels each (the default: 5 panels of 352 x 352).
+MAX_CELL = 64
+MAX_IMAGES = 16
+MAX_PICTURE_PIXELS = 40_000_000
+MAX_LAYER = 1000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -53,7 +61,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         nargs="+",
         default=None,
         metavar="FILE",
-        help="camera images to draw over (one view each); default: a bare grid",
+        help=f"camera images to draw over (one view each, at most {MAX_IMAGES}); default: a bare grid",
     )
     p.add_argument(
         "--policy",
@@ -64,14 +72,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--task", default="pick up the object", help="language prompt for --policy")
     p.add_argument(
-        "--layer", type=int, default=2, metavar="N", help="anchor layer K for --policy (default 2)"
+        "--layer",
+        type=bounded_int(1, MAX_LAYER),
+        default=2,
+        metavar="N",
+        help="anchor layer K for --policy (default 2; below the checkpoint's decoder layers)",
     )
     add_layout_arguments(p, grid_default=None, grid_help="patch grid of a view (default 16x16, or the checkpoint's)")
     p.add_argument(
-        "--cell", type=int, default=22, metavar="N", help="pixels per patch in the picture (default 22)"
+        "--cell",
+        type=bounded_int(2, MAX_CELL),
+        default=22,
+        metavar="N",
+        help=f"pixels per patch in the picture (default 22, at least 2, at most {MAX_CELL}; the whole picture: at most "
+        f"{MAX_PICTURE_PIXELS} pixels)",
     )
     p.add_argument("--no-regions", action="store_true", help="do not draw the region bands")
-    p.add_argument("--device", default="auto", help="device for --policy (auto, cpu, cuda)")
+    p.add_argument("--device", type=device_arg, default="auto", help="device for --policy (auto, cpu, cuda, cuda:N)")
     p.add_argument(
         "--dtype", default="auto", choices=("auto", "float32", "bfloat16"), help="dtype for --policy"
     )
@@ -87,9 +104,19 @@ def _load_images(paths: list[Path]):
         try:
             with Image.open(p) as im:
                 imgs.append(im.convert("RGB"))
-        except (UnidentifiedImageError, OSError):
+        except (UnidentifiedImageError, OSError, Image.DecompressionBombError):
             raise CLIError(f"cannot read {p} as an image") from None
     return imgs
+
+
+def check_picture_size(panels: int, grid: tuple[int, int], cell: int) -> None:
+    """Raise if ``panels`` panels of ``grid`` cells of ``cell`` pixels exceed ``MAX_PICTURE_PIXELS``."""
+    pixels = panels * grid[0] * grid[1] * cell * cell
+    if pixels > MAX_PICTURE_PIXELS:
+        raise CLIError(
+            f"the picture would have {pixels} pixels ({panels} panels of {grid[0]}x{grid[1]} cells of {cell} "
+            f"pixels); at most {MAX_PICTURE_PIXELS}: use a smaller --cell, grid, fewer presets or images"
+        )
 
 
 def draw_layouts(
@@ -156,10 +183,10 @@ def run(args: argparse.Namespace) -> int:
     presets = args.presets or presets_arg(DEFAULT_PRESETS)
     if not 0 < args.rho <= 1:
         raise CLIError(f"--rho {args.rho} is out of range (0, 1]")
-    if not args.name or any(c in args.name for c in "/\\") or args.name.startswith("."):
+    if not args.name or any(c in args.name for c in "/\\\0") or args.name.startswith("."):
         raise CLIError(f"--name {args.name!r} must be a plain file name without folders")
-    if args.cell < 2:
-        raise CLIError("--cell must be at least 2 pixels")
+    if args.image is not None and len(args.image) > MAX_IMAGES:
+        raise CLIError(f"--image got {len(args.image)} files; at most {MAX_IMAGES}")
     if args.policy is not None and args.image is None:
         raise CLIError("--policy needs --image FILE [FILE ...]: the camera images to run the checkpoint on")
     images = _load_images(args.image) if args.image else None
@@ -191,6 +218,7 @@ def run(args: argparse.Namespace) -> int:
     h, w = grid
     T = h * w
     views = attn.shape[-1] // T
+    check_picture_size((len(presets) + 1) * views, grid, args.cell)
     keep = keep_count(T, args.ratio)
 
     head_avg = attn.float().mean(1) if attn.dim() == 4 else attn.float()  # [1, Tq, V*T]
