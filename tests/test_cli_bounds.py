@@ -4,6 +4,8 @@ huge cell size, a huge grid, a ratio range of millions of points, a clamped prom
 
 from __future__ import annotations
 
+import subprocess
+
 import pytest
 from PIL import Image
 from test_cli import ROOT, assert_one_line_error, run_cli
@@ -79,6 +81,7 @@ def test_bench_args_with_an_unbalanced_quote(capsys, monkeypatch, tmp_path):
     import torch
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # reach the argument check on any machine
+    monkeypatch.setattr(subprocess, "call", lambda *a, **k: pytest.fail("a benchmark ran"))
     rc, _, err = run_cli(capsys, "bench", "--root", str(ROOT), "--results", str(tmp_path / "r"),
                          "--kernel-args", '--shapes "B1')
     assert_one_line_error(rc, err, "--kernel-args", "quotation")
