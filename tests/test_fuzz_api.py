@@ -15,6 +15,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import reference
 from geoscaffold_kernels import METHODS, coverage_radius, keep_count, select
 
 ARGUMENTS = ("attn", "keep", "grid", "num_views", "method", "regions", "rho", "query_mask", "generator",
@@ -106,6 +107,38 @@ def test_select_raises_a_named_error_or_answers_validly(call) -> None:
 
 
 @FUZZ
+@given(select_calls())
+def test_the_op_called_directly_agrees_with_select(call) -> None:
+    """``torch.ops.geoscaffold.select`` answers exactly where ``select`` (without its data check) does."""
+    attn, kwargs = call
+    args = _op_args(attn, kwargs)
+    if args is None:
+        return  # an argument the op's schema itself refuses (not a Python int / float / str)
+    kwargs = {**kwargs, "check_finite": False, "generator": None}
+    try:
+        expected = select(attn, **kwargs)
+    except (TypeError, ValueError) as error:
+        with pytest.raises(type(error), match=re.escape(str(error))):
+            torch.ops.geoscaffold.select(*args)
+        return
+    assert torch.equal(torch.ops.geoscaffold.select(*args), expected)
+
+
+def _op_args(attn: torch.Tensor, kwargs: dict) -> tuple | None:
+    """The op's flat arguments for a ``select`` call, or None where its schema types do not fit."""
+    grid, regions = kwargs["grid"], kwargs["regions"]
+    if not (isinstance(grid, (tuple, list)) and len(grid) == 2 and isinstance(regions, (tuple, list))
+            and len(regions) == 2) or kwargs["method"] in ("random", "stratified_random"):
+        return None
+    ints = (kwargs["keep"], *grid, kwargs["num_views"], *regions)
+    if not all(type(x) is int for x in ints) or type(kwargs["rho"]) is not float:
+        return None
+    keep, h, w, views, nr, nc = ints
+    return (attn, kwargs["query_mask"], None, keep, h, w, views, kwargs["method"], nr, nc, kwargs["rho"],
+            kwargs["backend"])
+
+
+@FUZZ
 @given(st.integers(1, 3), st.integers(1, 2), st.integers(1, 4), st.integers(1, 4), st.integers(1, 4),
        st.integers(-2, 2), _int_like(0, 3), _pair(0, 5), st.sampled_from(["sorted", "shuffled", "shift", "neg"]))
 def test_coverage_radius_raises_a_named_error_or_answers(B, V, h, w, keep, extra, num_views, grid, how) -> None:
@@ -122,8 +155,13 @@ def test_coverage_radius_raises_a_named_error_or_answers(B, V, h, w, keep, extra
     except Exception as error:  # noqa: BLE001
         _assert_names_an_argument(error)
         return
-    assert out.shape == (B, int(num_views)) and out.dtype == torch.float32
-    assert bool(torch.isfinite(out).all()) and bool((out >= 0).all())
+    # it answered, so the indices must have fitted: every entry inside its view of the grid
+    T, views = int(grid[0]) * int(grid[1]), int(num_views)
+    local = idx.reshape(B, views, -1) - (torch.arange(views) * T)[:, None]
+    assert bool((local >= 0).all()) and bool((local < T).all()), "answered for indices outside their view"
+    assert out.shape == (B, views) and out.dtype == torch.float32
+    torch.testing.assert_close(out.double(), reference.coverage_radius(idx, grid=grid, num_views=views),
+                               rtol=0, atol=1e-5)
 
 
 @FUZZ
