@@ -7,7 +7,8 @@ import math
 import torch
 
 from . import ops  # registers torch.ops.geoscaffold.select
-from .presets import RANDOM_METHODS
+from .backend import choose_backend
+from .presets import PRESETS
 from .validation import check_finite_attention, check_ratio, check_select_args, is_int, sync_checks_allowed
 
 
@@ -61,10 +62,11 @@ def select(
         query_mask=query_mask, generator=generator, backend=backend,
     )
     keep, num_views, rho = int(keep), int(num_views), float(rho)  # numpy scalars -> the op schema's types
+    backend = choose_backend(attn, method=method, grid=(h, w), regions=(nr, nc), backend=backend)
     if check_finite and sync_checks_allowed(attn):
         check_finite_attention(attn)
     random_keys = None
-    if method in RANDOM_METHODS:
+    if PRESETS[method].random:
         random_keys = torch.rand(
             attn.shape[0], num_views, h * w, generator=generator, device=attn.device, dtype=torch.float32
         )

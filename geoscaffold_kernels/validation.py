@@ -8,13 +8,11 @@ All checks here read shapes, dtypes and Python values only (no host sync), so th
 from __future__ import annotations
 
 import numbers
-import os
 
 import torch
 
-from .presets import METHODS, RANDOM_METHODS
-
-BACKENDS = ("auto", "torch", "triton")
+from .backend import BACKENDS, choose_backend
+from .presets import METHODS, PRESETS
 
 
 # Attention dtypes the PyTorch path and the kernel read (float64 is read in float64 by the PyTorch path).
@@ -138,24 +136,11 @@ def check_select_args(
     if generator is not None:
         if not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
-        if method in RANDOM_METHODS and torch.device(generator.device).type != attn.device.type:
+        if PRESETS[method].random and torch.device(generator.device).type != attn.device.type:
             raise ValueError(f"generator is on {generator.device} but attn is on {attn.device}")
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
-    if backend == "triton":
-        if method in RANDOM_METHODS:
-            raise ValueError(f"backend='triton' does not run the random preset {method!r}; use 'auto' or 'torch'")
-        if attn.device.type != "cuda" and not triton_interpreter_enabled():
-            raise ValueError(
-                "backend='triton' needs CUDA tensors, or TRITON_INTERPRET=1 set before import to run the kernel "
-                f"in Triton's interpreter on {attn.device.type} tensors"
-            )
     return (h, w), (nr, nc)
-
-
-def triton_interpreter_enabled() -> bool:
-    """``TRITON_INTERPRET=1``: Triton kernels run in its CPU interpreter (how CI checks them)."""
-    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
 
 
 def under_dispatch_mode_or_transform() -> bool:
@@ -213,7 +198,7 @@ def check_finite_attention(attn: torch.Tensor) -> None:
 def check_random_keys(random_keys: object, attn: torch.Tensor, method: str, num_views: int, tokens: int) -> None:
     """``random_keys`` of the op: float [B, V, T] on attn's device, required by the random presets."""
     if random_keys is None:
-        if method in RANDOM_METHODS:
+        if PRESETS[method].random:
             raise ValueError(f"random_keys [B, V, T] are required by the random preset {method!r}")
         return
     if not isinstance(random_keys, torch.Tensor) or not random_keys.dtype.is_floating_point:
@@ -238,4 +223,6 @@ def check_op_args(
         attn, keep=keep, grid=(grid_h, grid_w), num_views=num_views, method=method,
         regions=(regions_h, regions_w), rho=rho, query_mask=query_mask, generator=None, backend=backend,
     )
+    if backend == "triton":  # select asks choose_backend; the op called directly must refuse the same calls
+        choose_backend(attn, method=method, grid=(h, w), regions=(regions_h, regions_w), backend=backend)
     check_random_keys(random_keys, attn, method, num_views, h * w)  # type: ignore[arg-type]

@@ -77,15 +77,17 @@ def test_decompression_bomb_is_an_unreadable_image(capsys, tmp_path, monkeypatch
     assert_one_line_error(rc, err, "cannot read", "big.png")
 
 
-def test_bench_args_with_an_unbalanced_quote(capsys, monkeypatch, tmp_path):
+def test_report_benchmark_args_with_an_unbalanced_quote(capsys, monkeypatch, tmp_path):
     import torch
+
+    from benchmarks.report import main as report_main
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # reach the argument check on any machine
     monkeypatch.setattr(subprocess, "call", lambda *a, **k: pytest.fail("a benchmark ran"))
-    rc, _, err = run_cli(capsys, "bench", "--root", str(ROOT), "--results", str(tmp_path / "r"),
-                         "--kernel-args", '--shapes "B1')
-    assert_one_line_error(rc, err, "--kernel-args", "quotation")
-    assert not (tmp_path / "r").exists()
+    rc = report_main(["--run", "--root", str(ROOT), "--results", str(tmp_path / "r"), "--kernel-args", '--shapes "B1'])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("report.py: error: --kernel-args") and "quotation" in err, err
+    assert len(err.splitlines()) == 1 and not (tmp_path / "r").exists()
 
 
 def test_out_with_a_nul_byte(capsys):

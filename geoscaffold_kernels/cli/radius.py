@@ -34,7 +34,6 @@ from geoscaffold_kernels.cli._common import (
 )
 
 DEFAULT_RATIOS = "0.7:0.95:0.025"
-RANDOM_PRESETS = ("random", "stratified_random")
 MAX_SEEDS = 4096
 # Bounds of one run, so that no argument makes it take minutes or gigabytes: selections computed
 # (presets x ratios x seeds x grid cells; the default run is 10 x 11 x 32 x 256 = 901120), and the synthetic
@@ -130,6 +129,7 @@ def compute(
 
     from geoscaffold_kernels import coverage_radius, keep_count, select
     from geoscaffold_kernels.cli.progress import Progress
+    from geoscaffold_kernels.presets import PRESETS
 
     T = grid[0] * grid[1]
     attn = synthetic_attention(seeds, grid, kind=attention, seed=seed)
@@ -165,7 +165,7 @@ def compute(
         "attention": attention,
         "ratios": ratios,
         "keep": keeps,
-        "presets": {n: {"random": n in RANDOM_PRESETS, **v} for n, v in out.items()},
+        "presets": {n: {"random": PRESETS[n].random, **v} for n, v in out.items()},
     }
 
 
