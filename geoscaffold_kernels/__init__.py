@@ -5,7 +5,8 @@
 The lerobot integration lives in ``geoscaffold_kernels.integrations.lerobot`` (imported on demand).
 """
 
-from . import text_visual_attention as _text_visual_attention  # registers torch.ops.geoscaffold.text_visual_attention
+# registers torch.ops.geoscaffold.text_visual_attention
+from . import text_visual_attention as _text_visual_attention  # noqa: F401
 from .api import keep_count, select
 from .metrics import coverage_radius
 from .presets import METHODS

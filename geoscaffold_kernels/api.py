@@ -49,7 +49,7 @@ def select(
     query_mask: [B, Tq] bool, True for valid text queries (default: all valid).
     generator: RNG of the random presets ("random", "stratified_random"), on attn's device.
     check_finite: raise on NaN/Inf attention, and on ``|attn| > 2**50`` (beyond it float32 sums could
-        overflow; docs/spec-notes.md item 11). One host sync; skipped automatically where a host read is
+        overflow; docs/spec-notes.md item 13). One host sync; skipped automatically where a host read is
         impossible (``torch.compile``, CUDA-graph capture, fake / meta tensors, ``torch.vmap``), and there
         non-finite entries read as 0.
     backend: "auto" (fused Triton kernel on CUDA, PyTorch path elsewhere), "triton" (the kernel; on CPU

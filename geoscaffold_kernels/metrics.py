@@ -29,7 +29,9 @@ def coverage_radius(indices: torch.Tensor, *, grid: tuple[int, int], num_views: 
         raise ValueError(f"indices must be [B, num_views*keep], got rank {indices.dim()}")
     num_views = check_positive_int("num_views", num_views)
     if indices.shape[1] % num_views or indices.shape[1] == 0:
-        raise ValueError(f"indices' second axis ({indices.shape[1]}) must be a positive multiple of num_views={num_views}")
+        raise ValueError(
+            f"indices' second axis ({indices.shape[1]}) must be a positive multiple of num_views={num_views}"
+        )
     h, w = check_pair("grid", grid)
     T = h * w
     B, V = indices.shape[0], num_views
@@ -47,14 +49,17 @@ def coverage_radius(indices: torch.Tensor, *, grid: tuple[int, int], num_views: 
     return nearest.reshape(B, V, -1).amax(-1).to(torch.float32).sqrt()
 
 
-def _check_inside(indices: torch.Tensor, inside: torch.Tensor, *, T: int, V: int, grid: tuple[int, int]) -> None:
+def _check_inside(indices: torch.Tensor, inside: torch.Tensor, *, T: int, V: int,
+                  grid: tuple[int, int]) -> None:
+    """inside: [B, V, keep] bool; raise naming the first entry of ``indices`` outside its view."""
     if bool(inside.all()):
         return
     b, v, j = (int(i) for i in (~inside).nonzero()[0])
-    value = int(indices[b, v * inside.shape[-1] + j])
+    column = v * inside.shape[-1] + j
+    value = int(indices[b, column])
     hint = " (indices of several views: pass num_views)" if V == 1 and value >= T else ""
     raise ValueError(
-        f"indices[{b}, {v * inside.shape[-1] + j}] = {value} is outside view {v}'s columns [{v * T}, {(v + 1) * T}) "
+        f"indices[{b}, {column}] = {value} is outside view {v}'s columns [{v * T}, {(v + 1) * T}) "
         f"of a {grid[0]}x{grid[1]} grid with num_views={V}{hint}"
     )
 

@@ -75,8 +75,8 @@ def select_op(
     Every argument is checked as ``select`` checks it (same messages; shapes and values only, no host
     sync, so the fake checks them too); ``select`` additionally checks NaN/Inf.
     """
-    check_op_args(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h, regions_w,
-                  rho, backend)
+    check_op_args(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h,
+                  regions_w, rho, backend)
     return _run(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h,
                 regions_w, rho, backend)
 
@@ -84,8 +84,8 @@ def select_op(
 @select_op.register_fake
 def _select_fake(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h,
                  regions_w, rho, backend):
-    check_op_args(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h, regions_w,
-                  rho, backend)  # so that a torch.compile trace raises what eager raises
+    check_op_args(attn, query_mask, random_keys, keep, grid_h, grid_w, num_views, method, regions_h,
+                  regions_w, rho, backend)  # so that a torch.compile trace raises what eager raises
     return attn.new_empty((attn.shape[0], num_views * keep), dtype=torch.long)
 
 

@@ -27,7 +27,7 @@ def _check(query: Tensor, key: Tensor, attention_mask: Tensor | None, scaling: f
     """Shapes, dtypes and devices only (no host sync): the fake runs it too, so a compile trace raises it."""
     for name, x in (("query", query), ("key", key)):
         if x.dim() != 4:
-            raise ValueError(f"{name} must be 4-D ([B, H, Tq, D] / [B, Hkv, S, D]), got shape {tuple(x.shape)}")
+            raise ValueError(f"{name} must be 4-D ([B, H, Tq, D] / [B, Hkv, S, D]), got {tuple(x.shape)}")
         if x.dtype not in _DTYPES:
             raise TypeError(f"{name} must be a float32, bfloat16, float16 or float64 tensor, got {x.dtype}")
     batch, heads, num_q, head_dim = query.shape
@@ -52,11 +52,11 @@ def _check_mask(mask: Tensor, query: Tensor, scores_shape: tuple[int, int, int, 
     if mask.dtype != torch.bool and mask.dtype not in _DTYPES:
         raise TypeError(f"attention_mask must be an additive float mask or a bool mask (True = attend), "
                         f"got {mask.dtype}")
-    fits = all(m in (1, s) for m, s in zip(mask.shape, scores_shape, strict=True)) and mask.shape[3] == scores_shape[3]
-    if not fits:
+    broadcasts = all(m in (1, s) for m, s in zip(mask.shape[:3], scores_shape[:3], strict=True))
+    if not broadcasts or mask.shape[3] != scores_shape[3]:
         b, h, q, k = scores_shape
-        raise ValueError(f"attention_mask of shape {tuple(mask.shape)} does not fit the scores [B, H, Tq, S] = "
-                         f"[{b}, {h}, {q}, {k}] (each of B, H, Tq may be 1)")
+        raise ValueError(f"attention_mask of shape {tuple(mask.shape)} does not fit the scores "
+                         f"[B, H, Tq, S] = [{b}, {h}, {q}, {k}] (each of B, H, Tq may be 1)")
     if mask.device != query.device:
         raise ValueError(f"attention_mask is on {mask.device} but query is on {query.device}")
 

@@ -14,10 +14,9 @@ import torch
 from .backend import BACKENDS, choose_backend
 from .presets import METHODS, PRESETS
 
-
 # Attention dtypes the PyTorch path and the kernel read (float64 is read in float64 by the PyTorch path).
 ATTN_DTYPES = (torch.float32, torch.bfloat16, torch.float16, torch.float64)
-# Largest |attn| with an exact float32 answer, and the most tokens per view it holds for: spec-notes item 11.
+# Largest |attn| with an exact float32 answer, and the most tokens per view it holds for: spec-notes item 13.
 MAX_ABS_ATTENTION = 2.0**50
 MAX_TOKENS_PER_VIEW = 2**24
 
@@ -152,7 +151,8 @@ def under_dispatch_mode_or_transform() -> bool:
     try:
         from torch.utils._python_dispatch import _get_current_dispatch_mode
 
-        return _get_current_dispatch_mode() is not None or torch._C._functorch.peek_interpreter_stack() is not None
+        transform = torch._C._functorch.peek_interpreter_stack()
+        return _get_current_dispatch_mode() is not None or transform is not None
     except (ImportError, AttributeError):
         return True
 
@@ -189,13 +189,15 @@ def check_finite_attention(attn: torch.Tensor) -> None:
         )
     if largest > MAX_ABS_ATTENTION:
         raise ValueError(
-            f"attn has entries of magnitude {largest:.4g}, above 2**50 = {MAX_ABS_ATTENTION:.4g}, where float32 "
-            "sums of the selection could overflow; rescale attn (the selection is scale-invariant) or pass "
-            "check_finite=False to select anyway (the indices stay valid, but need not be the exact answer)"
+            f"attn has entries of magnitude {largest:.4g}, above 2**50 = {MAX_ABS_ATTENTION:.4g}, where "
+            "float32 sums of the selection could overflow; rescale attn (the selection is scale-invariant) "
+            "or pass check_finite=False to select anyway (the indices stay valid, but need not be the "
+            "exact answer)"
         )
 
 
-def check_random_keys(random_keys: object, attn: torch.Tensor, method: str, num_views: int, tokens: int) -> None:
+def check_random_keys(random_keys: object, attn: torch.Tensor, method: str, num_views: int,
+                      tokens: int) -> None:
     """``random_keys`` of the op: float [B, V, T] on attn's device, required by the random presets."""
     if random_keys is None:
         if PRESETS[method].random:
@@ -205,7 +207,9 @@ def check_random_keys(random_keys: object, attn: torch.Tensor, method: str, num_
         raise TypeError(f"random_keys must be a floating tensor [B, V, T] or None, got {random_keys!r:.80}")
     expected = (attn.shape[0], num_views, tokens)
     if tuple(random_keys.shape) != expected:
-        raise ValueError(f"random_keys must have shape [B, V, T] = {list(expected)}, got {list(random_keys.shape)}")
+        raise ValueError(
+            f"random_keys must have shape [B, V, T] = {list(expected)}, got {list(random_keys.shape)}"
+        )
     if random_keys.device != attn.device:
         raise ValueError(f"random_keys is on {random_keys.device} but attn is on {attn.device}")
 

@@ -24,8 +24,10 @@ from geoscaffold_kernels.cli import main
         (["viz", "--grid", "256x256"], ["picture would have", "--cell"]),
         (["viz", "--layer", "0"], ["--layer", "at least 1"]),
         (["radius", "--grid", "256x256"], ["token-samples", "at most 8388608"]),
-        (["radius", "--grid", "256x256", "--seeds", "64", "--presets", "stride", "--ratios", "0.5"],
-         ["sample cells", "at most 2097152"]),
+        (
+            ["radius", "--grid", "256x256", "--seeds", "64", "--presets", "stride", "--ratios", "0.5"],
+            ["sample cells", "at most 2097152"],
+        ),
         (["radius", "--ratios", "0:0.99:1e-9"], ["--ratios", "at most 100"]),
         (["radius", "--ratios", ",".join(["0.5"] * 101)], ["--ratios", "101 values"]),
         (["radius", "--seeds", "100000000"], ["--seeds", "at most 4096"]),
@@ -48,8 +50,16 @@ def test_impossible_values_give_one_line(capsys, tmp_path, argv, needles):
 @pytest.mark.parametrize(
     "cmd, needles",
     [
-        ("radius", ["at most 100 values", "at most 4096", "at most 8388608", "at most 2097152",
-                    "at most 65536 cells"]),
+        (
+            "radius",
+            [
+                "at most 100 values",
+                "at most 4096",
+                "at most 8388608",
+                "at most 2097152",
+                "at most 65536 cells",
+            ],
+        ),
         ("viz", ["at most 64", "at most 40000000", "at most 16"]),
         ("demo", ["at most 100", "at most 20", "not clamped", "2147483647"]),
     ],
@@ -84,7 +94,9 @@ def test_report_benchmark_args_with_an_unbalanced_quote(capsys, monkeypatch, tmp
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # reach the argument check on any machine
     monkeypatch.setattr(subprocess, "call", lambda *a, **k: pytest.fail("a benchmark ran"))
-    rc = report_main(["--run", "--root", str(ROOT), "--results", str(tmp_path / "r"), "--kernel-args", '--shapes "B1'])
+    rc = report_main(
+        ["--run", "--root", str(ROOT), "--results", str(tmp_path / "r"), "--kernel-args", '--shapes "B1']
+    )
     err = capsys.readouterr().err.strip()
     assert rc == 2 and err.startswith("report.py: error: --kernel-args") and "quotation" in err, err
     assert len(err.splitlines()) == 1 and not (tmp_path / "r").exists()
@@ -98,12 +110,16 @@ def test_out_with_a_nul_byte(capsys):
 @pytest.mark.lerobot
 def test_prompt_tokens_beyond_the_slots_is_an_error_not_a_clamp(capsys, tmp_path):
     pytest.importorskip("lerobot")
-    rc, _, err = run_cli(capsys, "demo", "--size", "tiny", "--prompt-tokens", "5000", "--out", str(tmp_path), "-q")
+    rc, _, err = run_cli(
+        capsys, "demo", "--size", "tiny", "--prompt-tokens", "5000", "--out", str(tmp_path), "-q"
+    )
     assert_one_line_error(rc, err, "--prompt-tokens 5000", "prompt slots")
 
 
 @pytest.mark.lerobot
 def test_cuda_index_that_does_not_exist(capsys, tmp_path):
     pytest.importorskip("lerobot")
-    rc, _, err = run_cli(capsys, "demo", "--size", "tiny", "--device", "cuda:97", "--out", str(tmp_path), "-q")
+    rc, _, err = run_cli(
+        capsys, "demo", "--size", "tiny", "--device", "cuda:97", "--out", str(tmp_path), "-q"
+    )
     assert_one_line_error(rc, err, "--device cuda:97")

@@ -72,7 +72,8 @@ def test_errors_name_the_argument() -> None:
 
 def test_repeats_and_any_order_are_a_set() -> None:
     idx = torch.tensor([[5, 0, 5, 0]])
-    assert torch.equal(coverage_radius(idx, grid=(3, 3)), coverage_radius(torch.tensor([[0, 5]]), grid=(3, 3)))
+    as_set = coverage_radius(torch.tensor([[0, 5]]), grid=(3, 3))
+    assert torch.equal(coverage_radius(idx, grid=(3, 3)), as_set)
 
 
 @pytest.mark.parametrize("grid", [(1, 200), (200, 1), (3, 40), (40, 3)], ids=lambda g: f"g{g[0]}x{g[1]}")

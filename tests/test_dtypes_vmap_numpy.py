@@ -17,8 +17,9 @@ def _attn(B: int = 2, H: int = 3, Tq: int = 5, V: int = 1) -> torch.Tensor:
     return torch.softmax(torch.randn(B, H, Tq, V * T, generator=torch.Generator().manual_seed(0)), -1)
 
 
-@pytest.mark.parametrize("dtype", [torch.float8_e4m3fn, torch.float8_e5m2, torch.complex64, torch.uint8],
-                         ids=str)
+@pytest.mark.parametrize(
+    "dtype", [torch.float8_e4m3fn, torch.float8_e5m2, torch.complex64, torch.uint8], ids=str
+)
 def test_unsupported_dtype_is_a_dtype_error_naming_attn(dtype) -> None:
     attn = _attn().to(dtype) if dtype.is_floating_point else torch.zeros(2, 3, 5, T, dtype=dtype)
     with pytest.raises(TypeError, match=r"^attn must be a float32, bfloat16, float16 or float64 tensor, got"):
@@ -59,8 +60,14 @@ def test_vmap_of_a_batched_mask() -> None:
 def test_numpy_scalars_are_accepted_like_python_numbers() -> None:
     attn = _attn(V=2)
     expected = select(attn, keep=6, grid=GRID, num_views=2, regions=(2, 3), rho=0.5)
-    got = select(attn, keep=np.int64(6), grid=(np.int32(4), np.int64(6)), num_views=np.int64(2),
-                 regions=(np.int16(2), np.uint8(3)), rho=np.float32(0.5))
+    got = select(
+        attn,
+        keep=np.int64(6),
+        grid=(np.int32(4), np.int64(6)),
+        num_views=np.int64(2),
+        regions=(np.int16(2), np.uint8(3)),
+        rho=np.float32(0.5),
+    )
     assert torch.equal(got, expected)
     assert keep_count(np.int64(256), np.float64(0.8)) == keep_count(256, 0.8) == 51
     assert keep_count(256, np.float32(0.875)) == 32
@@ -68,8 +75,13 @@ def test_numpy_scalars_are_accepted_like_python_numbers() -> None:
 
 @pytest.mark.parametrize(
     "kwargs, name",
-    [(dict(rho="0.2"), "rho"), (dict(rho=np.bool_(True)), "rho"), (dict(keep=np.float32(6)), "keep"),
-     (dict(num_views=np.float64(1)), "num_views"), (dict(num_views=True), "num_views")],
+    [
+        (dict(rho="0.2"), "rho"),
+        (dict(rho=np.bool_(True)), "rho"),
+        (dict(keep=np.float32(6)), "keep"),
+        (dict(num_views=np.float64(1)), "num_views"),
+        (dict(num_views=True), "num_views"),
+    ],
     ids=["rho-str", "rho-np-bool", "keep-np-float", "views-np-float", "views-bool"],
 )
 def test_wrong_scalar_types_say_the_type_is_wrong(kwargs, name) -> None:

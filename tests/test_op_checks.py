@@ -22,10 +22,33 @@ def _attn(B: int = 2, H: int = 3, Tq: int = 5, V: int = 1) -> torch.Tensor:
     return torch.softmax(torch.randn(B, H, Tq, V * T, generator=torch.Generator().manual_seed(0)), -1)
 
 
-def _op_args(attn, *, keep=6, grid=GRID, num_views=1, method="geoscaffold", regions=(4, 4), rho=0.2,
-             query_mask=None, random_keys=None, backend="torch"):
-    return (attn, query_mask, random_keys, keep, grid[0], grid[1], num_views, method, regions[0], regions[1],
-            rho, backend)
+def _op_args(
+    attn,
+    *,
+    keep=6,
+    grid=GRID,
+    num_views=1,
+    method="geoscaffold",
+    regions=(4, 4),
+    rho=0.2,
+    query_mask=None,
+    random_keys=None,
+    backend="torch",
+):
+    return (
+        attn,
+        query_mask,
+        random_keys,
+        keep,
+        grid[0],
+        grid[1],
+        num_views,
+        method,
+        regions[0],
+        regions[1],
+        rho,
+        backend,
+    )
 
 
 CASES = [
@@ -74,8 +97,9 @@ def test_op_raises_what_select_raises(make, kwargs) -> None:
         OP(*_op_args(attn, **kwargs))
 
 
-@pytest.mark.parametrize("make,kwargs", [c[1:] for c in CASES if c[0] != "float8"],
-                         ids=[c[0] for c in CASES if c[0] != "float8"])
+@pytest.mark.parametrize(
+    "make,kwargs", [c[1:] for c in CASES if c[0] != "float8"], ids=[c[0] for c in CASES if c[0] != "float8"]
+)
 def test_fake_raises_it_too(make, kwargs) -> None:
     from torch._subclasses.fake_tensor import FakeTensorMode
 
@@ -87,8 +111,11 @@ def test_fake_raises_it_too(make, kwargs) -> None:
             OP(*_op_args(fake, **kwargs))
 
 
-@pytest.mark.parametrize("kwargs", [dict(keep=0), dict(method="nope"), dict(grid=(4, 5)), dict(regions=(0, 0))],
-                         ids=["keep-zero", "method", "grid", "regions-zero"])
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(keep=0), dict(method="nope"), dict(grid=(4, 5)), dict(regions=(0, 0))],
+    ids=["keep-zero", "method", "grid", "regions-zero"],
+)
 def test_compiled_op_raises_at_trace_time(kwargs) -> None:
     attn = _attn()
     expected = _select_message(attn, kwargs)
@@ -100,7 +127,9 @@ def test_compiled_op_raises_at_trace_time(kwargs) -> None:
 
 def test_random_presets_need_well_formed_keys() -> None:
     attn = _attn()
-    with pytest.raises(ValueError, match=r"random_keys \[B, V, T\] are required by the random preset 'random'"):
+    with pytest.raises(
+        ValueError, match=r"random_keys \[B, V, T\] are required by the random preset 'random'"
+    ):
         OP(*_op_args(attn, method="random"))
     with pytest.raises(ValueError, match=r"random_keys must have shape \[B, V, T\] = \[2, 1, 24\]"):
         OP(*_op_args(attn, method="stratified_random", regions=(2, 2), random_keys=torch.rand(2, 24)))
@@ -108,7 +137,9 @@ def test_random_presets_need_well_formed_keys() -> None:
         OP(*_op_args(attn, method="random", random_keys=torch.ones(2, 1, 24, dtype=torch.long)))
     keys = torch.rand(2, 1, 24)
     out = OP(*_op_args(attn, method="random", random_keys=keys))
-    assert torch.equal(out, torch.sort(torch.sort(keys, dim=-1, stable=True).indices[..., :6], dim=-1).values[:, 0])
+    assert torch.equal(
+        out, torch.sort(torch.sort(keys, dim=-1, stable=True).indices[..., :6], dim=-1).values[:, 0]
+    )
 
 
 def test_valid_op_calls_still_answer() -> None:

@@ -1,5 +1,5 @@
 """Finite inputs that overflow float32 sums: the head sum of both paths cannot overflow, and beyond the
-documented bound (``|attn| <= 2**50``, docs/spec-notes.md item 11) the finite check raises.
+documented bound (``|attn| <= 2**50``, docs/spec-notes.md item 13) the finite check raises.
 
 The oracle (float64) is the ground truth: before the head-scaled sum, two heads of 3e38 summed to Inf in
 float32, read as 0, and the token with the largest attention was dropped.

@@ -1,5 +1,5 @@
-"""``torch.ops.geoscaffold.text_visual_attention``: registered by ``import geoscaffold_kernels``, boolean masks
-mean "True = attend" (they were added as 0/1), and mismatched arguments get errors naming them."""
+"""``torch.ops.geoscaffold.text_visual_attention``: registered by ``import geoscaffold_kernels``, boolean
+masks mean "True = attend" (they were added as 0/1), and mismatched arguments get errors naming them."""
 
 from __future__ import annotations
 
@@ -16,8 +16,10 @@ op = torch.ops.geoscaffold.text_visual_attention
 
 def _qk(batch=2, heads=4, kv_heads=2, num_q=3, num_k=12, dim=8, dtype=torch.float32, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(batch, heads, num_q, dim, generator=g).to(dtype),
-            torch.randn(batch, kv_heads, num_k, dim, generator=g).to(dtype))
+    return (
+        torch.randn(batch, heads, num_q, dim, generator=g).to(dtype),
+        torch.randn(batch, kv_heads, num_k, dim, generator=g).to(dtype),
+    )
 
 
 def test_registered_by_the_package_import() -> None:
@@ -65,9 +67,23 @@ def test_fully_masked_bool_row_is_uniform_not_nan() -> None:
         (dict(query_shape=(2, 4, 8)), ValueError, r"query must be 4-D"),
         (dict(scaling=float("nan")), ValueError, r"scaling"),
     ],
-    ids=["key-dtype", "query-int", "mask-keys", "mask-batch", "mask-heads", "mask-queries", "mask-int",
-         "mask-rank", "mask-device", "key-dim", "key-batch", "key-heads", "key-no-heads", "query-rank",
-         "scaling-nan"],
+    ids=[
+        "key-dtype",
+        "query-int",
+        "mask-keys",
+        "mask-batch",
+        "mask-heads",
+        "mask-queries",
+        "mask-int",
+        "mask-rank",
+        "mask-device",
+        "key-dim",
+        "key-batch",
+        "key-heads",
+        "key-no-heads",
+        "query-rank",
+        "scaling-nan",
+    ],
 )
 def test_mismatched_arguments_are_named(change, exc, pattern) -> None:
     query, key = _qk()

@@ -123,7 +123,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help=f"untimed runs first (default 3 GPU, 1 CPU; at most {MAX_WARMUP})",
     )
-    p.add_argument("--device", type=device_arg, default="auto", help="auto, cpu, cuda or cuda:N (default auto)")
+    p.add_argument(
+        "--device", type=device_arg, default="auto", help="auto, cpu, cuda or cuda:N (default auto)"
+    )
     p.add_argument(
         "--dtype",
         choices=("auto", "float32", "bfloat16"),
@@ -339,11 +341,11 @@ def _observation(args: argparse.Namespace, policy, integ, *, size: str, device: 
     cams = _camera_images(args.image, n_cams, tuple(cfg.image_resolution), args.seed)
     if args.policy is not None:
         return cams, policy_inputs(policy, cams, task=args.task, path=args.policy, size=size, seed=args.seed)
-    if args.prompt_tokens > cfg.tokenizer_max_length:  # an error, not a silent clamp
-        raise CLIError(
-            f"--prompt-tokens {args.prompt_tokens} exceeds the model's {cfg.tokenizer_max_length} prompt slots"
-        )
-    mi = integ.inputs.make_batch(policy, 1, prompt_lengths=[args.prompt_tokens], seed=args.seed)["model_inputs"]
+    slots = cfg.tokenizer_max_length
+    if args.prompt_tokens > slots:  # an error, not a silent clamp
+        raise CLIError(f"--prompt-tokens {args.prompt_tokens} exceeds the model's {slots} prompt slots")
+    batch = integ.inputs.make_batch(policy, 1, prompt_lengths=[args.prompt_tokens], seed=args.seed)
+    mi = batch["model_inputs"]
     for v in range(n_cams):  # the given images, then masked slots (pixels -1, as lerobot fills them)
         valid = v < len(cams)
         mi["images"][v] = cams[v].to(device) * 2 - 1 if valid else -torch.ones_like(mi["images"][v])

@@ -236,8 +236,8 @@ def check_work(presets: list[str], ratios: list[float], seeds: int, grid: tuple[
     work = len(presets) * len(ratios) * seeds * cells
     if work > MAX_WORK:
         raise CLIError(
-            f"{len(presets)} preset(s) x {len(ratios)} ratio(s) x --seeds {seeds} x {cells} grid cells = {work} "
-            f"token-samples; at most {MAX_WORK}: use fewer presets, ratios or seeds, or a smaller grid"
+            f"{len(presets)} preset(s) x {len(ratios)} ratio(s) x --seeds {seeds} x {cells} grid cells = "
+            f"{work} token-samples; at most {MAX_WORK}: use fewer presets, ratios or seeds, or a smaller grid"
         )
 
 

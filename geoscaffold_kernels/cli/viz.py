@@ -84,11 +84,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=bounded_int(2, MAX_CELL),
         default=22,
         metavar="N",
-        help=f"pixels per patch in the picture (default 22, at least 2, at most {MAX_CELL}; the whole picture: at most "
-        f"{MAX_PICTURE_PIXELS} pixels)",
+        help=f"pixels per patch in the picture (default 22, at least 2, at most {MAX_CELL}; the whole "
+        f"picture: at most {MAX_PICTURE_PIXELS} pixels)",
     )
     p.add_argument("--no-regions", action="store_true", help="do not draw the region bands")
-    p.add_argument("--device", type=device_arg, default="auto", help="device for --policy (auto, cpu, cuda, cuda:N)")
+    p.add_argument(
+        "--device", type=device_arg, default="auto", help="device for --policy (auto, cpu, cuda, cuda:N)"
+    )
     p.add_argument(
         "--dtype", default="auto", choices=("auto", "float32", "bfloat16"), help="dtype for --policy"
     )
