@@ -38,6 +38,10 @@ from geoscaffold_kernels.cli import main
         (["demo", "--warmup", "-1"], ["--warmup", "at least 0"]),
         (["demo", "--layer", "0"], ["--layer", "at least 1"]),
         (["demo", "--prompt-tokens", "0"], ["--prompt-tokens", "at least 1"]),
+        (
+            ["demo", "--methods", "all", "--ratios", "0.5:0.9:0.1", "--repeats", "3", "--warmup", "1"],
+            ["policy 256 times", "at most 200"],
+        ),
     ],
     ids=lambda x: "-".join(x)[:40] if isinstance(x, list) else None,
 )
@@ -61,7 +65,7 @@ def test_impossible_values_give_one_line(capsys, tmp_path, argv, needles):
             ],
         ),
         ("viz", ["at most 64", "at most 40000000", "at most 16"]),
-        ("demo", ["at most 100", "at most 20", "not clamped", "2147483647"]),
+        ("demo", ["at most 100", "at most 20", "not clamped", "2147483647", "at most 200 policy runs"]),
     ],
 )
 def test_help_states_the_bounds(capsys, cmd, needles):

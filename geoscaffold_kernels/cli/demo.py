@@ -49,6 +49,7 @@ MAX_REPEATS = 100
 MAX_WARMUP = 20
 MAX_LAYER = 1000
 MAX_PROMPT_TOKENS = 100_000
+MAX_POLICY_RUNS = 200  # the default: 7 configurations x 14 runs + 1 on a GPU, x 5 + 1 on a CPU
 STAGE_LABELS = {"image_encode": "image enc", "prefill": "prefill", "denoise": "denoise", "total": "total"}
 
 
@@ -72,7 +73,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=ratios_arg,
         default=[0.8, 0.875, 0.9],
         metavar="R[,R..]",
-        help="pruning ratios (default 0.8,0.875,0.9)",
+        help="pruning ratios (default 0.8,0.875,0.9; with --methods, --repeats and --warmup at most "
+        f"{MAX_POLICY_RUNS} policy runs in all)",
     )
     p.add_argument(
         "--methods",
@@ -249,11 +251,22 @@ def _anchor_map(attention, query_mask, views: int, T: int) -> list[list[float]]:
 # -------------------------------------------------------------------------------------------------- run
 
 
-def run(args: argparse.Namespace) -> int:
-    from geoscaffold_kernels.cli._policy import integration
+def check_policy_runs(pruned_configs: int, *, repeats: int, warmup: int) -> None:
+    """Raise if the demo would run the policy more than ``MAX_POLICY_RUNS`` times: every configuration
+    (unpruned + pruned) once for its actions and once per warm-up and timed round, plus one unpruned rerun."""
+    runs = (pruned_configs + 1) * (1 + warmup + repeats) + 1
+    if runs > MAX_POLICY_RUNS:
+        raise CLIError(
+            f"{pruned_configs} pruned configuration(s) (methods x ratios) with --warmup {warmup} and "
+            f"--repeats {repeats} would run the policy {runs} times; at most {MAX_POLICY_RUNS}: use fewer "
+            "methods, ratios or rounds"
+        )
 
-    integ = integration()
+
+def run(args: argparse.Namespace) -> int:
     import torch
+
+    from geoscaffold_kernels.cli._policy import integration
 
     methods = args.methods or ["geoscaffold", "fastv"]
     device = resolve_device(args.device)
@@ -261,6 +274,8 @@ def run(args: argparse.Namespace) -> int:
     gpu = device.startswith("cuda")
     repeats = args.repeats if args.repeats is not None else (10 if gpu else 3)
     warmup = args.warmup if args.warmup is not None else (3 if gpu else 1)
+    check_policy_runs(len(methods) * len(args.ratios), repeats=repeats, warmup=warmup)
+    integ = integration()
     out = out_dir(args.out)
     torch.manual_seed(args.seed)
 
