@@ -31,7 +31,8 @@ def head_average(attn: torch.Tensor, num_views: int) -> torch.Tensor:
     a = attn.to(dtype)
     if a.dim() == 4:
         scale = head_scale(a.shape[1])
-        a = torch.mul(a, scale).sum(1) / (a.shape[1] * scale)
+        scaled = a.mul_(scale) if a is not attn else a * scale  # in place on the cast's own copy
+        a = scaled.sum(1) / (a.shape[1] * scale)
     a = torch.where(torch.isfinite(a), a, torch.zeros((), dtype=dtype, device=a.device))
     B, Tq, VT = a.shape
     return a.reshape(B, Tq, num_views, VT // num_views).permute(0, 2, 1, 3)
