@@ -1,8 +1,9 @@
 """Argument checks of the public API: every bad argument gets an error that names it.
 
 All checks here read shapes, dtypes and Python values only (no host sync), so they also run inside
-``torch.compile`` graphs and during CUDA-graph capture. The one data check (non-finite attention) is
-``check_finite_attention`` and is skipped where a sync is impossible.
+``torch.compile`` graphs and during CUDA-graph capture; ``check_op_args`` runs them for the custom op and
+its fake. The one data check (non-finite or too large attention) is ``check_finite_attention`` and is
+skipped where a sync is impossible (``sync_checks_allowed``).
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ def check_attn_dtype(attn: torch.Tensor) -> None:
 
 
 def check_tokens_per_view(h: int, w: int) -> int:
-    """``T = h * w``, at most ``MAX_TOKENS_PER_VIEW`` (the bound under which float32 sums stay exact-safe)."""
+    """``T = h * w``, at most ``MAX_TOKENS_PER_VIEW`` (the bound under which float32 sums cannot overflow)."""
     T = h * w
     if T > MAX_TOKENS_PER_VIEW:
         raise ValueError(f"grid {h}x{w} has {T} tokens per view; at most {MAX_TOKENS_PER_VIEW} are supported")
