@@ -135,6 +135,13 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _split_args(option: str, text: str) -> list[str]:
+    try:
+        return shlex.split(text)
+    except ValueError as e:  # an unbalanced quote
+        raise ResultsError(f"{option} {text!r}: {e}") from None
+
+
 def _run_benchmarks(args: argparse.Namespace, root: Path, results: Path) -> None:
     import torch
 
@@ -145,11 +152,11 @@ def _run_benchmarks(args: argparse.Namespace, root: Path, results: Path) -> None
     for name in names:
         if not (root / SCRIPTS[name]).is_file():
             raise ResultsError(f"{root / SCRIPTS[name]} not found (pass --root: a checkout of the repository)")
+    extras = {name: _split_args(f"--{name}-args", getattr(args, f"{name}_args") or "") for name in names}
     results.mkdir(parents=True, exist_ok=True)
     for name in names:
-        extra = shlex.split(getattr(args, f"{name}_args") or "")
         cmd = [sys.executable, str(root / SCRIPTS[name]), "--out", str(results),
-               *(["--quick"] if args.quick else []), *extra]
+               *(["--quick"] if args.quick else []), *extras[name]]
         print(f"$ {shlex.join(cmd)}", flush=True)
         rc = subprocess.call(cmd, cwd=root)
         if rc != 0:

@@ -16,6 +16,7 @@ from .kernels.select_kernel import geoscaffold_select_kernel
 from .launch_config import LaunchConfig, current_config
 from .layout import kernel_table_on, query_keep_table_on
 from .presets import PRESETS, Preset, Scores, Within
+from .torch_path import head_scale
 
 # Elements of the [BLOCK_M, REGION_CHUNK] region-sum tile: small on purpose (register pressure, see the kernel);
 # 4096 sums 16 regions of a 16x16 grid in one tile.
@@ -171,7 +172,7 @@ def select_triton(
     geoscaffold_select_kernel[(B * V, S)](
         attn, *strides, mask, *mask_strides,
         tables, qkeep, nu, chosen, rows, part, scores, ranks, budgets, counters, out,
-        H, Tq, T, V, keep, M, S, qc,
+        H, Tq, T, V, keep, M, S, qc, head_scale(H),
         **constexprs,
     )
     return out

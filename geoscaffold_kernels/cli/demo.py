@@ -26,9 +26,12 @@ from pathlib import Path
 from typing import Any
 
 from geoscaffold_kernels.cli._common import (
+    MAX_SEED,
     CLIError,
     add_paper_ratios_argument,
+    bounded_int,
     checkpoint_dir,
+    device_arg,
     existing_file,
     format_table,
     out_dir,
@@ -40,6 +43,13 @@ from geoscaffold_kernels.cli._common import (
 from geoscaffold_kernels.provenance import card_name, provenance, versions
 
 STAGES = ("image_encode", "prefill", "denoise", "total")
+# Bounds, so that no argument makes the demo run for hours: timed and untimed rounds (each runs every
+# configuration once), the anchor layer and the prompt length (both also checked against the model).
+MAX_REPEATS = 100
+MAX_WARMUP = 20
+MAX_LAYER = 1000
+MAX_PROMPT_TOKENS = 100_000
+MAX_POLICY_RUNS = 200  # the default: 7 configurations x 14 runs + 1 on a GPU, x 5 + 1 on a CPU
 STAGE_LABELS = {"image_encode": "image enc", "prefill": "prefill", "denoise": "denoise", "total": "total"}
 
 
@@ -58,7 +68,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="CHECKPOINT",
         help="local pi0 / pi0.5 checkpoint folder to load instead of random weights",
     )
-    add_paper_ratios_argument(p)
+    add_paper_ratios_argument(p, extra=f"; with --methods, --repeats and --warmup at most {MAX_POLICY_RUNS} "
+                                 "policy runs in all")
     p.add_argument(
         "--methods",
         type=presets_arg,
@@ -67,7 +78,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="presets to compare (default geoscaffold,fastv)",
     )
     p.add_argument(
-        "--layer", type=int, default=2, metavar="N", help="anchor layer K: layers >= K run pruned (default 2)"
+        "--layer",
+        type=bounded_int(1, MAX_LAYER),
+        default=2,
+        metavar="N",
+        help="anchor layer K: layers >= K run pruned (default 2; below the model's decoder layers)",
     )
     p.add_argument(
         "--image",
@@ -84,22 +99,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--prompt-tokens",
-        type=int,
+        type=bounded_int(1, MAX_PROMPT_TOKENS),
         default=60,
         metavar="N",
-        help="valid prompt tokens of a random-weight model (default 60 of its 200 slots)",
+        help="valid prompt tokens of a random-weight model (default 60; at most its prompt slots, 200 for "
+        "pi0.5; more is an error, not clamped)",
     )
     p.add_argument(
         "--repeats",
-        type=int,
+        type=bounded_int(1, MAX_REPEATS),
         default=None,
         metavar="N",
-        help="timed runs per configuration (default 10 GPU, 3 CPU)",
+        help=f"timed runs per configuration (default 10 GPU, 3 CPU; at most {MAX_REPEATS})",
     )
     p.add_argument(
-        "--warmup", type=int, default=None, metavar="N", help="untimed runs first (default 3 GPU, 1 CPU)"
+        "--warmup",
+        type=bounded_int(0, MAX_WARMUP),
+        default=None,
+        metavar="N",
+        help=f"untimed runs first (default 3 GPU, 1 CPU; at most {MAX_WARMUP})",
     )
-    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N (default auto)")
+    p.add_argument(
+        "--device", type=device_arg, default="auto", help="auto, cpu, cuda or cuda:N (default auto)"
+    )
     p.add_argument(
         "--dtype",
         choices=("auto", "float32", "bfloat16"),
@@ -110,7 +132,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--attn", choices=("eager", "sdpa"), default="eager", help="attention implementation (default eager)"
     )
     p.add_argument(
-        "--seed", type=int, default=0, metavar="N", help="seed of the weights, the observation and the noise"
+        "--seed",
+        type=bounded_int(0, MAX_SEED),
+        default=0,
+        metavar="N",
+        help=f"seed of the weights, the observation and the noise (0 .. {MAX_SEED})",
     )
     p.add_argument("--out", default="geoscaffold-out", help="output folder (default ./geoscaffold-out)")
 
@@ -200,7 +226,7 @@ def _camera_images(paths: list[Path] | None, num: int, size: tuple[int, int], se
         try:
             with Image.open(p) as im:
                 pils.append(im.convert("RGB"))
-        except (UnidentifiedImageError, OSError):
+        except (UnidentifiedImageError, OSError, Image.DecompressionBombError):
             raise CLIError(f"cannot read {p} as an image") from None
     return images_to_tensors(pils, size)
 
@@ -219,24 +245,31 @@ def _anchor_map(attention, query_mask, views: int, T: int) -> list[list[float]]:
 # -------------------------------------------------------------------------------------------------- run
 
 
-def run(args: argparse.Namespace) -> int:
-    from geoscaffold_kernels.cli._policy import integration
+def check_policy_runs(pruned_configs: int, *, repeats: int, warmup: int) -> None:
+    """Raise if the demo would run the policy more than ``MAX_POLICY_RUNS`` times: every configuration
+    (unpruned + pruned) once for its actions and once per warm-up and timed round, plus one unpruned rerun."""
+    runs = (pruned_configs + 1) * (1 + warmup + repeats) + 1
+    if runs > MAX_POLICY_RUNS:
+        raise CLIError(
+            f"{pruned_configs} pruned configuration(s) (methods x ratios) with --warmup {warmup} and "
+            f"--repeats {repeats} would run the policy {runs} times; at most {MAX_POLICY_RUNS}: use fewer "
+            "methods, ratios or rounds"
+        )
 
-    integ = integration()
+
+def run(args: argparse.Namespace) -> int:
     import torch
 
+    from geoscaffold_kernels.cli._policy import integration
+
     methods = args.methods or ["geoscaffold", "fastv"]
-    if args.layer < 1:
-        raise CLIError("--layer must be at least 1 (layer K-1's attention chooses the tokens)")
-    if args.prompt_tokens < 1:
-        raise CLIError("--prompt-tokens must be at least 1")
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
     gpu = device.startswith("cuda")
     repeats = args.repeats if args.repeats is not None else (10 if gpu else 3)
     warmup = args.warmup if args.warmup is not None else (3 if gpu else 1)
-    if repeats < 1 or warmup < 0:
-        raise CLIError("--repeats must be >= 1 and --warmup >= 0")
+    check_policy_runs(len(methods) * len(args.ratios), repeats=repeats, warmup=warmup)
+    integ = integration()
     out = out_dir(args.out)
     torch.manual_seed(args.seed)
 
@@ -317,8 +350,11 @@ def _observation(args: argparse.Namespace, policy, integ, *, size: str, device: 
     cams = _camera_images(args.image, n_cams, tuple(cfg.image_resolution), args.seed)
     if args.policy is not None:
         return cams, policy_inputs(policy, cams, task=args.task, path=args.policy, size=size, seed=args.seed)
-    prompt = min(args.prompt_tokens, cfg.tokenizer_max_length)
-    mi = integ.inputs.make_batch(policy, 1, prompt_lengths=[prompt], seed=args.seed)["model_inputs"]
+    slots = cfg.tokenizer_max_length
+    if args.prompt_tokens > slots:  # an error, not a silent clamp
+        raise CLIError(f"--prompt-tokens {args.prompt_tokens} exceeds the model's {slots} prompt slots")
+    batch = integ.inputs.make_batch(policy, 1, prompt_lengths=[args.prompt_tokens], seed=args.seed)
+    mi = batch["model_inputs"]
     for v in range(n_cams):  # the given images, then masked slots (pixels -1, as lerobot fills them)
         valid = v < len(cams)
         mi["images"][v] = cams[v].to(device) * 2 - 1 if valid else -torch.ones_like(mi["images"][v])
