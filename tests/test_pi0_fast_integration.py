@@ -155,3 +155,13 @@ def test_bad_policy_and_wrong_camera_count(model):
     batch["images"], batch["img_masks"] = batch["images"][:1], batch["img_masks"][:1]
     with enable_pruning_fast(model, keep=4), pytest.raises(ValueError, match="image tokens"):
         sample(model, PATHS[0], batch)
+
+
+def test_enable_pruning_routes_pi0_fast_to_its_handle(model):
+    """One call for every lerobot policy: ``enable_pruning`` on a pi0-FAST model gives the pi0-FAST handle."""
+    from geoscaffold_kernels.integrations.lerobot import enable_pruning
+
+    with enable_pruning(model, ratio=0.8) as handle:
+        assert isinstance(handle, Pi0FastPruningHandle)
+    with pytest.raises(ValueError, match="drop_padding"):
+        enable_pruning(model, ratio=0.8, drop_padding=True)

@@ -296,7 +296,10 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
     lerobot's ``compile_model=True`` (every ``compile_mode``) and in CUDA graphs (``capture_sample_actions``).
 
     Args:
-        policy: a ``PI05Policy`` / ``PI0Policy`` or their inner ``PI05Pytorch`` / ``PI0Pytorch``.
+        policy: a ``PI05Policy`` / ``PI0Policy`` or their inner ``PI05Pytorch`` / ``PI0Pytorch``. A pi0-FAST
+            ``PI0FastPolicy`` / ``PI0FastPytorch`` is handed to ``enable_pruning_fast`` (prefill and every decode
+            step over the pruned cache; ``drop_padding``, ``drop_plan``, ``attn_implementation`` and
+            ``length_multiple`` are not supported there).
         ratio: pruning ratio R in [0, 1); ``keep = keep_count(T, R)`` tokens per view (R = 0 keeps all).
         keep: tokens kept per view, 1 <= keep <= T (give exactly one of ``ratio`` / ``keep``).
         layer: anchor layer K, 1 <= K < number of backbone decoder layers.
@@ -328,6 +331,18 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
         RuntimeError: pruning is already enabled on this model, or the lerobot version is unsupported.
     """
     _check_lerobot_version()
+    inner = policy.model if hasattr(policy, "model") and not hasattr(policy, "paligemma_with_expert") else policy
+    if hasattr(inner, "sample_actions_fast"):  # pi0-FAST: its own handle, same one-line call
+        unsupported = {name: value for name, value, default in (
+            ("drop_padding", drop_padding, False), ("drop_plan", drop_plan, None),
+            ("attn_implementation", attn_implementation, None), ("length_multiple", length_multiple, LENGTH_MULTIPLE))
+            if value != default}
+        if unsupported:
+            raise ValueError(f"pi0-FAST pruning does not take {', '.join(unsupported)}")
+        from .pi0_fast import enable_pruning_fast
+
+        return enable_pruning_fast(policy, ratio=ratio, keep=keep, layer=layer, method=method,  # type: ignore[return-value]
+                                   regions=regions, rho=rho, record=record, generator=generator)
     load_dependencies()
     model = resolve_model(policy)
     current = model.__dict__.get(_FLAG)
