@@ -333,16 +333,16 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
     _check_lerobot_version()
     inner = policy.model if hasattr(policy, "model") and not hasattr(policy, "paligemma_with_expert") else policy
     if hasattr(inner, "sample_actions_fast"):  # pi0-FAST: its own handle, same one-line call
-        unsupported = {name: value for name, value, default in (
-            ("drop_padding", drop_padding, False), ("drop_plan", drop_plan, None),
-            ("attn_implementation", attn_implementation, None), ("length_multiple", length_multiple, LENGTH_MULTIPLE))
-            if value != default}
+        defaults = (("drop_padding", drop_padding, False), ("drop_plan", drop_plan, None),
+                    ("attn_implementation", attn_implementation, None),
+                    ("length_multiple", length_multiple, LENGTH_MULTIPLE))
+        unsupported = [name for name, value, default in defaults if value != default]
         if unsupported:
             raise ValueError(f"pi0-FAST pruning does not take {', '.join(unsupported)}")
         from .pi0_fast import enable_pruning_fast
 
-        return enable_pruning_fast(policy, ratio=ratio, keep=keep, layer=layer, method=method,  # type: ignore[return-value]
-                                   regions=regions, rho=rho, record=record, generator=generator)
+        return enable_pruning_fast(policy, ratio=ratio, keep=keep, layer=layer,  # type: ignore[return-value]
+                                   method=method, regions=regions, rho=rho, record=record, generator=generator)
     load_dependencies()
     model = resolve_model(policy)
     current = model.__dict__.get(_FLAG)
