@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 import traceback
@@ -38,7 +37,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_policy import _slug  # noqa: E402  (the same file-name slug as the policy table)
+from bench_policy import _slug
 
 SHAPES = {  # name -> (camera slots, masked slots, valid prompt length, padded prompt length)
     "slots3_text200": (3, (2,), 60, 200),
@@ -83,7 +82,7 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
 
 def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_steps: int, device: torch.device,
              iters: int) -> tuple[dict[str, Any], torch.Tensor]:
-    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
     from geoscaffold_kernels.lerobot_tools.timing import time_stages
 
     model = policy.model
@@ -148,10 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="skip rows already in the results file")
     args = parser.parse_args(argv)
 
+    from geoscaffold_kernels.launch_config import current_config
     from geoscaffold_kernels.lerobot_tools.build import build_pi05
     from geoscaffold_kernels.lerobot_tools.inputs import make_batch
-
-    from geoscaffold_kernels.launch_config import current_config
     from geoscaffold_kernels.provenance import provenance
 
     device = torch.device(args.device)

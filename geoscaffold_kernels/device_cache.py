@@ -90,7 +90,7 @@ def outside_graph_pools(make: Callable[[], Any], device: torch.device) -> Any:
                 value = make()
                 torch.cuda.current_stream(device).synchronize()  # ready before any other stream reads it
             result["value"] = value
-        except BaseException as error:  # re-raised on the caller's thread
+        except BaseException as error:  # noqa: BLE001 - re-raised on the caller's thread
             result["error"] = error
 
     worker = threading.Thread(target=build, name="geoscaffold-device-table", daemon=True)

@@ -13,9 +13,9 @@ import torch
 
 pytest.importorskip("lerobot")
 
-from lerobot_fixtures import CAMERAS, MASKED, NUM_STEPS, batch_for, tiny_policy  # noqa: E402
+from lerobot_fixtures import CAMERAS, MASKED, NUM_STEPS, batch_for, tiny_policy
 
-from geoscaffold_kernels.integrations.lerobot import (  # noqa: E402
+from geoscaffold_kernels.integrations.lerobot import (
     DropPlan,
     WholeCallGraph,
     capture_sample_actions,

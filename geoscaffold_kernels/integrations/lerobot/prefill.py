@@ -26,7 +26,15 @@ from torch import Tensor
 
 from .config import PruningConfig
 from .padding import text_columns
-from .tensors import attn_implementation, final_norm, gather_mask, gather_tokens, input_dtype, mask_for, valid_tokens
+from .tensors import (
+    attn_implementation,
+    final_norm,
+    gather_mask,
+    gather_tokens,
+    input_dtype,
+    mask_for,
+    valid_tokens,
+)
 
 # Resolved once by load_dependencies() outside any traced region: an import statement inside a function
 # that torch.compile traces is a graph break (transformers' modules are lazy proxies dynamo refuses).

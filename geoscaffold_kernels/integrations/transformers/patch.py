@@ -28,8 +28,8 @@ from torch import Tensor
 
 from geoscaffold_kernels.api import select
 
-from .anchor import ForwardState, PruningConfig, anchor_scores, kept_columns
 from ..gather import gather_tokens
+from .anchor import ForwardState, PruningConfig, anchor_scores, kept_columns
 
 _MISSING = object()
 _FLAG = "_geoscaffold_transformers_pruning"
