@@ -63,10 +63,23 @@ class _HostConstants(TorchDispatchMode):
         self.constants: list[tuple[Tensor, Tensor]] = []
         self.serving = False
         self._next = 0
+        self._lift_cpu_only: list[bool] = []
 
     def serve(self) -> Self:
         self.serving, self._next = True, 0
         return self
+
+    # ``torch.tensor(data, device=cuda)`` makes its host-to-device copy with the Python dispatch key excluded,
+    # so no mode sees it, unless "only lift CPU tensors" is on (as FakeTensorMode does): then the tensor is
+    # built on the host and moved by a ``_to_copy`` that this mode can record and serve.
+    def __enter__(self) -> Self:
+        self._lift_cpu_only.append(torch._C._only_lift_cpu_tensors())
+        torch._C._set_only_lift_cpu_tensors(True)
+        return super().__enter__()
+
+    def __exit__(self, *exc: object) -> None:
+        super().__exit__(*exc)
+        torch._C._set_only_lift_cpu_tensors(self._lift_cpu_only.pop())
 
     def __torch_dispatch__(self, func: Any, types: Any, args: tuple = (), kwargs: dict | None = None) -> Any:
         kwargs = kwargs or {}
@@ -79,7 +92,7 @@ class _HostConstants(TorchDispatchMode):
                 raise RuntimeError("a host-to-device copy during capture that the warm-up did not make")
             source, out = self.constants[self._next]
             self._next += 1
-            if source.shape != args[0].shape or source.dtype != args[0].dtype or not torch.equal(source, args[0]):
+            if source.shape != args[0].shape or source.dtype != args[0].dtype or not _same_values(source, args[0]):
                 raise RuntimeError("a host-to-device copy during capture differs from the warm-up's: "
                                    "the call depends on host data, so it cannot be replayed")
             return out
@@ -105,6 +118,13 @@ def record_graph(fn: Callable[[], Any], device: torch.device | str, *, pool: Any
             output = fn()
     torch.cuda.current_stream(device).wait_stream(stream)
     return graph, output, warm, constants
+
+
+def _same_values(recorded: Tensor, now: Tensor) -> bool:
+    from torch._subclasses.fake_tensor import is_fake
+
+    # Fake tensors (the CPU test of a capture, tests/test_whole_call_graph.py) hold no values to compare.
+    return is_fake(recorded) or is_fake(now) or torch.equal(recorded, now)
 
 
 def _host_to_device(source: Any, device: Any) -> bool:

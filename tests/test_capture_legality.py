@@ -1,0 +1,137 @@
+"""What a CUDA-graph capture of the whole ``sample_actions`` cannot contain, checked on CPU.
+
+A capture fails (or, worse, bakes in stale host data) on a device-to-host copy or scalar read (``.item()``,
+``.cpu()``, ``nonzero``) and on a host-to-device copy that is not served from the warm-up. The real capture
+needs a GPU (tests/test_gpu_fast_path.py); here the tiny pi0.5 runs with *fake* CUDA tensors
+(``FakeTensorMode``: shapes and devices, no data, no GPU), through the same warm-up / serve sequence as
+``graphs.record_graph``, under a mode that records every operation a capture forbids.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import torch
+from torch._subclasses.fake_tensor import FakeTensorMode
+from torch.utils._python_dispatch import TorchDispatchMode
+
+pytest.importorskip("lerobot")
+
+from lerobot_fixtures import NUM_STEPS, batch_for, tiny_policy
+
+from geoscaffold_kernels.integrations.lerobot import DropPlan, enable_pruning
+from geoscaffold_kernels.integrations.lerobot.graphs import _HostConstants
+from geoscaffold_kernels.integrations.lerobot.padding import plan_for_batch
+
+_SCALAR_READS = {torch.ops.aten._local_scalar_dense.default, torch.ops.aten.nonzero.default,
+                 torch.ops.aten.equal.default}
+
+
+class _ForbiddenInCapture(TorchDispatchMode):
+    """Records device-to-host copies and scalar reads of device tensors (both sync the host)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[str] = []
+
+    def __torch_dispatch__(self, func: Any, types: Any, args: tuple = (), kwargs: dict | None = None) -> Any:
+        kwargs = kwargs or {}
+        on_device = [a for a in args if isinstance(a, torch.Tensor) and a.device.type != "cpu"]
+        if func in _SCALAR_READS and on_device:
+            self.seen.append(str(func))
+        elif (func is torch.ops.aten._to_copy.default and on_device
+              and torch.device(kwargs.get("device") or args[0].device).type == "cpu"):
+            self.seen.append("device-to-host copy")
+        return func(*args, **kwargs)
+
+
+@contextlib.contextmanager
+def _fake_cuda() -> Iterator[None]:
+    """Fake CUDA tensors, with ``torch.tensor(..., device=cuda)`` behaving as on a GPU machine: without a GPU,
+    FakeTensorMode builds such tensors on the host and moves them where every mode sees the move; with one,
+    the move is hidden from modes (which is what ``_HostConstants`` must undo)."""
+    with FakeTensorMode(allow_non_fake_inputs=True):
+        lift_cpu_only = torch._C._only_lift_cpu_tensors()
+        torch._C._set_only_lift_cpu_tensors(False)
+        try:
+            yield
+        finally:
+            torch._C._set_only_lift_cpu_tensors(lift_cpu_only)
+
+
+def _to(value: Any, device: str) -> Any:
+    if isinstance(value, torch.Tensor):
+        return value.to(device)
+    if isinstance(value, list):
+        return [_to(item, device) for item in value]
+    return value
+
+
+def _capture_on_fake_cuda(policy: Any, inputs: dict[str, Any]) -> tuple[_HostConstants, list[str], Any, Any]:
+    """``record_graph``'s sequence (warm-up recording constants, then the "capture" serving them) with
+    fake CUDA tensors; returns the constants, what the capture did that a real one could not, and both outputs."""
+    constants = _HostConstants()
+    forbidden = _ForbiddenInCapture()
+    with _fake_cuda():
+        policy.model.to("cuda")
+        inputs = {name: _to(value, "cuda") for name, value in inputs.items()}
+        with constants:
+            warm = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        with constants.serve(), forbidden:
+            captured = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+    return constants, forbidden.seen, warm, captured
+
+
+@pytest.mark.parametrize("pruning", ["unpruned", "geoscaffold", "fastv", "geoscaffold+drop_padding"])
+def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning: str) -> None:
+    policy = copy.deepcopy(tiny_policy())
+    batch = batch_for(policy)
+    handle = None
+    if pruning != "unpruned":
+        method, _, drop = pruning.partition("+")
+        plan: DropPlan | None = None
+        if drop:
+            inputs = batch["model_inputs"]
+            vision = policy.model.paligemma_with_expert.paligemma.config.vision_config
+            plan = plan_for_batch(inputs["img_masks"], inputs["masks"], (vision.image_size // vision.patch_size) ** 2)
+        handle = enable_pruning(policy, ratio=0.8, method=method, drop_padding=bool(drop), drop_plan=plan)
+    constants, forbidden, warm, captured = _capture_on_fake_cuda(policy, batch["model_inputs"])
+
+    assert forbidden == []
+    assert constants.constants, "lerobot builds its masks and time steps with torch.tensor(device=...)"
+    assert constants._next == len(constants.constants)  # the capture made every copy the warm-up made
+    assert captured.device.type == "cuda" and captured.shape == warm.shape
+    if handle is not None:  # the pruned path ran: the prefix the action expert reads is shorter
+        assert handle.last_lengths[-1] < handle.last_lengths[0]
+
+
+def test_host_constants_see_torch_tensor_on_a_device_and_refuse_other_values() -> None:
+    constants = _HostConstants()
+    before = torch._C._only_lift_cpu_tensors()
+    with _fake_cuda():
+        with constants:
+            recorded = torch.tensor([1.0, 2.0], device="cuda")
+        assert len(constants.constants) == 1
+        with constants.serve():
+            assert torch.tensor([1.0, 2.0], device="cuda") is recorded
+            with pytest.raises(RuntimeError, match="did not make"):
+                torch.tensor([1.0, 2.0], device="cuda")
+        with constants.serve(), pytest.raises(RuntimeError, match="differs"):
+            torch.tensor([1.0, 2.0, 3.0], device="cuda")
+        assert not torch._C._only_lift_cpu_tensors()  # restored on exit
+    assert torch._C._only_lift_cpu_tensors() == before
+
+
+def test_the_check_sees_a_host_sync() -> None:
+    forbidden = _ForbiddenInCapture()
+    with FakeTensorMode(allow_non_fake_inputs=True):
+        x = torch.ones(3, device="cuda")
+        with forbidden:
+            x.cpu()
+            with pytest.raises(Exception):  # noqa: B017 - fake tensors refuse the read after it is recorded
+                x.sum().item()
+    assert forbidden.seen == ["device-to-host copy", str(torch.ops.aten._local_scalar_dense.default)]
