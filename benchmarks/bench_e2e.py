@@ -20,8 +20,8 @@ eager call of the same method (the graph replays it exactly: 0 expected).
         --shapes slots3_text200 --methods unpruned,geoscaffold@0.8
     python benchmarks/bench_e2e.py --size tiny --device cpu --out /tmp/x --engines eager   # CPU smoke test
 
-Writes ``<out>/e2e_<card>.json`` after every row (``--resume`` skips rows already in it, so an interrupted run
-goes on where it stopped).
+Writes ``<out>/e2e_<card>.json`` after every row (``--resume`` skips rows already in it, failed ones excepted, so an
+interrupted run goes on where it stopped).
 """
 
 from __future__ import annotations
@@ -162,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict[str, Any]] = []
     if args.resume and path.exists():
         rows = [dict(zip(COLUMNS, r)) for r in json.loads(path.read_text())["rows"]]
+        rows = [r for r in rows if r.get("total_ms") != "FAILED"]  # a failed row is tried again
     done = {(r["shape"], r["batch"], r["engine"], r["method"], str(r["ratio"])) for r in rows}
     dtype = "bfloat16" if device.type == "cuda" else "float32"
     launch_config = current_config(device).as_dict() if device.type == "cuda" else None

@@ -73,6 +73,10 @@ gpu_tests() {  # the three test runs at once; rc is the first failure
   for log in graphs lerobot parity; do echo "-- $log"; tail -15 "$logs/tests_$log.log"; done
   return $rc
 }
+seed_e2e() {  # --resume goes on from the rows already in the repo (OUT is empty on every device call)
+  local file; for file in benchmarks/results/e2e_*.json; do
+    [[ -f "$file" && ! -f "$out/$(basename "$file")" ]] && cp "$file" "$out/"; done; return 0
+}
 run_step() {
   case $1 in
     tune) step tune 120 python benchmarks/tune_kernel.py --out "$out" --budget-s "${GEOSCAFFOLD_TUNE_S:-100}"
@@ -88,8 +92,8 @@ run_step() {
                --benchmark-json "$out/pytest_benchmark.json" ;;
     fastpath) step fastpath 420 python -m pytest -q -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
                 -k "${GEOSCAFFOLD_FASTPATH_K:-}" ;;
-    e2e) step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-} ;;
-    e2e_compile) step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
+    e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-} ;;
+    e2e_compile) seed_e2e; step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
                    --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
