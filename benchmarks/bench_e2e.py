@@ -20,8 +20,8 @@ eager call of the same method (the graph replays it exactly: 0 expected).
         --shapes slots3_text200 --methods unpruned,geoscaffold@0.8
     python benchmarks/bench_e2e.py --size tiny --device cpu --out /tmp/x --engines eager   # CPU smoke test
 
-Writes ``<out>/e2e_<card>.json`` after every row (``--resume`` skips rows already in it, failed ones excepted, so an
-interrupted run goes on where it stopped).
+Writes ``<out>/e2e_<card>.json`` after every row (``--resume`` skips the (engine, shape, batch) groups whose rows are all in
+it and reruns the others whole, so an interrupted run goes on where it stopped).
 """
 
 from __future__ import annotations
@@ -55,6 +55,11 @@ def _parse_method(name: str) -> tuple[str, float | None, bool]:
     body, _, extra = name.partition("+")
     method, _, ratio = body.partition("@")
     return method, float(ratio), extra == "drop_padding"
+
+
+def _row_key(method: str) -> tuple[str, str]:
+    name, ratio, drop = _parse_method(method)
+    return name + ("+drop_padding" if drop else ""), str(ratio if ratio else "-")
 
 
 def _median_ms(fn: Any, device: torch.device, iters: int, warmup: int = 1) -> float:
@@ -193,11 +198,15 @@ def main(argv: list[str] | None = None) -> int:
                                     max_length=max_length)["model_inputs"]
                 base: dict[str, Any] | None = None
                 base_actions = eager_actions = None
+                group = [(shape, batch, engine, *_row_key(m)) for m in args.methods.split(",")]
+                if all(key in done for key in group):
+                    continue
+                # A group (engine, shape, batch) runs whole in one process: its speedups and max_diff compare
+                # with the unpruned row of the same run.
+                rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != (shape, batch, engine)]
                 for method in args.methods.split(","):
                     name, ratio, drop = _parse_method(method)
                     label = name + ("+drop_padding" if drop else "")
-                    if (shape, batch, engine, label, str(ratio if ratio else "-")) in done:
-                        continue
                     print(f"-- {engine} {shape} B={batch} {method}", flush=True)
                     try:
                         row, actions = _run_row(policy, inputs, engine, method, args.steps, device, args.iters)
