@@ -13,7 +13,8 @@ Methods: unpruned, FastV and GeoScaffold at R = 0.8 / 0.875 / 0.9, GeoScaffold R
 ``drop_padding`` plan (dead camera slots skip the vision tower). Shapes: 3 camera slots (1 masked) + 200
 language tokens (60 valid), and 2 cameras + 48 tokens (40 valid); B = 1 and 8. ``max_diff`` is the largest
 action difference to the same engine's unpruned call (same noise); ``diff_vs_eager`` the difference to the
-eager call of the same method (the graph replays it exactly: 0 expected).
+eager call of the same method (the graph replays it exactly: 0 expected). ``cache_clone_ms`` (graph engine) is
+the part of ``denoise_ms`` that lerobot's per-step copy of the whole prefix KV cache takes (10 copies).
 
     python benchmarks/bench_e2e.py --out benchmarks/results                      # GPU, eager + graph
     python benchmarks/bench_e2e.py --out OUT --engines compile --compile-modes reduce-overhead --batches 1 \\
@@ -45,8 +46,8 @@ SHAPES = {  # name -> (camera slots, masked slots, valid prompt length, padded p
 }
 METHODS = ["unpruned", "fastv@0.8", "fastv@0.875", "fastv@0.9", "geoscaffold@0.8", "geoscaffold@0.875",
            "geoscaffold@0.9", "geoscaffold@0.8+drop_padding"]
-COLUMNS = ["shape", "batch", "engine", "method", "ratio", "encode_ms", "prefill_ms", "denoise_ms", "total_ms",
-           "total_speedup", "prefill_speedup", "capture_s", "compile_s", "max_diff", "diff_vs_eager"]
+COLUMNS = ["shape", "batch", "engine", "method", "ratio", "encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms",
+           "total_ms", "total_speedup", "prefill_speedup", "capture_s", "compile_s", "max_diff", "diff_vs_eager"]
 
 
 def _parse_method(name: str) -> tuple[str, float | None, bool]:
@@ -71,6 +72,8 @@ def _median_ms(fn: Any, device: torch.device, iters: int, warmup: int = 1) -> fl
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
                   iters: int) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise)."""
+    from lerobot.policies.common.vla_utils import clone_past_key_values
+
     from geoscaffold_kernels.integrations.lerobot.graphs import record_graph
     from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
@@ -78,10 +81,13 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
     encode, prefix, _, keep_a = record_graph(runner.encode, device)
     prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
     denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device)
+    # lerobot clones the whole prefix cache in every denoise step (clone_past_key_values): its share of denoise
+    clone, _, _, keep_d = record_graph(lambda: clone_past_key_values(cache), device)
     out = {"encode_ms": _median_ms(encode.replay, device, iters), "prefill_ms": _median_ms(prefill.replay, device,
                                                                                             max(iters, 20)),
-           "denoise_ms": _median_ms(denoise.replay, device, iters)}
-    del keep_a, keep_b, keep_c
+           "denoise_ms": _median_ms(denoise.replay, device, iters),
+           "cache_clone_ms": _median_ms(clone.replay, device, max(iters, 20)) * num_steps}
+    del keep_a, keep_b, keep_c, keep_d
     return out
 
 
@@ -226,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
                         row["total_speedup"] = round(base["total_ms"] / row["total_ms"], 3)
                         if "prefill_ms" in row and "prefill_ms" in base:
                             row["prefill_speedup"] = round(base["prefill_ms"] / row["prefill_ms"], 3)
-                    for key in ("encode_ms", "prefill_ms", "denoise_ms", "total_ms"):
+                    for key in ("encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms", "total_ms"):
                         if isinstance(row.get(key), float):
                             row[key] = round(row[key], 3)
                     rows.append(row)
