@@ -135,3 +135,26 @@ def test_the_check_sees_a_host_sync() -> None:
             with pytest.raises(Exception):  # noqa: B017 - fake tensors refuse the read after it is recorded
                 x.sum().item()
     assert forbidden.seen == ["device-to-host copy", str(torch.ops.aten._local_scalar_dense.default)]
+
+
+@pytest.mark.parametrize("method", ["geoscaffold", "fastv"])
+def test_the_pruned_transformers_forward_needs_no_host_sync(method: str) -> None:
+    """The OpenVLA-OFT path (one pass, SDPA, no mask): what tests/test_transformers_gpu.py captures on a GPU."""
+    pytest.importorskip("transformers")
+    from transformers_fixtures import GRID, VIEWS, VISUAL_START, tiny_decoder
+
+    from geoscaffold_kernels.integrations.transformers import enable_pruning as enable_decoder_pruning
+
+    model = tiny_decoder("llama", "sdpa")
+    forbidden = _ForbiddenInCapture()
+    with _fake_cuda(), torch.no_grad():
+        model.to("cuda")
+        embeds = torch.randn(2, 1 + VIEWS * GRID[0] * GRID[1] + 12, model.config.hidden_size, device="cuda")
+        with enable_decoder_pruning(model, visual_start=VISUAL_START, num_views=VIEWS, grid=GRID, keep=5,
+                                    method=method) as handle:
+            model(inputs_embeds=embeds, use_cache=False)  # warm-up
+            with forbidden:
+                logits = model(inputs_embeds=embeds, use_cache=False).logits
+            assert handle.last_indices.shape == (2, VIEWS * 5)
+    assert forbidden.seen == []
+    assert logits.device.type == "cuda" and logits.shape[:2] == embeds.shape[:2]
