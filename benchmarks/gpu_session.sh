@@ -25,6 +25,7 @@
 # GEOSCAFFOLD_SESSION_BUDGET: seconds the whole script may take (default 570, under the device tool's 600).
 # GEOSCAFFOLD_TUNE_S: seconds the tune step may sweep (default 100).
 # GEOSCAFFOLD_FASTPATH_K: pytest -k filter of the fastpath step (default: every test).
+# GEOSCAFFOLD_FASTPATH_S: seconds the fastpath step may take (default 420).
 # GEOSCAFFOLD_E2E_ARGS: extra arguments of the e2e step (e.g. "--batches 1").
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 set -uo pipefail
@@ -90,7 +91,7 @@ run_step() {
     breakdown) step breakdown 180 python benchmarks/prefill_breakdown.py ;;
     pybench) step pybench 90 python -m pytest -q -p no:cacheprovider benchmarks/test_bench_select.py --benchmark-enable \
                --benchmark-json "$out/pytest_benchmark.json" ;;
-    fastpath) step fastpath 420 python -m pytest -q -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
+    fastpath) step fastpath "${GEOSCAFFOLD_FASTPATH_S:-420}" python -m pytest -q -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
                 -k "${GEOSCAFFOLD_FASTPATH_K:-}" ;;
     e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-} ;;
     e2e_compile) seed_e2e; step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
