@@ -157,7 +157,13 @@ def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.
 
 
 def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.dtype) -> list[list]:
-    """lerobot pi0-FAST: ``sample_actions_fast_kv_cache`` (encode + prefill + greedy decode), pruned or not."""
+    """lerobot pi0-FAST: ``sample_actions_fast_kv_cache`` (encode + prefill + sampled decode), pruned or not.
+
+    Sampled (temperature 1), not greedy: lerobot's greedy decode stops once every sequence has emitted the
+    end-of-action token, and with random weights that happens after a token-dependent number of steps, so a
+    pruned and an unpruned call would time different step counts. Sampling always runs ``max_decoding_steps``
+    (lerobot's contract); softmax + multinomial cost the same for every method.
+    """
     from geoscaffold_kernels import keep_count
     from geoscaffold_kernels.lerobot_tools.build_pi0_fast import build_pi0_fast
     from geoscaffold_kernels.integrations.lerobot.pi0_fast import enable_pruning_fast
@@ -183,7 +189,7 @@ def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.
             try:
                 with torch.no_grad():
                     def decode(n: int, call: dict = call) -> Any:
-                        return model.sample_actions_fast_kv_cache(**call, max_decoding_steps=n)
+                        return model.sample_actions_fast_kv_cache(**call, max_decoding_steps=n, temperature=1.0)
 
                     first = measure(lambda: decode(1), device=device, warmup=1, iters=3 if args.smoke else 5)
                     total = measure(lambda: decode(steps), device=device, warmup=1, iters=2 if args.smoke else 3)
@@ -225,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     fast_rows: list[list] = []
     fast_title = (f"lerobot pi0-FAST ({'tiny' if args.smoke else 'full'}, {str(dtype).split('.')[-1]}, random weights), "
                   f"{FAST_CAMERAS} camera slots + {FAST_PROMPT}-token prompt ({FAST_VALID} valid) + BOS, "
-                  "sample_actions_fast_kv_cache, greedy. first_token = encode + prefill + 1 token; "
+                  "sample_actions_fast_kv_cache, sampled at temperature 1 (runs every step). first_token = encode + prefill + 1 token; "
                   "ms_per_decode_step = (total - first_token) / (steps - 1); anchor layer K = 2; eager")
     result = {"title": title, **header, "card": card, "columns": COLUMNS, "rows": rows,
               "tables": [{"title": title, "columns": COLUMNS, "rows": rows},
