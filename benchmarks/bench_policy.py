@@ -141,8 +141,8 @@ def bench_ideal(policy: Any, batch_size: int, args: argparse.Namespace, device: 
     from transformers.cache_utils import DynamicCache
 
     from geoscaffold_kernels import keep_count
-    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
     from geoscaffold_kernels.integrations.lerobot.config import LENGTH_MULTIPLE
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
     from geoscaffold_kernels.lerobot_tools.timing import StageRunner, measure
 
     model = policy.model

@@ -95,8 +95,8 @@ def first_keep(keep: int, length: int, device: torch.device) -> torch.Tensor:
 
 def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.device) -> list[list]:
     from geoscaffold_kernels import keep_count
-    from geoscaffold_kernels.lerobot_tools.timing import measure
     from geoscaffold_kernels.integrations.transformers import enable_pruning
+    from geoscaffold_kernels.lerobot_tools.timing import measure
 
     visual_start, prompt_start, length = oft_layout()
     gen = torch.Generator(device=device).manual_seed(batch)
@@ -165,8 +165,8 @@ def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.
     (lerobot's contract); softmax + multinomial cost the same for every method.
     """
     from geoscaffold_kernels import keep_count
-    from geoscaffold_kernels.lerobot_tools.build_pi0_fast import build_pi0_fast
     from geoscaffold_kernels.integrations.lerobot.pi0_fast import enable_pruning_fast
+    from geoscaffold_kernels.lerobot_tools.build_pi0_fast import build_pi0_fast
     from geoscaffold_kernels.lerobot_tools.timing import measure
 
     model = build_pi0_fast("tiny" if args.smoke else "full", dtype=str(dtype).split(".")[-1], device=str(device),

@@ -20,10 +20,10 @@ import sys
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 os.environ.pop("TRITON_INTERPRET", None)  # the compiler cannot take interpreter kernels
 
-from benchmarks.offline import compile_ptx, register_report  # noqa: E402
-from geoscaffold_kernels import keep_count, launch  # noqa: E402
-from geoscaffold_kernels.launch_config import config_for  # noqa: E402
-from geoscaffold_kernels.presets import PRESETS  # noqa: E402
+from benchmarks.offline import compile_ptx, register_report
+from geoscaffold_kernels import keep_count, launch
+from geoscaffold_kernels.launch_config import config_for
+from geoscaffold_kernels.presets import PRESETS
 
 SHAPES = [(1, 3, 200, (16, 16)), (64, 3, 200, (16, 16)), (64, 3, 200, (24, 24))]
 SETTINGS = [(w, t, u) for t in (8192, 4096, 2048) for u in (False, True) for w in (4, 8)]  # (warps, tile, unrolled heads)
@@ -46,8 +46,8 @@ def main() -> None:
                 S, qc, constexprs = launch._launch_plan(method, B, 8, Tq, T, V, M, True, args.sms, config)
                 constexprs = dict(constexprs)
                 num_warps = constexprs.pop("num_warps")
-                ints = dict(stride_b=8 * Tq * V * T, stride_h=Tq * V * T, stride_q=V * T, stride_mb=Tq,
-                            H=8, Tq=Tq, T=T, V=V, keep=keep_count(T, 0.8), M=M, S=S, QC=qc)
+                ints = {"stride_b": 8 * Tq * V * T, "stride_h": Tq * V * T, "stride_q": V * T, "stride_mb": Tq,
+                        "H": 8, "Tq": Tq, "T": T, "V": V, "keep": keep_count(T, 0.8), "M": M, "S": S, "QC": qc}
                 report = register_report(compile_ptx(
                     {**constexprs, "stride_t": 1, "stride_mq": 1}, arch=args.arch, num_warps=num_warps,
                     divisible_by_16={name for name, value in ints.items() if value % 16 == 0}))

@@ -61,7 +61,8 @@ def register_report(ptx: str) -> dict[str, int]:
         cubin = source.with_suffix(".o")
         done = subprocess.run([str(tools / "ptxas"), "-v", f"-arch={target}", str(source), "-o", str(cubin)],
                               capture_output=True, text=True, check=True)
-        sass = subprocess.run([str(tools / "cuobjdump"), "-sass", str(cubin)], capture_output=True, text=True)
+        sass = subprocess.run([str(tools / "cuobjdump"), "-sass", str(cubin)], capture_output=True, text=True,
+                              check=False)  # a missing cuobjdump only loses the SASS listing
     text = done.stdout + done.stderr
     registers = re.search(r"Used (\d+) registers", text)
     stores = re.search(r"(\d+) bytes spill stores", text)

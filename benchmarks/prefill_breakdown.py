@@ -99,7 +99,7 @@ def main() -> None:
         return pf.pruned_prefill(backbone, embs, mask, pos, pad, num_views=V, grid=(16, 16), config=cfg).hidden
 
     for method in ("fastv", "geoscaffold", "stride"):
-        timed(f"pruned_prefill {method}", lambda cfg=pf.PruningConfig(ratio=0.8, method=method): pruned(cfg))
+        timed(f"pruned_prefill {method}", lambda method=method: pruned(pf.PruningConfig(ratio=0.8, method=method)))
     timed("pruned_prefill geoscaffold, length_multiple=1 (no fillers)",
           lambda: pruned(pf.PruningConfig(ratio=0.8, method="geoscaffold", length_multiple=1)))
     # Same compute as the unpruned loop: what the pruning machinery costs at a fixed token count.

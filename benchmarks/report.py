@@ -25,7 +25,6 @@ import subprocess
 import sys
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
 
 from geoscaffold_kernels.markdown import render_table
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import functools
 import threading
 from collections.abc import Callable, Hashable
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol
 
 import torch
 
@@ -28,10 +28,7 @@ class _Movable(Protocol):
     def to(self, device): ...
 
 
-T = TypeVar("T", bound=_Movable)
-
-
-def device_copies(build: Callable[..., T]) -> Callable[..., T]:
+def device_copies[T: _Movable](build: Callable[..., T]) -> Callable[..., T]:
     """``build(*key)`` makes a host object with ``.to(device)`` (a tensor, a ``ViewLayout``); the result,
     called as ``f(*key, device)``, returns its copy on ``device``, cached. ``build`` itself is cached too."""
     host = functools.cache(build)

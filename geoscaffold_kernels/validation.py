@@ -8,6 +8,7 @@ skipped where a sync is impossible (``sync_checks_allowed``).
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import torch
@@ -183,7 +184,7 @@ def check_finite_attention(attn: torch.Tensor) -> None:
     """Raise on NaN/Inf in ``attn``, or on ``|attn| > MAX_ABS_ATTENTION`` (one host sync: one reduction
     gives both answers); callers skip it where syncs are impossible."""
     largest = float(attn.detach().abs().amax())  # amax propagates NaN
-    if largest != largest or largest == float("inf"):
+    if not math.isfinite(largest):
         raise ValueError(
             "attn contains NaN or Inf; pass check_finite=False to select anyway "
             "(non-finite entries then read as 0)"

@@ -34,7 +34,7 @@ if __name__ == "__main__":
             try:
                 ptx = compile_one(method, arch, variant)
                 results.append("ok" if f".target sm_{arch}" in ptx else f"{variant}: wrong target")
-            except Exception as exc:  # report every failing preset and variant, not just the first
+            except Exception as exc:  # noqa: BLE001  (report every failing preset and variant, not just the first)
                 lines = [line for line in str(exc).splitlines() if line.strip().strip("^")]
                 results.append(f"{variant}: {type(exc).__name__}: {lines[-1] if lines else ''}")
         report[method] = "ok" if all(r == "ok" for r in results) else "; ".join(r for r in results if r != "ok")

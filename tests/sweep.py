@@ -90,8 +90,8 @@ class Case:
 
     def select_kwargs(self) -> dict:
         """Keyword arguments shared by ``geoscaffold_kernels.select`` and ``reference.select``."""
-        return dict(keep=self.keep, grid=self.grid, num_views=self.V, method=self.method,
-                    regions=self.regions, rho=self.rho)
+        return {"keep": self.keep, "grid": self.grid, "num_views": self.V, "method": self.method,
+                "regions": self.regions, "rho": self.rho}
 
 
 def keep_values(grid: tuple[int, int], regions: tuple[int, int]) -> list[int]:
@@ -118,15 +118,15 @@ def _profile(i: int) -> dict:
     """Shape axes of the ``i``-th case: each axis cycles with its own (pairwise co-prime) period."""
     # periods: B 2, V 3, H 3 (offset by i // 3 so V and H do not lock together), Tq 3 (offset by i // 9),
     # masks 7, dtypes 5, rhos 11
-    return dict(
-        B=BATCHES[i % 2],
-        V=VIEWS[i % 3],
-        H=HEADS[(i + i // 3) % 3],
-        Tq=QUERIES[(i + i // 9 + 1) % 3],
-        mask=MASKS[i % len(MASKS)],
-        dtype=DTYPES[i % len(DTYPES)],
-        rho=RHOS[i % len(RHOS)],
-    )
+    return {
+        "B": BATCHES[i % 2],
+        "V": VIEWS[i % 3],
+        "H": HEADS[(i + i // 3) % 3],
+        "Tq": QUERIES[(i + i // 9 + 1) % 3],
+        "mask": MASKS[i % len(MASKS)],
+        "dtype": DTYPES[i % len(DTYPES)],
+        "rho": RHOS[i % len(RHOS)],
+    }
 
 
 def cases(methods: Iterable[str] = METHODS, budget: str = "ci") -> list[Case]:

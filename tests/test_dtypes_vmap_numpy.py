@@ -43,7 +43,7 @@ def test_meta_tensors_skip_the_finite_check() -> None:
 def test_vmap_maps_over_an_extra_batch_axis(method: str) -> None:
     stacked = torch.stack([_attn(), _attn().flip(-1), _attn().roll(3, -1)])  # [N=3, B=2, H, Tq, T]
     mask = torch.rand(2, 5, generator=torch.Generator().manual_seed(2)) < 0.7
-    run = lambda a: select(a, keep=6, grid=GRID, method=method, query_mask=mask, regions=(2, 3))  # noqa: E731
+    run = lambda a: select(a, keep=6, grid=GRID, method=method, query_mask=mask, regions=(2, 3))
     got = torch.vmap(run)(stacked)
     assert torch.equal(got, torch.stack([run(a) for a in stacked]))
     on_axis_1 = torch.vmap(run, in_dims=2)(stacked.movedim(0, 2))  # the mapped axis need not be first
@@ -76,11 +76,11 @@ def test_numpy_scalars_are_accepted_like_python_numbers() -> None:
 @pytest.mark.parametrize(
     "kwargs, name",
     [
-        (dict(rho="0.2"), "rho"),
-        (dict(rho=np.bool_(True)), "rho"),
-        (dict(keep=np.float32(6)), "keep"),
-        (dict(num_views=np.float64(1)), "num_views"),
-        (dict(num_views=True), "num_views"),
+        ({"rho": "0.2"}, "rho"),
+        ({"rho": np.bool_(True)}, "rho"),
+        ({"keep": np.float32(6)}, "keep"),
+        ({"num_views": np.float64(1)}, "num_views"),
+        ({"num_views": True}, "num_views"),
     ],
     ids=["rho-str", "rho-np-bool", "keep-np-float", "views-np-float", "views-bool"],
 )

@@ -16,7 +16,7 @@ def attn(B: int = 2, H: int = 3, Tq: int = 5, V: int = 1, dtype=torch.float32) -
 
 
 def ok(**overrides):
-    kwargs = dict(keep=6, grid=GRID)
+    kwargs = {"keep": 6, "grid": GRID}
     kwargs.update(overrides)
     return kwargs
 

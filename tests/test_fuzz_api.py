@@ -97,20 +97,20 @@ def select_calls(draw):
     def maybe(good, bad):  # mostly a well-formed value, so that valid calls are common too
         return draw(st.one_of(good, bad) if draw(st.integers(0, 5)) == 0 else good)
 
-    kwargs = dict(
-        keep=maybe(st.integers(1, h * w), _int_like(-1, h * w + 1)),
-        grid=maybe(st.just((h, w)), _pair(0, 6)),
-        num_views=maybe(st.just(V), _int_like(-1, 3)),
-        method=draw(st.sampled_from((*METHODS, "geo_scaffold"))),
-        regions=maybe(st.tuples(st.integers(1, min(h, 3)), st.integers(1, min(w, 3))), _pair(0, 6)),
-        rho=maybe(
+    kwargs = {
+        "keep": maybe(st.integers(1, h * w), _int_like(-1, h * w + 1)),
+        "grid": maybe(st.just((h, w)), _pair(0, 6)),
+        "num_views": maybe(st.just(V), _int_like(-1, 3)),
+        "method": draw(st.sampled_from((*METHODS, "geo_scaffold"))),
+        "regions": maybe(st.tuples(st.integers(1, min(h, 3)), st.integers(1, min(w, 3))), _pair(0, 6)),
+        "rho": maybe(
             st.floats(0.01, 1.0),
             st.one_of(st.floats(-0.5, 1.5), st.just(float("nan")), st.just(np.float32(0.3)), st.just("0.2")),
         ),
-        query_mask=query_mask,
-        check_finite=draw(st.booleans()),
-        backend=draw(st.sampled_from(["auto", "torch", "torch", "triton", "cuda"])),
-    )
+        "query_mask": query_mask,
+        "check_finite": draw(st.booleans()),
+        "backend": draw(st.sampled_from(["auto", "torch", "torch", "triton", "cuda"])),
+    }
     if draw(st.booleans()):
         kwargs["generator"] = draw(st.sampled_from([torch.Generator().manual_seed(1), 0]))
     return attn, kwargs

@@ -24,7 +24,7 @@ def _inputs(seed: int, B=2, H=8, Tq=50, V=3, T=256):
 
 @pytest.mark.parametrize("method", KERNEL_METHODS)
 def test_graph_capture_and_replay_with_new_inputs(method):
-    kw = dict(keep=51, grid=(16, 16), num_views=3, method=method)
+    kw = {"keep": 51, "grid": (16, 16), "num_views": 3, "method": method}
     static_attn, static_mask = _inputs(0)
     select(static_attn, query_mask=static_mask, **kw)  # warm up: compile, tables on device, counters
     stream = torch.cuda.Stream()
@@ -75,7 +75,7 @@ def test_compile_inductor_on_cuda():
 
 def test_nan_attention_inside_graph_gives_valid_indices():
     attn, mask = _inputs(9)
-    kw = dict(keep=51, grid=(16, 16), num_views=3)
+    kw = {"keep": 51, "grid": (16, 16), "num_views": 3}
     select(attn, query_mask=mask, **kw)
     graph = torch.cuda.CUDAGraph()
     stream = torch.cuda.Stream()

@@ -89,19 +89,19 @@ def problems(draw):
     nr = draw(st.integers(1, min(h, 4)))
     nc = draw(st.integers(1, min(w, 4)))
     T = h * w
-    return dict(
-        grid=(h, w), regions=(nr, nc), T=T,
-        V=draw(st.integers(1, 3)), B=draw(st.integers(1, 3)), Tq=draw(st.integers(1, 5)),
-        H=draw(st.sampled_from([0, 1, 3])),
-        keep=draw(st.one_of(st.integers(1, T),
+    return {
+        "grid": (h, w), "regions": (nr, nc), "T": T,
+        "V": draw(st.integers(1, 3)), "B": draw(st.integers(1, 3)), "Tq": draw(st.integers(1, 5)),
+        "H": draw(st.sampled_from([0, 1, 3])),
+        "keep": draw(st.one_of(st.integers(1, T),
                             st.sampled_from([1, T, min(T, nr * nc), max(1, nr * nc - 1)]))),
-        method=draw(st.sampled_from(METHODS)),
-        rho=draw(st.one_of(st.sampled_from([0.2, 1.0]), st.floats(0.01, 1.0))),
-        pattern=draw(st.sampled_from(PATTERNS)),
-        mask=draw(st.sampled_from(["none", "random", "empty"])),
-        dtype=draw(st.sampled_from([torch.float32, torch.float32, torch.bfloat16, torch.float16])),
-        seed=draw(st.integers(0, 2**31 - 1)),
-    )
+        "method": draw(st.sampled_from(METHODS)),
+        "rho": draw(st.one_of(st.sampled_from([0.2, 1.0]), st.floats(0.01, 1.0))),
+        "pattern": draw(st.sampled_from(PATTERNS)),
+        "mask": draw(st.sampled_from(["none", "random", "empty"])),
+        "dtype": draw(st.sampled_from([torch.float32, torch.float32, torch.bfloat16, torch.float16])),
+        "seed": draw(st.integers(0, 2**31 - 1)),
+    }
 
 
 def build(p: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -157,7 +157,7 @@ def test_garbage_attention_matches_oracle(pattern: str, method: str, grid, regio
     T = grid[0] * grid[1]
     attn = make_attention(pattern, (B, H, Tq, V * T), seed=11)
     mask = torch.tensor([[True, True, False, True, True], [False, True, True, True, False]])
-    kwargs = dict(keep=keep, grid=grid, num_views=V, method=method, regions=regions, query_mask=mask)
+    kwargs = {"keep": keep, "grid": grid, "num_views": V, "method": method, "regions": regions, "query_mask": mask}
     got = select(attn, check_finite=False, backend="torch", **kwargs)
     expected = reference.select(attn, **kwargs)
     assert torch.equal(got, expected), f"{got.tolist()} != {expected.tolist()}"
@@ -170,7 +170,7 @@ def test_one_hot_attention_matches_oracle() -> None:
     for seed in range(5):
         attn = make_attention("onehot", (2, 1, 6, V * 64), seed=seed)
         for method in [m for m in METHODS if m not in RANDOM_PRESETS]:
-            kwargs = dict(keep=20, grid=grid, num_views=V, method=method, regions=(4, 4), rho=0.5)
+            kwargs = {"keep": 20, "grid": grid, "num_views": V, "method": method, "regions": (4, 4), "rho": 0.5}
             got = select(attn, backend="torch", **kwargs)
             assert torch.equal(got, reference.select(attn, **kwargs)), method
 
@@ -182,7 +182,7 @@ def test_no_valid_query_means_zero_scores(method: str) -> None:
     a1 = make_attention("softmax", (2, 3, 4, V * 64), seed=1)
     a2 = make_attention("softmax", (2, 3, 4, V * 64), seed=2)
     empty = torch.zeros(2, 4, dtype=torch.bool)
-    kwargs = dict(keep=keep, grid=grid, num_views=V, method=method, regions=regions, query_mask=empty)
+    kwargs = {"keep": keep, "grid": grid, "num_views": V, "method": method, "regions": regions, "query_mask": empty}
     out = select(a1, backend="torch", **kwargs)
     assert torch.equal(out, select(a2, backend="torch", **kwargs))
     assert torch.equal(out, select(torch.zeros_like(a1), backend="torch", **kwargs))
@@ -198,7 +198,7 @@ def test_random_presets_are_seeded_and_valid(method: str, grid, regions, keep: i
     B, V = 3, 2
     T = grid[0] * grid[1]
     attn = make_attention("softmax", (B, 2, 4, V * T), seed=0)
-    kwargs = dict(keep=keep, grid=grid, num_views=V, method=method, regions=regions)
+    kwargs = {"keep": keep, "grid": grid, "num_views": V, "method": method, "regions": regions}
 
     def run(seed: int) -> torch.Tensor:
         return select(attn, generator=torch.Generator().manual_seed(seed), **kwargs)

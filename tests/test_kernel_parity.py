@@ -119,7 +119,7 @@ def test_kernel_degenerate_inputs_give_valid_indices(method, kind):
     else:
         attn = attn - 0.7
     attn = attn.to(DEVICE)
-    case = type("C", (), dict(B=B, V=V, keep=keep, grid=grid, method=method, regions=(3, 4), rho=0.2))
+    case = type("C", (), {"B": B, "V": V, "keep": keep, "grid": grid, "method": method, "regions": (3, 4), "rho": 0.2})
     got = _launch_poisoned(attn, None, case)
     assert_valid(got, keep=keep, T=T, V=V)
     if kind in ("zeros", "one_hot"):  # exact ties everywhere: tie rules must agree too
@@ -138,9 +138,9 @@ def test_kernel_query_variance_ties_cut_by_the_query_budget(method):
     attn = distinct[:, :, torch.arange(Tq) % 14].contiguous()
     query_mask = torch.ones(B, Tq, dtype=torch.bool)
     query_mask[1, :5] = False
-    kw = dict(keep=keep, grid=grid, num_views=V, method=method, regions=(2, 3))
+    kw = {"keep": keep, "grid": grid, "num_views": V, "method": method, "regions": (2, 3)}
     expected = reference.select(attn, query_mask=query_mask, **kw)
-    case = type("C", (), dict(B=B, V=V, keep=keep, grid=grid, method=method, regions=(2, 3), rho=0.2))
+    case = type("C", (), {"B": B, "V": V, "keep": keep, "grid": grid, "method": method, "regions": (2, 3), "rho": 0.2})
     got = _launch_poisoned(attn.to(DEVICE), query_mask.to(DEVICE), case)
     assert_valid(got, keep=keep, T=64, V=V)
     assert torch.equal(got.cpu(), expected)
@@ -153,7 +153,7 @@ def test_kernel_strided_and_3d_inputs():
     base = torch.rand(2, 20, 4, 2 * 64, generator=g).softmax(-1)  # [B, Tq, H, V*T] in memory
     attn = base.permute(0, 2, 1, 3).to(DEVICE)  # non-contiguous [B, H, Tq, V*T]
     mask = (torch.rand(2, 20, generator=g) < 0.7).to(DEVICE)
-    kw = dict(keep=13, grid=(8, 8), num_views=2, regions=(3, 3))
+    kw = {"keep": 13, "grid": (8, 8), "num_views": 2, "regions": (3, 3)}
     expected = reference.select(attn.cpu(), query_mask=mask.cpu(), **kw)
     assert torch.equal(select(attn, query_mask=mask, backend="triton", **kw).cpu(), expected)
     averaged = attn.mean(1)[:, ::1, :]
@@ -164,7 +164,7 @@ def test_kernel_strided_and_3d_inputs():
 def test_counters_are_reset_between_launches():
     """The arrival counters are reused across launches: a second call on new data must still be right."""
     g = torch.Generator().manual_seed(11)
-    kw = dict(keep=20, grid=(10, 10), num_views=3, regions=(4, 4))
+    kw = {"keep": 20, "grid": (10, 10), "num_views": 3, "regions": (4, 4)}
     for _ in range(3):
         attn = torch.rand(2, 3, 40, 300, generator=g).softmax(-1)
         expected = reference.select(attn, **kw)
@@ -177,7 +177,7 @@ def test_kernel_at_its_limits_32x32_grid_4_views_64_regions(method):
     g = torch.Generator().manual_seed(21)
     grid, V, regions = (32, 32), 4, (8, 8)
     attn = torch.randn(1, 2, 6, V * 1024, generator=g).softmax(-1)
-    kw = dict(keep=205, grid=grid, num_views=V, method=method, regions=regions)
+    kw = {"keep": 205, "grid": grid, "num_views": V, "method": method, "regions": regions}
     expected = reference.select(attn, **kw)
     assert torch.equal(select(attn.to(DEVICE), backend="triton", **kw).cpu(), expected)
 
@@ -185,7 +185,7 @@ def test_kernel_at_its_limits_32x32_grid_4_views_64_regions(method):
 def test_auto_backend_falls_back_beyond_kernel_limits():
     """More than 64 regions: "auto" takes the PyTorch path, "triton" says why it cannot."""
     attn = torch.rand(1, 3, 2 * 100).to(DEVICE)
-    kw = dict(keep=90, grid=(10, 10), num_views=2, regions=(9, 9))
+    kw = {"keep": 90, "grid": (10, 10), "num_views": 2, "regions": (9, 9)}
     expected = reference.select(attn.cpu(), **kw)
     assert torch.equal(select(attn, backend="auto", **kw).cpu(), expected)
     if CUDA or os.environ.get("TRITON_INTERPRET") == "1":

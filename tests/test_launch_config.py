@@ -35,9 +35,8 @@ def test_use_config_is_scoped():
     with use_config(other):
         assert current_config(torch.device("cpu")) == other
     assert current_config(torch.device("cpu")) == VERIFIED
-    with pytest.raises(TypeError, match="LaunchConfig"):
-        with use_config({"num_warps": 4}):
-            pass
+    with pytest.raises(TypeError, match="LaunchConfig"), use_config({"num_warps": 4}):
+        pass
 
 
 def test_the_plan_is_the_plan_of_the_configuration_that_launches():
@@ -57,7 +56,7 @@ def test_the_plan_is_the_plan_of_the_configuration_that_launches():
 
 def test_an_explicit_configuration_keeps_the_indices():
     attn = torch.rand(2, 3, 9, 2 * 64).softmax(-1)
-    kw = dict(keep=13, grid=(8, 8), num_views=2, regions=(3, 3), backend="triton")
+    kw = {"keep": 13, "grid": (8, 8), "num_views": 2, "regions": (3, 3), "backend": "triton"}
     expected = select(attn, **{**kw, "backend": "torch"})
     with use_config(LaunchConfig(num_warps=2, tile_elements=1024, large_grid_tile_elements=1024,
                                  programs_per_sm=1, unroll_heads=False)):

@@ -67,7 +67,7 @@ def test_lerobot_eval_runs_a_wrapped_checkpoint_with_cli_overrides(stock, env, t
         "--eval.batch_size=1",
         f"--output_dir={out}",
     ]
-    run = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path)
+    run = subprocess.run(command, capture_output=True, text=True, env=env, timeout=600, cwd=tmp_path, check=False)
     log = run.stdout + run.stderr
     assert run.returncode == 0, log[-3000:]
     overall = json.loads((out / "eval_info.json").read_text())["overall"]

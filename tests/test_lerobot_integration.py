@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-
 import subprocess
 import sys
 
@@ -178,8 +177,7 @@ def test_drop_padding_with_pruning_equals_pruning(policy):
 def test_pinned_drop_plan_is_the_same_prefill_without_a_host_read(policy, monkeypatch):
     """A pinned plan gives the same actions as reading it, never calls the host-read planner, and its
     device-side fit flag tells apart a batch that fits from one that does not."""
-    from geoscaffold_kernels.integrations.lerobot import DropPlan
-    from geoscaffold_kernels.integrations.lerobot import seam
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, seam
 
     batch = batch_for(policy, seed=19)
     with enable_pruning(policy, ratio=0.8, drop_padding=True, record=True) as handle:

@@ -55,6 +55,7 @@ print(json.dumps({"before": sorted(before & set(ours)), "new": sorted(after - be
         text=True,
         timeout=300,
         env={**os.environ, "PYTHONPATH": os.getcwd()},
+        check=False,  # the assert below shows stderr
     )
     assert out.returncode == 0, out.stderr[-2000:]
     found = json.loads(out.stdout.strip().splitlines()[-1])

@@ -53,29 +53,29 @@ def _op_args(
 
 CASES = [
     # id, attn factory, keyword overrides shared by select and the op
-    ("keep-zero", _attn, dict(keep=0)),
-    ("keep-negative", _attn, dict(keep=-3)),
-    ("keep-above-T", _attn, dict(keep=T + 1)),
-    ("unknown-method", _attn, dict(method="geo_scaffold")),
-    ("grid-vs-width", _attn, dict(grid=(4, 5))),
-    ("grid-nonpositive", lambda: torch.rand(2, 5, 0), dict(grid=(0, 6))),
-    ("grid-huge", _attn, dict(grid=(1 << 13, 1 << 12))),
-    ("views-vs-width", _attn, dict(num_views=2)),
-    ("views-zero", _attn, dict(num_views=0)),
-    ("regions-zero", _attn, dict(regions=(0, 0))),
-    ("regions-too-many", _attn, dict(regions=(5, 2))),
-    ("rho-zero", _attn, dict(rho=0.0)),
-    ("rho-above-one", _attn, dict(rho=1.5)),
-    ("rho-nan", _attn, dict(rho=float("nan"))),
+    ("keep-zero", _attn, {"keep": 0}),
+    ("keep-negative", _attn, {"keep": -3}),
+    ("keep-above-T", _attn, {"keep": T + 1}),
+    ("unknown-method", _attn, {"method": "geo_scaffold"}),
+    ("grid-vs-width", _attn, {"grid": (4, 5)}),
+    ("grid-nonpositive", lambda: torch.rand(2, 5, 0), {"grid": (0, 6)}),
+    ("grid-huge", _attn, {"grid": (1 << 13, 1 << 12)}),
+    ("views-vs-width", _attn, {"num_views": 2}),
+    ("views-zero", _attn, {"num_views": 0}),
+    ("regions-zero", _attn, {"regions": (0, 0)}),
+    ("regions-too-many", _attn, {"regions": (5, 2)}),
+    ("rho-zero", _attn, {"rho": 0.0}),
+    ("rho-above-one", _attn, {"rho": 1.5}),
+    ("rho-nan", _attn, {"rho": float("nan")}),
     ("rank-2", lambda: torch.rand(5, T), {}),
     ("zero-queries", lambda: torch.rand(2, 3, 0, T), {}),
     ("float8", lambda: _attn().to(torch.float8_e4m3fn), {}),
     ("int-attn", lambda: torch.ones(2, 5, T, dtype=torch.int64), {}),
-    ("mask-shape", _attn, dict(query_mask=torch.ones(2, 4, dtype=torch.bool))),
-    ("mask-dtype", _attn, dict(query_mask=torch.ones(2, 5))),
-    ("mask-device", _attn, dict(query_mask=torch.ones(2, 5, dtype=torch.bool, device="meta"))),
-    ("unknown-backend", _attn, dict(backend="cuda")),
-    ("triton-random", _attn, dict(backend="triton", method="random")),
+    ("mask-shape", _attn, {"query_mask": torch.ones(2, 4, dtype=torch.bool)}),
+    ("mask-dtype", _attn, {"query_mask": torch.ones(2, 5)}),
+    ("mask-device", _attn, {"query_mask": torch.ones(2, 5, dtype=torch.bool, device="meta")}),
+    ("unknown-backend", _attn, {"backend": "cuda"}),
+    ("triton-random", _attn, {"backend": "triton", "method": "random"}),
 ]
 
 
@@ -113,7 +113,7 @@ def test_fake_raises_it_too(make, kwargs) -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [dict(keep=0), dict(method="nope"), dict(grid=(4, 5)), dict(regions=(0, 0))],
+    [{"keep": 0}, {"method": "nope"}, {"grid": (4, 5)}, {"regions": (0, 0)}],
     ids=["keep-zero", "method", "grid", "regions-zero"],
 )
 def test_compiled_op_raises_at_trace_time(kwargs) -> None:

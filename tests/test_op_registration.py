@@ -75,10 +75,10 @@ def test_fake_gives_the_static_shape() -> None:
 
 # ------------------------------------------------------------------------------------------ torch.compile
 COMPILE_CASES = [
-    ("geoscaffold-H4-g16x16-k51", dict(method="geoscaffold", regions=(4, 4), keep=51),
+    ("geoscaffold-H4-g16x16-k51", {"method": "geoscaffold", "regions": (4, 4), "keep": 51},
      (2, 4, 7, 2, (16, 16))),
-    ("fastv-Havg-g5x7-k7", dict(method="fastv", regions=(1, 1), keep=7), (3, 0, 5, 1, (5, 7))),
-    ("region_stride-H2-g14x18-k25", dict(method="region_stride", regions=(3, 3), keep=25),
+    ("fastv-Havg-g5x7-k7", {"method": "fastv", "regions": (1, 1), "keep": 7}, (3, 0, 5, 1, (5, 7))),
+    ("region_stride-H2-g14x18-k25", {"method": "region_stride", "regions": (3, 3), "keep": 25},
      (1, 2, 4, 3, (14, 18))),
 ]
 

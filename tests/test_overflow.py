@@ -32,7 +32,7 @@ def test_huge_finite_heads_keep_the_largest_token(backend: str, method: str, H: 
     attn = _attention(H)
     attn[0, :2, 0, 37] = HUGE  # sample 0, view 0: token 37 is by far the most attended
     attn[1, :, 2, T + 5] = HUGE  # sample 1, view 1: every head
-    kwargs = dict(keep=5, grid=GRID, num_views=2, method=method, regions=(2, 2))
+    kwargs = {"keep": 5, "grid": GRID, "num_views": 2, "method": method, "regions": (2, 2)}
     got = select(attn, check_finite=False, backend=backend, **kwargs)
     assert_valid(got, keep=5, T=T, V=2)
     if method != "geoscaffold":  # (geoscaffold gives that token's region the budget, then FPS picks cells)
@@ -44,7 +44,7 @@ def test_huge_finite_heads_keep_the_largest_token(backend: str, method: str, H: 
 def test_bfloat16_heads_near_its_max(backend: str) -> None:
     attn = _attention(8).to(torch.bfloat16)
     attn[1, :, 0, 3] = torch.finfo(torch.bfloat16).max  # every head of one query
-    kwargs = dict(keep=4, grid=GRID, num_views=2, method="fastv", regions=(1, 1))
+    kwargs = {"keep": 4, "grid": GRID, "num_views": 2, "method": "fastv", "regions": (1, 1)}
     got = select(attn, check_finite=False, backend=backend, **kwargs)
     assert 3 in got[1].tolist()
     assert torch.equal(got, reference.select(attn, **kwargs))
@@ -69,7 +69,7 @@ def test_entries_at_the_bound_give_the_oracle_answer(backend: str, method: str) 
     attn[0, :, 1] = MAX_ABS_ATTENTION * signs
     attn[0, :, 4, :T] = MAX_ABS_ATTENTION
     attn[1, :, :3, T + 9] = MAX_ABS_ATTENTION
-    kwargs = dict(keep=9, grid=GRID, num_views=2, method=method, regions=(2, 2), rho=0.5)
+    kwargs = {"keep": 9, "grid": GRID, "num_views": 2, "method": method, "regions": (2, 2), "rho": 0.5}
     got = select(attn, backend=backend, **kwargs)  # the finite check accepts it
     assert_valid(got, keep=9, T=T, V=2)
     assert torch.equal(got, reference.select(attn, **kwargs))

@@ -61,7 +61,7 @@ SEED_CORNER = tl.constexpr(Seed.CORNER.value)
 
 @triton.jit
 def _finite_or_zero(x):
-    return tl.where((x == x) & (tl.abs(x) < float("inf")), x, 0.0)
+    return tl.where((x == x) & (tl.abs(x) < float("inf")), x, 0.0)  # noqa: PLR0124  (x == x: not NaN)
 
 
 @triton.jit
@@ -146,7 +146,7 @@ def _proportional_split(w, cap, budget, open_, BLOCK_M: tl.constexpr):
     frac = tl.where(open_, tl.where(use_w, frac_w, frac_c), -1.0)
     missing = tl.maximum(budget - tl.sum(base, axis=0), 0)
     # closed and padding regions sit at -1, behind every open one, so all entries may be compared
-    rank = _rank_descending(frac, frac == frac, BLOCK_M)
+    rank = _rank_descending(frac, frac == frac, BLOCK_M)  # noqa: PLR0124  (an all-true mask of frac's shape)
     return base + ((rank < missing) & open_).to(tl.int32)
 
 
@@ -350,7 +350,7 @@ def geoscaffold_select_kernel(
                 s_i = tl.load(score_ptr + base + i, mask=i_ok, other=0.0, cache_modifier=".cg")
                 member = tl.load(tables_ptr + i, mask=i_ok, other=-1)[None, :] == r[:, None]
                 w += tl.sum(tl.where(member, s_i[None, :], 0.0), axis=1)
-            w = tl.where((w == w) & (w > 0) & (w < float("inf")), w, 0.0)
+            w = tl.where((w == w) & (w > 0) & (w < float("inf")), w, 0.0)  # noqa: PLR0124  (not NaN)
             if keep < M:
                 n = (r_ok & (_rank_descending(tl.where(r_ok, w, -1.0), r_ok, BLOCK_M) < keep)).to(tl.int32)
             else:

@@ -65,8 +65,8 @@ _ARCHS: dict[str, _Arch] = {
 
 def _lerobot_modules() -> list[Any]:
     from lerobot.policies.pi0 import modeling_pi0
-    from lerobot.policies.pi05 import modeling_pi05
     from lerobot.policies.pi0_fast import modeling_pi0_fast
+    from lerobot.policies.pi05 import modeling_pi05
 
     return [modeling_pi05, modeling_pi0, modeling_pi0_fast]
 

@@ -14,4 +14,4 @@ modules load when lerobot's factory asks for them.
 from .configuration_geoscaffold import PI0GeoScaffoldConfig, PI05GeoScaffoldConfig
 from .pruning_fields import BASE_TYPES, PLUGIN_TYPES
 
-__all__ = ["BASE_TYPES", "PLUGIN_TYPES", "PI05GeoScaffoldConfig", "PI0GeoScaffoldConfig"]
+__all__ = ["BASE_TYPES", "PLUGIN_TYPES", "PI0GeoScaffoldConfig", "PI05GeoScaffoldConfig"]

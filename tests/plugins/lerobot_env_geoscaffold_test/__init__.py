@@ -14,6 +14,7 @@ is installed; the tests make one visible by writing its ``.dist-info`` into a fo
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -28,7 +29,7 @@ STATE_DIM = 8
 class PlumbingEnv(gym.Env):
     """``obs = {"pixels": {"image", "image2": [H, W, 3] uint8}, "agent_pos": [8] float32}``."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, task: str, episode_length: int, height: int, width: int) -> None:
         self.task = self.task_description = task
