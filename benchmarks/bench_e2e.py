@@ -7,7 +7,8 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
 - ``graph``: our whole-call CUDA graph (``capture_sample_actions``; its ``capture_s`` column); stages are
   each replayed from their own graph;
 - ``compile:<mode>``: lerobot's ``compile_model=True`` with ``compile_mode=<mode>`` (``--compile-modes``),
-  its first call's time in ``compile_s``; total only (stages inside one compiled graph are not separable).
+  its first call's time in ``compile_s`` (cold: inductor's caches are off for this engine); total only (stages
+  inside one compiled graph are not separable).
 
 Methods: unpruned, FastV and GeoScaffold at R = 0.8 / 0.875 / 0.9, GeoScaffold R = 0.8 with a pinned
 ``drop_padding`` plan (dead camera slots skip the vision tower). Shapes: 3 camera slots (1 masked) + 200
@@ -69,6 +70,11 @@ def _median_ms(fn: Any, device: torch.device, iters: int, warmup: int = 1) -> fl
     return measure(fn, device=device, warmup=warmup, iters=iters)
 
 
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":  # the compile engine also runs on CPU (a smoke test of the path)
+        torch.cuda.synchronize(device)
+
+
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
                   iters: int) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise)."""
@@ -105,7 +111,10 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
     try:
         with torch.no_grad():
             if drop:  # one eager call reads the plan; pin it (what a user does before capture or compile)
-                model.sample_actions(**inputs, num_steps=num_steps)
+                # the class's method, not the instance attribute: under compile:<mode> that attribute is
+                # lerobot's compiled wrapper, and compiling the unpinned plan here would leave compile_s only
+                # the recompile after pinning
+                type(model).sample_actions(model, **inputs, num_steps=num_steps)
                 handle.pin_drop_plan(handle.last_drop_plan)
             if engine == "eager":
                 row.update(time_stages(policy, inputs, num_steps=num_steps, warmup=1, iters=iters))
@@ -131,7 +140,7 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 t0 = time.perf_counter()
                 actions = model.sample_actions(**inputs, num_steps=num_steps)
-                torch.cuda.synchronize(device)
+                _synchronize(device)
                 row["compile_s"] = round(time.perf_counter() - t0, 1)
                 model.sample_actions(**inputs, num_steps=num_steps)
                 row["total_ms"] = _median_ms(lambda: model.sample_actions(**inputs, num_steps=num_steps).clone(),
@@ -180,6 +189,17 @@ def main(argv: list[str] | None = None) -> int:
     engines = []
     for engine in args.engines.split(","):
         engines += [f"compile:{m}" for m in args.compile_modes.split(",")] if engine == "compile" else [engine]
+    if any(e.startswith("compile:") for e in engines):
+        # every compile_s is a cold compile: with inductor's caches on, the rows after the first would reuse the
+        # first row's compiled kernels (vision tower, expert) and the pruned / unpruned ratio would favour
+        # whichever row comes later
+        from torch._inductor import config as inductor_config
+
+        inductor_config.force_disable_caches = True
+        # and none of them pays the process's one-time compile costs (inductor's imports, its worker pool, the
+        # first C++ / Triton toolchain run): a throwaway compile takes them before the first row
+        torch.compile(lambda x: torch.sin(x) + 1)(torch.ones(8, device=device))
+        _synchronize(device)
 
     def save() -> None:
         meta = {"title": "pi0.5 whole action call per stage (ms): engines x pruning methods, "
