@@ -15,7 +15,9 @@ Methods: unpruned, FastV and GeoScaffold at R = 0.8 / 0.875 / 0.9, GeoScaffold R
 language tokens (60 valid), and 2 cameras + 48 tokens (40 valid); B = 1 and 8. ``max_diff`` is the largest
 action difference to the same engine's unpruned call (same noise); ``diff_vs_eager`` the difference to the
 eager call of the same method (the graph replays it exactly: 0 expected). ``cache_clone_ms`` (graph engine) is
-the part of ``denoise_ms`` that lerobot's per-step copy of the whole prefix KV cache takes (10 copies).
+what lerobot's per-step copy of the whole prefix KV cache (``clone_past_key_values``, 10 copies) costs on that
+row's cache: part of ``denoise_ms`` for unpruned rows; pruned rows read the prefix in place and skip it
+(``integrations/lerobot/denoise.py``), so there it is the saving on top of the shorter prefix.
 
     python benchmarks/bench_e2e.py --out benchmarks/results                      # GPU, eager + graph
     python benchmarks/bench_e2e.py --out OUT --engines compile --compile-modes reduce-overhead --batches 1 \\
@@ -87,7 +89,8 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
     encode, prefix, _, keep_a = record_graph(runner.encode, device)
     prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
     denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device)
-    # lerobot clones the whole prefix cache in every denoise step (clone_past_key_values): its share of denoise
+    # lerobot clones the whole prefix cache in every denoise step (clone_past_key_values): its share of an
+    # unpruned denoise; a pruned denoise step skips it
     clone, _, _, keep_d = record_graph(lambda: clone_past_key_values(cache), device)
     out = {"encode_ms": _median_ms(encode.replay, device, iters), "prefill_ms": _median_ms(prefill.replay, device,
                                                                                             max(iters, 20)),

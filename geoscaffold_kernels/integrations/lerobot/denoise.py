@@ -7,6 +7,13 @@ layer. With a pruned cache, layer ``l`` holds only ``P_l`` prefix entries, so ea
 prefix columns gathered to that layer's kept positions. This module runs the live expert's own decoder
 layers, rotary embedding and final norm with those per-layer masks; position ids are lerobot's, untouched.
 A column ``P`` (one past the prefix) in the kept positions is a filler of the pruned prefill: a masked key.
+
+The clone is skipped, losslessly. lerobot's ``clone_past_key_values`` copies every layer's prefix KV twice
+per step (``.clone()``, then the fresh ``DynamicCache``'s first ``torch.cat`` onto an empty tensor) only so
+that the suffix's ``update`` grows a throwaway cache object rather than the shared one. The pruned denoise
+step hands lerobot's clone zero-length views (:func:`empty_stand_in`: nothing to copy) and reads the shared
+prefix through :class:`PrefixKV`, whose ``update`` returns ``[prefix, suffix]`` and stores nothing: the same
+keys and values, bit for bit, with one concatenation per layer and step instead of three copies.
 """
 
 from __future__ import annotations
@@ -19,6 +26,36 @@ from torch import Tensor
 from .tensors import attn_implementation, final_norm, gather_mask, input_dtype, mask_for
 
 
+class PrefixKV:
+    """A prefix cache read by the suffix without a copy (what lerobot's per-step clone is for, minus the copy).
+
+    ``update(key_states, value_states, layer_idx)`` is the one cache call an attention layer makes: it
+    returns that layer's ``[B, Hkv, P_l + S, Dh]`` prefix + suffix keys and values and stores nothing, so
+    the shared prefix cache is never grown or written and every denoise step reads the same one.
+    """
+
+    def __init__(self, cache: Any) -> None:
+        self.layers = cache.layers  # transformers' DynamicLayer objects: .keys / .values [B, Hkv, P_l, Dh]
+
+    def update(self, key_states: Tensor, value_states: Tensor, layer_idx: int, *args: Any,
+               **kwargs: Any) -> tuple[Tensor, Tensor]:
+        layer = self.layers[layer_idx]
+        return torch.cat([layer.keys, key_states], dim=-2), torch.cat([layer.values, value_states], dim=-2)
+
+
+def empty_stand_in(cache: Any) -> tuple[tuple[Tensor, Tensor, None], ...]:
+    """What lerobot's ``clone_past_key_values`` gets in place of a pruned prefix cache: per layer, zero-length
+    ``[B, Hkv, 0, Dh]`` views of its keys / values (no sliding window), so the clone moves no bytes."""
+    return tuple((layer.keys[..., :0, :], layer.values[..., :0, :], None) for layer in cache.layers)
+
+
+def is_stand_in_clone(cache: Any, depth: int) -> bool:
+    """Whether ``cache`` is lerobot's clone of :func:`empty_stand_in` (every one of ``depth`` layers empty).
+    Shapes only: static under compile, no host sync."""
+    layers = getattr(cache, "layers", None)
+    return layers is not None and len(layers) == depth and all(layer.keys.shape[-2] == 0 for layer in layers)
+
+
 def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, position_ids: Tensor,
                    cache: Any, layer_cols: list[Tensor | None], adarms_cond: Tensor | None,
                    implementation: str | None, fillers: bool = False) -> Tensor:
@@ -29,8 +66,8 @@ def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, p
         suffix_embeds: ``[B, S, De]``.
         attention_mask: ``[B, 1, S, P + S]`` lerobot's additive mask over the full prefix + suffix.
         position_ids: ``[B, S]`` lerobot's suffix positions (from the unpruned valid prefix length).
-        cache: the cache lerobot passes (its clone of the prefill cache); layer ``l`` has ``P_l`` entries.
-            It is extended with the suffix KV exactly as lerobot's own call does.
+        cache: the prefix cache, layer ``l`` with ``P_l`` entries, read through ``update`` as the attention
+            layers call it: a :class:`PrefixKV` of the prefill's cache (or lerobot's clone of it).
         layer_cols: per layer, ``[B, P_l]`` prefix positions held by that layer (None: all ``P``).
         adarms_cond: ``[B, De]`` the pi0.5 time condition, or None (pi0).
         implementation: attention implementation to run under (None: the expert config's).

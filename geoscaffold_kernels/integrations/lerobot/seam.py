@@ -10,8 +10,9 @@ with a clone of the prefix cache). We shadow, on the instance only:
   cache carries how it was pruned (:class:`PrunedPrefix`); the suffix-only branch inside a denoise step
   over such a cache becomes :func:`pruned_denoise`; every other call (training's joint branch, a foreign
   cache) goes to the original forward untouched;
-- ``model.denoise_step``: calls the original, telling the forward inside it which pruned prefix its cache
-  was cloned from (lerobot clones the cache into a plain ``DynamicCache`` first).
+- ``model.denoise_step``: calls the original, telling the forward inside it which pruned prefix to read,
+  and handing lerobot's per-step cache clone zero-length stand-ins instead of the prefix (nothing to copy;
+  the forward reads the shared prefix without writing it: :class:`~.denoise.PrefixKV`).
 
 No tensor of a call outlives it on the handle in compiled or graph-captured calls (unless ``record=True``),
 so nothing pins memory of a CUDA-graph pool. ``sample_actions``, ``denoise_step`` and lerobot's mask /
@@ -33,7 +34,7 @@ from torch import Tensor
 from geoscaffold_kernels.validation import sync_checks_allowed
 
 from .config import LENGTH_MULTIPLE, PruningConfig, check_drop_plan, resolve_config
-from .denoise import pruned_denoise
+from .denoise import PrefixKV, empty_stand_in, is_stand_in_clone, pruned_denoise
 from .padding import DropPlan, plan_for_batch
 from .prefill import PRUNED_CACHE_ATTRIBUTE, PrefixLayout, PrunedPrefix, load_dependencies, pruned_prefill
 
@@ -119,7 +120,8 @@ class PruningHandle:
         self.last_plan_fits: Tensor | None = None
         self._pinned_plan = check_drop_plan(model, config, drop_plan)
         self._layout: PrefixLayout | None = None  # python ints only
-        self._active: PrunedPrefix | None = None  # set only for the duration of one denoise step
+        # set only for the duration of one denoise step: the pruned prefix and its cache, read in place
+        self._active: tuple[PrunedPrefix, PrefixKV] | None = None
         self._saved: list[tuple[Any, str, Any, Any]] = []  # (object, name, previous, ours)
         self._install()
 
@@ -167,22 +169,28 @@ class PruningHandle:
                     return self._prefill(inputs_embeds[0], attention_mask, position_ids, layout)
             active = self._active
             if (active is not None and inputs_embeds is not None and inputs_embeds[0] is None
-                    and past_key_values is not None and _holds(past_key_values, active)):
+                    and is_stand_in_clone(past_key_values, len(active[0].layer_cols))):
+                pruned, prefix = active
                 cond = adarms_cond[1] if adarms_cond is not None else None
                 suffix = pruned_denoise(pwe.gemma_expert.model, inputs_embeds[1], attention_mask, position_ids,
-                                        past_key_values, active.layer_cols, cond,
-                                        self.config.attn_implementation, fillers=active.fillers > 0)
+                                        prefix, pruned.layer_cols, cond,
+                                        self.config.attn_implementation, fillers=pruned.fillers > 0)
                 return [None, suffix], None
             return original_forward(attention_mask=attention_mask, position_ids=position_ids,
                                     past_key_values=past_key_values, inputs_embeds=inputs_embeds,
                                     use_cache=use_cache, adarms_cond=adarms_cond)
 
         def denoise_step(*args: Any, **kwargs: Any):
-            cache = kwargs["past_key_values"] if "past_key_values" in kwargs else args[cache_index]
+            by_keyword = "past_key_values" in kwargs
+            cache = kwargs["past_key_values"] if by_keyword else args[cache_index]
             pruned = getattr(cache, PRUNED_CACHE_ATTRIBUTE, None)
             if pruned is None:
                 return original_denoise_step(*args, **kwargs)
-            outer, self._active = self._active, pruned
+            if by_keyword:
+                kwargs = {**kwargs, "past_key_values": empty_stand_in(cache)}
+            else:
+                args = (*args[:cache_index], empty_stand_in(cache), *args[cache_index + 1:])
+            outer, self._active = self._active, (pruned, PrefixKV(cache))
             try:
                 return original_denoise_step(*args, **kwargs)
             finally:
@@ -271,15 +279,6 @@ class PruningHandle:
         budget = f"keep={c.keep}" if c.ratio is None else f"ratio={c.ratio} (keep={c.keep})"
         state = "enabled" if self.enabled else "disabled"
         return f"PruningHandle({state}, {budget}, layer={c.layer}, method={c.method!r})"
-
-
-def _holds(cache: Any, pruned: PrunedPrefix) -> bool:
-    """Whether ``cache`` (lerobot's clone of a pruned prefix cache) has that prefix's per-layer lengths.
-    Shapes only: static under compile, no host sync."""
-    layers = getattr(cache, "layers", None)
-    if layers is None or len(layers) != len(pruned.layer_cols):
-        return False
-    return all(cols is None or layer.keys.shape[-2] == cols.shape[1] for layer, cols in zip(layers, pruned.layer_cols))
 
 
 def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None = None, layer: int = 2,

@@ -1,0 +1,114 @@
+"""The pruned denoise step reads the shared prefix cache in place instead of lerobot's per-step clone (CPU).
+
+lerobot's ``denoise_step`` copies the whole prefix KV every step (``clone_past_key_values``); the pruned
+step hands that clone zero-length stand-ins and reads the prefix through ``PrefixKV``. These tests pin
+the three things that make the shortcut lossless: the forward really gets the empty clone (nothing was
+copied), the expert's output equals the one computed over lerobot's real clone bit for bit, and the shared
+cache is neither grown nor written by any step.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+pytest.importorskip("lerobot")
+pytest.importorskip("transformers")
+
+from lerobot_fixtures import batch_for, layers_of, tiny_policy
+
+from geoscaffold_kernels.integrations.lerobot import enable_pruning
+
+pytestmark = pytest.mark.lerobot
+
+
+def _spy_on_forward(policy, seen: list[dict]):
+    """Wrap the pruned forward on the instance (undone before the handle's disable checks ownership)."""
+    pwe = policy.model.paligemma_with_expert
+    ours = pwe.forward
+
+    def spy(**kwargs):
+        cache = kwargs["past_key_values"]  # its lengths as passed (the forward may grow it)
+        seen.append({**kwargs, "cache_lengths": [layer.keys.shape[-2] for layer in cache.layers]})
+        return ours(**kwargs)
+
+    pwe.forward = spy
+    return lambda: setattr(pwe, "forward", ours)
+
+
+@pytest.mark.parametrize("kind", ["pi05", "pi0"])
+@pytest.mark.parametrize("ratio", [0.0, 0.8])
+def test_pruned_denoise_reads_the_prefix_in_place_bit_for_bit(kind, ratio):
+    from lerobot.policies.common.vla_utils import clone_past_key_values
+
+    from geoscaffold_kernels.integrations.lerobot.denoise import PrefixKV, is_stand_in_clone, pruned_denoise
+    from geoscaffold_kernels.integrations.lerobot.prefill import PRUNED_CACHE_ATTRIBUTE
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner
+
+    policy = tiny_policy(kind)
+    model = policy.model
+    inputs = batch_for(policy, seed=71)["model_inputs"]
+    depth = len(layers_of(policy)[0])
+    with torch.no_grad(), enable_pruning(policy, ratio=ratio) as handle:
+        runner = StageRunner(policy, inputs, num_steps=3)
+        prefix = runner.encode()
+        cache = runner.prefill(prefix)
+        pruned = getattr(cache, PRUNED_CACHE_ATTRIBUTE)
+        before = [(layer.keys.clone(), layer.values.clone()) for layer in cache.layers]
+        seen: list[dict] = []
+        undo = _spy_on_forward(policy, seen)
+        try:
+            extra = {"state": inputs["state"]} if "state" in inputs else {}
+            timestep = torch.full((inputs["noise"].shape[0],), 0.7)
+            for _ in range(2):  # a second step would see a grown cache if any step wrote it
+                step = model.denoise_step(prefix_pad_masks=prefix[1], past_key_values=cache, x_t=inputs["noise"],
+                                          timestep=timestep, **extra)
+        finally:
+            undo()
+        assert len(seen) == 2
+        call = seen[-1]
+        # lerobot's clone ran on zero-length stand-ins: it copied no prefix byte
+        assert is_stand_in_clone(call["past_key_values"], depth)
+        assert call["cache_lengths"] == [0] * depth
+        # the shared cache is untouched by both steps
+        assert [layer.keys.shape[-2] for layer in cache.layers] == handle.last_lengths
+        for layer, (keys, values) in zip(cache.layers, before):
+            assert torch.equal(layer.keys, keys) and torch.equal(layer.values, values)
+        # the expert over the prefix read in place equals the expert over lerobot's real clone, exactly
+        expert = model.paligemma_with_expert.gemma_expert.model
+        cond = call["adarms_cond"][1] if call["adarms_cond"] is not None else None
+        args = (expert, call["inputs_embeds"][1], call["attention_mask"], call["position_ids"])
+        kwargs = {"adarms_cond": cond, "implementation": None, "fillers": pruned.fillers > 0}
+        in_place = pruned_denoise(*args, PrefixKV(cache), pruned.layer_cols, **kwargs)
+        cloned = pruned_denoise(*args, clone_past_key_values(cache), pruned.layer_cols, **kwargs)
+        assert torch.equal(in_place, cloned)
+        # and the step's output is the action projection of exactly that
+        want = model.action_out_proj(in_place[:, -model.config.chunk_size:].to(torch.float32))
+        assert torch.equal(step, want)
+
+
+def test_unpruned_caches_still_take_lerobots_path():
+    """A cache the pruned prefill did not make (pruning off, or a foreign cache) goes through lerobot's own
+    clone and forward untouched."""
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner
+
+    policy = tiny_policy("pi05")
+    inputs = batch_for(policy, seed=72)["model_inputs"]
+    with torch.no_grad():
+        runner = StageRunner(policy, inputs, num_steps=3)
+        prefix = runner.encode()
+        cache = runner.prefill(prefix)  # before enabling: a plain DynamicCache
+        timestep = torch.full((inputs["noise"].shape[0],), 0.7)
+        want = policy.model.denoise_step(prefix_pad_masks=prefix[1], past_key_values=cache, x_t=inputs["noise"],
+                                         timestep=timestep)
+        with enable_pruning(policy, ratio=0.8):
+            seen: list[dict] = []
+            undo = _spy_on_forward(policy, seen)
+            try:
+                got = policy.model.denoise_step(prefix_pad_masks=prefix[1], past_key_values=cache,
+                                                x_t=inputs["noise"], timestep=timestep)
+            finally:
+                undo()
+    lengths = [layer.keys.shape[-2] for layer in cache.layers]
+    assert seen[0]["cache_lengths"] == lengths  # lerobot's real clone
+    assert torch.equal(got, want)
