@@ -156,8 +156,11 @@ def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.
     return rows
 
 
-def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.dtype) -> list[list]:
+def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.dtype, rows: list[list],
+                   save: Any) -> None:
     """lerobot pi0-FAST: ``sample_actions_fast_kv_cache`` (encode + prefill + sampled decode), pruned or not.
+
+    Appends to ``rows`` and calls ``save()`` after every batch size (a call cut short keeps what it timed).
 
     Sampled (temperature 1), not greedy: lerobot's greedy decode stops once every sequence has emitted the
     end-of-action token, and with random weights that happens after a token-dependent number of steps, so a
@@ -175,7 +178,6 @@ def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.
     vision = model.paligemma_with_expert.paligemma.config.vision_config
     tokens = (vision.image_size // vision.patch_size) ** 2
     prefix = FAST_CAMERAS * tokens + FAST_PROMPT + 1
-    rows: list[list] = []
     for batch in args.batch_sizes:
         gen = torch.Generator(device=device).manual_seed(batch)
         masks = torch.arange(FAST_PROMPT, device=device)[None].expand(batch, -1) < FAST_VALID
@@ -202,7 +204,7 @@ def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.
             rows.append([batch, name, ratio, after, steps, round(first, 3), round(total, 3), round(per_step, 4),
                          round(base[0] / first, 3), round(base[2] / per_step, 3), round(base[1] / total, 3)])
             print("   ", rows[-1], flush=True)
-    return rows
+        save()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -254,7 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_pi0_fast:
         print("\n== pi0-FAST", flush=True)
         try:
-            fast_rows += bench_pi0_fast(args, device, dtype)
+            bench_pi0_fast(args, device, dtype, fast_rows, lambda: path.write_text(json.dumps(result, indent=1)))
         except Exception:  # noqa: BLE001  (keep the decoder table)
             traceback.print_exc()
         path.write_text(json.dumps(result, indent=1))
