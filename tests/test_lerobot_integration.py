@@ -421,6 +421,24 @@ def test_grid_mismatch_is_a_clear_error():
         sample(policy, batch)
 
 
+def _denoise_after_replayed_prefill(policy, runner) -> torch.Tensor:
+    """Capture the (pruned) prefill in a CUDA graph, replay it once and denoise from the replayed cache."""
+    prefix = runner.encode()
+    kwargs = runner.prefill_inputs(prefix)
+    forward = policy.model.paligemma_with_expert.forward
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):  # warm-up off the capture stream: lazily made tables exist before capture
+        for _ in range(3):
+            forward(**kwargs)
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        _, cache = forward(**kwargs)
+    graph.replay()
+    return runner.denoise(prefix[1], cache)
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_pruned_prefill_replays_in_a_cuda_graph():
@@ -433,20 +451,7 @@ def test_pruned_prefill_replays_in_a_cuda_graph():
     with enable_pruning(policy, ratio=0.8):
         runner = StageRunner(policy, batch["model_inputs"], num_steps=3)
         eager = runner.total()
-        prefix = runner.encode()
-        kwargs = runner.prefill_inputs(prefix)
-        forward = policy.model.paligemma_with_expert.forward
-        stream = torch.cuda.Stream()
-        stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):
-            for _ in range(3):
-                forward(**kwargs)
-        torch.cuda.current_stream().wait_stream(stream)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            _, cache = forward(**kwargs)
-        graph.replay()
-        replayed = runner.denoise(prefix[1], cache)
+        replayed = _denoise_after_replayed_prefill(policy, runner)
     torch.testing.assert_close(replayed, eager, atol=1e-4, rtol=0)
 
 
@@ -463,20 +468,7 @@ def test_drop_padding_replays_in_a_cuda_graph_under_a_pinned_plan():
         runner = StageRunner(policy, batch["model_inputs"], num_steps=3)
         eager = runner.total()
         handle.pin_drop_plan(handle.last_drop_plan)
-        prefix = runner.encode()
-        kwargs = runner.prefill_inputs(prefix)
-        forward = policy.model.paligemma_with_expert.forward
-        stream = torch.cuda.Stream()
-        stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):
-            for _ in range(3):
-                forward(**kwargs)
-        torch.cuda.current_stream().wait_stream(stream)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            _, cache = forward(**kwargs)
-        graph.replay()
-        replayed = runner.denoise(prefix[1], cache)
+        replayed = _denoise_after_replayed_prefill(policy, runner)
         assert bool(handle.last_plan_fits)
     torch.testing.assert_close(replayed, eager, atol=1e-4, rtol=0)
 
