@@ -439,3 +439,10 @@ def test_demo_on_a_missing_gpu_says_so(capsys, tmp_path):
     rc, _, err = run_cli(capsys, "demo", "--device", "cuda", "--out", str(tmp_path))
     assert_one_line_error(rc, err, "no CUDA device")
     assert not (tmp_path / "demo.json").exists()
+
+
+def test_demo_names_an_unreadable_image(capsys, tmp_path):
+    txt = tmp_path / "notes.png"
+    txt.write_text("not an image")
+    rc, _, err = run_cli(capsys, "demo", "--size", "tiny", "--image", str(txt), "--out", str(tmp_path / "o"), "-q")
+    assert_one_line_error(rc, err, "cannot read", "notes.png")

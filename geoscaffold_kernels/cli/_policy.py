@@ -1,5 +1,5 @@
-"""Loading a local pi0 / pi0.5 checkpoint for the CLI, tokenizing a prompt offline, and reading the
-anchor-layer text -> visual attention of a checkpoint on given camera images.
+"""Loading a local pi0 / pi0.5 checkpoint for the CLI, reading camera image files, tokenizing a prompt offline,
+and reading the anchor-layer text -> visual attention of a checkpoint on given camera images.
 
 Checkpoints saved from the reduced random-weight sizes of ``lerobot_tools.build`` (tiny, small) are
 recognized from their weights' widths, so they reload with the right architecture.
@@ -142,6 +142,20 @@ def policy_inputs(policy, images, *, task: str, path: Path, size: str, seed: int
     key_t, key_m = ("lang_tokens", "lang_masks") if "lang_tokens" in mi else ("tokens", "masks")
     mi[key_t], mi[key_m] = tokens.to(device), mask.to(device)
     return mi
+
+
+def read_images(paths: list[Path]) -> list:
+    """The files as RGB PIL images; a file PIL cannot read raises ``CLIError`` naming it."""
+    from PIL import Image, UnidentifiedImageError
+
+    images = []
+    for path in paths:
+        try:
+            with Image.open(path) as image:
+                images.append(image.convert("RGB"))
+        except (UnidentifiedImageError, OSError, Image.DecompressionBombError):
+            raise CLIError(f"cannot read {path} as an image") from None
+    return images
 
 
 def images_to_tensors(pil_images, resolution: tuple[int, int]):

@@ -212,23 +212,14 @@ def _action_diff(a, ref) -> dict[str, float]:
 def _camera_images(paths: list[Path] | None, num: int, size: tuple[int, int], seed: int):
     """The camera images as ``[1, 3, H, W]`` float tensors in [0, 1]: the files given (at most ``num``, the
     policy's camera slots), else one drawn tabletop scene per slot."""
-    from PIL import Image, UnidentifiedImageError
-
-    from geoscaffold_kernels.cli._policy import images_to_tensors
+    from geoscaffold_kernels.cli._policy import images_to_tensors, read_images
     from geoscaffold_kernels.viz import synthetic_scene
 
     if paths is None:
         return images_to_tensors([synthetic_scene(v, size=size[0], seed=seed) for v in range(num)], size)
     if len(paths) > num:
         raise CLIError(f"--image got {len(paths)} file(s) but the policy has {num} camera slot(s)")
-    pils = []
-    for p in paths:
-        try:
-            with Image.open(p) as im:
-                pils.append(im.convert("RGB"))
-        except (UnidentifiedImageError, OSError, Image.DecompressionBombError):
-            raise CLIError(f"cannot read {p} as an image") from None
-    return images_to_tensors(pils, size)
+    return images_to_tensors(read_images(paths), size)
 
 
 def _anchor_map(attention, query_mask, views: int, T: int) -> list[list[float]]:

@@ -13,7 +13,6 @@ changes the file names).
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from geoscaffold_kernels.cli._common import (
     CLIError,
@@ -98,19 +97,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", default="viz", help="base name of the PNG and JSON written (default viz)")
 
 
-def _load_images(paths: list[Path]):
-    from PIL import Image, UnidentifiedImageError
-
-    imgs = []
-    for p in paths:
-        try:
-            with Image.open(p) as im:
-                imgs.append(im.convert("RGB"))
-        except (UnidentifiedImageError, OSError, Image.DecompressionBombError):
-            raise CLIError(f"cannot read {p} as an image") from None
-    return imgs
-
-
 def check_picture_size(panels: int, grid: tuple[int, int], cell: int) -> None:
     """Raise if ``panels`` panels of ``grid`` cells of ``cell`` pixels exceed ``MAX_PICTURE_PIXELS``."""
     pixels = panels * grid[0] * grid[1] * cell * cell
@@ -191,7 +177,12 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(f"--image got {len(args.image)} files; at most {MAX_IMAGES}")
     if args.policy is not None and args.image is None:
         raise CLIError("--policy needs --image FILE [FILE ...]: the camera images to run the checkpoint on")
-    images = _load_images(args.image) if args.image else None
+    if args.image:
+        from geoscaffold_kernels.cli._policy import read_images  # lazy: PIL only when pictures are read
+
+        images = read_images(args.image)
+    else:
+        images = None
     out = out_dir(args.out)
 
     if args.policy is not None:
