@@ -149,8 +149,12 @@ def test_handle_only_undoes_its_own_patch(model):
 
 
 def test_bad_policy_and_wrong_camera_count(model):
+    from lerobot_fixtures import tiny_policy
+
     with pytest.raises(TypeError, match="PI0FastPolicy"):
         enable_pruning_fast(torch.nn.Linear(2, 2), keep=4)
+    with pytest.raises(TypeError, match="PI0FastPolicy.*got PI05Policy"):  # a pi0.5 policy is not a pi0-FAST one
+        enable_pruning_fast(tiny_policy("pi05"), keep=4)
     batch = inputs()
     batch["images"], batch["img_masks"] = batch["images"][:1], batch["img_masks"][:1]
     with enable_pruning_fast(model, keep=4), pytest.raises(ValueError, match="image tokens"):

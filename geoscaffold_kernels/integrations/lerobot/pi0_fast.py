@@ -21,17 +21,14 @@ from typing import Any, Self
 
 from torch import Tensor
 
+from .seam import inner_model
+
 _MISSING = object()
 
 
 def _resolve(policy: Any) -> Any:
-    model = policy
-    if not hasattr(model, "embed_prefix_fast") and hasattr(model, "model"):
-        model = model.model
-    needed = ("embed_prefix_fast", "sample_actions_fast", "sample_actions_fast_kv_cache", "paligemma_with_expert")
-    if not all(hasattr(model, name) for name in needed):
-        raise TypeError(f"policy must be a lerobot PI0FastPolicy or its PI0FastPytorch, got {type(policy).__name__}")
-    return model
+    return inner_model(policy, ("embed_prefix_fast", "sample_actions_fast", "sample_actions_fast_kv_cache",
+                                "paligemma_with_expert"), "a lerobot PI0FastPolicy or its PI0FastPytorch")
 
 
 class Pi0FastPruningHandle:

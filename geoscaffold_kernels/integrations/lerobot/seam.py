@@ -43,16 +43,24 @@ _MISSING = object()
 _FLAG = "_geoscaffold_pruning"
 
 
+def inner_model(policy: Any, needed: Sequence[str], expected: str) -> Any:
+    """``policy`` if it has every attribute in ``needed``, else its ``.model`` (a lerobot policy's inner model).
+
+    Raises ``TypeError`` naming ``expected`` (what ``policy`` should have been) when neither has them all.
+    """
+    def fits(model: Any) -> bool:
+        return all(hasattr(model, name) for name in needed)
+
+    model = policy if fits(policy) or not hasattr(policy, "model") else policy.model
+    if not fits(model):
+        raise TypeError(f"policy must be {expected}, got {type(policy).__name__}")
+    return model
+
+
 def resolve_model(policy: Any) -> Any:
     """The inner ``PI05Pytorch`` / ``PI0Pytorch`` of a policy (or the model itself)."""
-    model = policy
-    if not hasattr(model, "paligemma_with_expert") and hasattr(model, "model"):
-        model = model.model
-    needed = ("embed_prefix", "denoise_step", "sample_actions", "paligemma_with_expert")
-    if not all(hasattr(model, name) for name in needed):
-        raise TypeError(f"policy must be a lerobot PI05Policy / PI0Policy or their PI05Pytorch / PI0Pytorch, "
-                        f"got {type(policy).__name__}")
-    return model
+    return inner_model(policy, ("embed_prefix", "denoise_step", "sample_actions", "paligemma_with_expert"),
+                       "a lerobot PI05Policy / PI0Policy or their PI05Pytorch / PI0Pytorch")
 
 
 def _check_lerobot_version() -> str:
