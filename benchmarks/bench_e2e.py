@@ -184,7 +184,11 @@ def main(argv: list[str] | None = None) -> int:
     path = out_dir / f"e2e_{_slug(card)}.json"
     rows: list[dict[str, Any]] = []
     if args.resume and path.exists():
-        rows = [dict(zip(COLUMNS, r)) for r in json.loads(path.read_text())["rows"]]
+        previous = json.loads(path.read_text())
+        rows = [dict(zip(COLUMNS, r)) for r in previous["rows"]]
+        # the file's rows come from every run that added to it: its command names them all, in order
+        earlier = [c for c in str(previous.get("command", "")).split(" ; ") if c]
+        header["command"] = " ; ".join(earlier + [header["command"]] * (header["command"] not in earlier))
         rows = [r for r in rows if r.get("total_ms") != "FAILED"]  # a failed row is tried again
     done = {(r["shape"], r["batch"], r["engine"], r["method"], str(r["ratio"])) for r in rows}
     dtype = "bfloat16" if device.type == "cuda" else "float32"

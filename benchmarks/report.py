@@ -14,6 +14,8 @@ A results file (``benchmarks/results/*.json``) is one table, or several under ``
 
 Keys of a file that a sub-table lacks (card, versions, date, command) are inherited from the file. Every
 table is headed by its card, versions, date and command, so no number appears without where it came from.
+An ``e2e_*.json`` (``bench_e2e.py``) is shown as its Table-4 tables and issue 15's target check
+(``e2e_table.py``), not as its raw rows.
 """
 
 from __future__ import annotations
@@ -27,6 +29,9 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from geoscaffold_kernels.markdown import render_table
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from e2e_table import e2e_tables
 
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
@@ -83,7 +88,15 @@ def load_results(results_dir: str | Path) -> list[dict]:
             data = json.loads(f.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ResultsError(f"{f}: not valid JSON ({e})") from None
-        tables += _tables_of(data, f.name)
+        if f.name.startswith("e2e_"):
+            try:
+                views = e2e_tables(_tables_of(data, f.name)[0])
+            except (KeyError, TypeError, ValueError) as e:
+                raise ResultsError(f"{f}: not an e2e results file of bench_e2e.py ({e!r})") from None
+            for view in views:
+                tables += _tables_of(view, f.name)
+        else:
+            tables += _tables_of(data, f.name)
     return tables
 
 

@@ -1,0 +1,206 @@
+"""The e2e results file as the paper's Table 4, and issue 15's targets checked on it (any machine, no GPU).
+
+    python benchmarks/e2e_table.py benchmarks/results/e2e_<card>.json          # the tables and the target check
+    python benchmarks/e2e_table.py benchmarks/results/e2e_<card>.json --check  # exit 1 when a target is missed
+
+``benchmarks/report.py`` renders every ``e2e_*.json`` through :func:`e2e_tables`, so the README shows one
+Table-4-shaped table per (shape, batch) and the target check, not the raw 16-column rows (those stay in the file).
+
+The targets, each a ratio of two rows of one run on one card (issue 15), one line per (shape, batch, engine):
+
+- ``runs``: listed (as missed) for every row that failed, of any engine;
+- ``compiles``: a pruned ``compile:<mode>`` row's ``compile_s`` is at most 1.5x the same mode's unpruned one;
+- ``saving_kept``: the pruned row's total saving over the same engine's unpruned row is at least 90% of the saving
+  its stage timings predict. Predicted saving = the prefill stage's saving, plus the encode stage's for
+  ``drop_padding`` rows (the masked-camera skip). The denoise stage's saving is left out of the prediction on
+  purpose: the issue asks that nothing of the prefill's saving is lost in integration, and the denoise saving (a
+  shorter prefix, no cache clone) comes on top. Engines with stage timings only (eager, graph);
+- ``gs_vs_fastv``: GeoScaffold's total at most 1.02x FastV's at the same ratio;
+- ``speedup_r0.8`` / ``speedup_r0.8_drop``: total speedup over the same engine unpruned at R = 0.8 at least 1.15x,
+  and with ``drop_padding`` at least 1.35x;
+- ``graph_vs_compile``: our whole-call graph's unpruned total no slower than the fastest unpruned
+  ``compile:<mode>`` row of the same shape and batch (only where such a row exists);
+- ``capture_s``: capturing the whole call takes at most 20 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+# the results file's layout, kept here rather than imported from bench_e2e.py so that rendering needs no torch
+SHAPE_TITLES = {
+    "slots3_text200": "3 camera slots (1 masked), 200 prompt tokens (60 valid)",
+    "cams2_text48": "2 cameras, 48 prompt tokens (40 valid)",
+}
+METHOD_ORDER = ["unpruned", "fastv", "geoscaffold", "geoscaffold+drop_padding"]
+TABLE4_COLUMNS = ["engine", "method", "R", "encode ms", "prefill ms", "denoise ms", "total ms", "total x",
+                  "prefill x", "compile s", "capture s", "max diff"]
+TARGET_COLUMNS = ["target", "shape", "B", "engine", "row", "value", "needed", "met"]
+COMPILE_TIME_LIMIT = 1.5
+SAVING_KEPT_MIN = 0.9
+GS_VS_FASTV_MAX = 1.02
+SPEEDUP_R08_MIN = 1.15
+SPEEDUP_R08_DROP_MIN = 1.35
+CAPTURE_S_MAX = 20.0
+
+
+@dataclass(frozen=True)
+class Target:
+    """One checked target: ``value`` against ``needed`` (``"<= 1.5"``), and whether it is ``met``."""
+
+    name: str
+    shape: str
+    batch: int
+    engine: str
+    row: str
+    value: float | str
+    needed: str
+    met: bool
+
+    def cells(self) -> list[Any]:
+        value = round(self.value, 3) if isinstance(self.value, float) else self.value
+        return [self.name, self.shape, self.batch, self.engine, self.row, value, self.needed, self.met]
+
+
+def rows_of(data: dict) -> list[dict[str, Any]]:
+    """The results file's rows as dicts keyed by its ``columns``."""
+    return [dict(zip(data["columns"], r)) for r in data["rows"]]
+
+
+def _engine_rank(engine: str) -> tuple[int, str]:
+    return ({"eager": 0, "graph": 1}.get(engine, 2), engine)
+
+
+def _method_rank(row: dict[str, Any]) -> tuple[int, float]:
+    ratio = row.get("ratio")
+    return (METHOD_ORDER.index(row["method"]) if row["method"] in METHOD_ORDER else len(METHOD_ORDER),
+            ratio if isinstance(ratio, (int, float)) else 0.0)
+
+
+def _number(v: Any) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
+def _label(row: dict[str, Any]) -> str:
+    return row["method"] if row["method"] == "unpruned" else f"{row['method']}@{row['ratio']}"
+
+
+def _groups(rows: list[dict[str, Any]]) -> list[tuple[tuple[str, int], list[dict[str, Any]]]]:
+    """Rows by (shape, batch): the paper's shape first, then by batch size."""
+    groups: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((r["shape"], r["batch"]), []).append(r)
+    shapes = list(SHAPE_TITLES)
+    return sorted(groups.items(), key=lambda kv: (shapes.index(kv[0][0]) if kv[0][0] in shapes else len(shapes),
+                                                  kv[0][0], kv[0][1]))
+
+
+def table4(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One table per (shape, batch): engine x method, stage times (ms), speedups, compile / capture time."""
+    tables = []
+    for (shape, batch), group in _groups(rows):
+        group = sorted(group, key=lambda r: (_engine_rank(r["engine"]), _method_rank(r)))
+        cells = [[r["engine"], r["method"], r.get("ratio"), r.get("encode_ms"), r.get("prefill_ms"),
+                  r.get("denoise_ms"), r.get("total_ms"), r.get("total_speedup"), r.get("prefill_speedup"),
+                  r.get("compile_s"), r.get("capture_s"), r.get("max_diff")] for r in group]
+        tables.append({"title": f"pi0.5 action call, {SHAPE_TITLES.get(shape, shape)}, B={batch} (ms; x: speedup "
+                                "over the same engine unpruned; max diff: actions against it, same noise)",
+                       "columns": TABLE4_COLUMNS, "rows": cells})
+    return tables
+
+
+def _at_least(name: str, key: tuple, row: dict[str, Any], value: float | None, bound: float) -> Target | None:
+    if value is None:
+        return None
+    return Target(name, *key, _label(row), value, f">= {bound}", value >= bound)
+
+
+def _at_most(name: str, key: tuple, row: dict[str, Any], value: float | None, bound: float) -> Target | None:
+    if value is None:
+        return None
+    return Target(name, *key, _label(row), value, f"<= {bound}", value <= bound)
+
+
+def _engine_targets(key: tuple[str, int, str], group: list[dict[str, Any]]) -> list[Target | None]:
+    engine = key[2]
+    base = next((r for r in group if r["method"] == "unpruned"), None)
+    out: list[Target | None] = []
+    for r in group:
+        failed = r.get("total_ms") == "FAILED"
+        if failed:
+            out.append(Target("runs", *key, _label(r), "FAILED", "no error", False))
+        elif engine.startswith("compile:") and r is not base and base is not None and _number(base.get("compile_s")):
+            ratio = (_number(r.get("compile_s")) or 0.0) / float(base["compile_s"])
+            out.append(_at_most("compiles", key, r, ratio, COMPILE_TIME_LIMIT))
+        if engine == "graph" and not failed:
+            out.append(_at_most("capture_s", key, r, _number(r.get("capture_s")), CAPTURE_S_MAX))
+        if failed or base is None or r is base or base.get("total_ms") == "FAILED":
+            continue
+        if engine in ("eager", "graph") and _number(r.get("prefill_ms")) is not None:
+            predicted = float(base["prefill_ms"]) - float(r["prefill_ms"])
+            if r["method"].endswith("+drop_padding"):
+                predicted += float(base["encode_ms"]) - float(r["encode_ms"])
+            if predicted > 0:
+                saved = float(base["total_ms"]) - float(r["total_ms"])
+                out.append(_at_least("saving_kept", key, r, saved / predicted, SAVING_KEPT_MIN))
+        if r["method"] == "geoscaffold":
+            fastv = next((f for f in group if f["method"] == "fastv" and f.get("ratio") == r.get("ratio")), None)
+            if fastv is not None and _number(fastv.get("total_ms")):
+                out.append(_at_most("gs_vs_fastv", key, r, float(r["total_ms"]) / float(fastv["total_ms"]),
+                                    GS_VS_FASTV_MAX))
+        if r.get("ratio") == 0.8 and r["method"] == "geoscaffold":
+            out.append(_at_least("speedup_r0.8", key, r, _number(r.get("total_speedup")), SPEEDUP_R08_MIN))
+        if r.get("ratio") == 0.8 and r["method"] == "geoscaffold+drop_padding":
+            out.append(_at_least("speedup_r0.8_drop", key, r, _number(r.get("total_speedup")), SPEEDUP_R08_DROP_MIN))
+    return out
+
+
+def check_targets(rows: list[dict[str, Any]]) -> list[Target]:
+    """Every target of issue 15 that the rows allow checking (module docstring), in table order."""
+    targets: list[Target | None] = []
+    for (shape, batch), group in _groups(rows):
+        engines = sorted({r["engine"] for r in group}, key=_engine_rank)
+        for engine in engines:
+            targets += _engine_targets((shape, batch, engine), [r for r in group if r["engine"] == engine])
+        graph = next((r for r in group if r["engine"] == "graph" and r["method"] == "unpruned"), None)
+        compiled = [float(r["total_ms"]) for r in group if r["engine"].startswith("compile:")
+                    and r["method"] == "unpruned" and _number(r.get("total_ms"))]
+        if graph is not None and compiled and _number(graph.get("total_ms")):
+            targets.append(_at_most("graph_vs_compile", (shape, batch, "graph"), graph,
+                                    float(graph["total_ms"]) / min(compiled), 1.0))
+    return [t for t in targets if t is not None]
+
+
+def e2e_tables(data: dict) -> list[dict[str, Any]]:
+    """The Table-4 tables and the target table of one e2e results file (keys of the file inherited by each)."""
+    rows = rows_of(data)
+    meta = {k: v for k, v in data.items() if k not in ("title", "columns", "rows", "tables")}
+    targets = check_targets(rows)
+    met = sum(t.met for t in targets)
+    target_table = {"title": f"Issue 15's targets on these rows: {met} of {len(targets)} met "
+                             "(value: the ratio each target bounds; benchmarks/e2e_table.py)",
+                    "columns": TARGET_COLUMNS, "rows": [t.cells() for t in targets]}
+    return [{**meta, **t} for t in (*table4(rows), target_table)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("results", type=Path, help="an e2e_<card>.json written by benchmarks/bench_e2e.py")
+    parser.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
+    args = parser.parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from geoscaffold_kernels.markdown import render_table
+
+    data = json.loads(args.results.read_text())
+    print("\n\n".join(render_table(t) for t in e2e_tables(data)))
+    missed = [t for t in check_targets(rows_of(data)) if not t.met]
+    return 1 if args.check and missed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,140 @@
+"""``benchmarks/e2e_table.py``: the e2e results as Table-4 tables and issue 15's targets, on hand-made rows whose
+ratios are worked out below by hand; and ``benchmarks/bench_e2e.py`` run on the CPU (tiny pi0.5) into them."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from benchmarks.e2e_table import check_targets, e2e_tables, main, rows_of, table4
+from benchmarks.report import ResultsError, load_results
+
+ROOT = Path(__file__).resolve().parents[1]
+COLUMNS = ["shape", "batch", "engine", "method", "ratio", "encode_ms", "prefill_ms", "denoise_ms", "total_ms",
+           "total_speedup", "capture_s", "compile_s"]
+S = "slots3_text200"
+
+
+def _row(engine, method, ratio="-", encode=None, prefill=None, total=None, speedup=None, capture=None,
+         compile_s=None):
+    return [S, 1, engine, method, ratio, encode, prefill, None, total, speedup, capture, compile_s]
+
+
+# listed out of table order on purpose: the tables sort engines (eager, graph, compile:*) and methods
+ROWS = [
+    _row("compile:reduce-overhead", "geoscaffold", 0.8, total=27.0, speedup=1.3, compile_s=70.0),
+    _row("eager", "fastv", 0.8, 10.0, 20.0, 79.0, 1.266),
+    _row("eager", "unpruned", encode=10.0, prefill=40.0, total=100.0, speedup=1.0),
+    _row("eager", "geoscaffold", 0.8, 10.0, 20.0, 80.0, 1.25),
+    _row("eager", "geoscaffold+drop_padding", 0.8, 7.0, 15.0, 76.0, 1.316),
+    _row("graph", "unpruned", encode=3.0, prefill=10.0, total=30.0, speedup=1.0, capture=12.0),
+    _row("graph", "geoscaffold", 0.8, 3.0, 6.0, 24.0, 1.25, capture=25.0),
+    _row("compile:reduce-overhead", "unpruned", total=35.0, speedup=1.0, compile_s=40.0),
+    _row("compile:reduce-overhead", "fastv", 0.8, total="FAILED"),
+    _row("compile:max-autotune", "unpruned", total=33.0, speedup=1.0, compile_s=300.0),
+]
+DATA = {"card": "NVIDIA H100 80GB HBM3", "torch": "2.11.0", "date": "2026-12-18", "command": "bench", "title": "raw",
+        "columns": COLUMNS, "rows": ROWS}
+
+# (target, engine, row) -> (value, met), each worked out from ROWS by hand
+EXPECTED = {
+    # eager: saved total / saved prefill (+ saved encode for drop_padding)
+    ("saving_kept", "eager", "fastv@0.8"): (21 / 20, True),
+    ("saving_kept", "eager", "geoscaffold@0.8"): (20 / 20, True),
+    ("gs_vs_fastv", "eager", "geoscaffold@0.8"): (80 / 79, True),
+    ("speedup_r0.8", "eager", "geoscaffold@0.8"): (1.25, True),
+    ("saving_kept", "eager", "geoscaffold+drop_padding@0.8"): (24 / (25 + 3), False),
+    ("speedup_r0.8_drop", "eager", "geoscaffold+drop_padding@0.8"): (1.316, False),
+    # graph
+    ("capture_s", "graph", "unpruned"): (12.0, True),
+    ("capture_s", "graph", "geoscaffold@0.8"): (25.0, False),
+    ("saving_kept", "graph", "geoscaffold@0.8"): (6 / 4, True),
+    ("speedup_r0.8", "graph", "geoscaffold@0.8"): (1.25, True),
+    ("graph_vs_compile", "graph", "unpruned"): (30 / 33, True),  # the faster of the two compiled modes
+    # compiled: a failed row, a pruned compile 1.75x the unpruned one; no FastV total to compare with
+    ("runs", "compile:reduce-overhead", "fastv@0.8"): ("FAILED", False),
+    ("compiles", "compile:reduce-overhead", "geoscaffold@0.8"): (70 / 40, False),
+    ("speedup_r0.8", "compile:reduce-overhead", "geoscaffold@0.8"): (1.3, True),
+}
+
+
+def test_every_target_the_rows_allow_is_checked_with_the_right_ratio():
+    got = {(t.name, t.engine, t.row): (t.value, t.met) for t in check_targets(rows_of(DATA))}
+    assert set(got) == set(EXPECTED)
+    for key, (value, met) in EXPECTED.items():
+        assert got[key][1] is met, key
+        assert got[key][0] == (value if isinstance(value, str) else pytest.approx(value)), key
+
+
+def test_table4_orders_engines_and_methods_and_keeps_failed_rows():
+    (table,) = table4(rows_of(DATA))
+    assert "3 camera slots (1 masked)" in table["title"] and "B=1" in table["title"]
+    order = [(r[0], r[1], r[2]) for r in table["rows"]]
+    assert order == [("eager", "unpruned", "-"), ("eager", "fastv", 0.8), ("eager", "geoscaffold", 0.8),
+                     ("eager", "geoscaffold+drop_padding", 0.8), ("graph", "unpruned", "-"),
+                     ("graph", "geoscaffold", 0.8), ("compile:max-autotune", "unpruned", "-"),
+                     ("compile:reduce-overhead", "unpruned", "-"), ("compile:reduce-overhead", "fastv", 0.8),
+                     ("compile:reduce-overhead", "geoscaffold", 0.8)]
+    failed = table["rows"][8]
+    assert failed[table["columns"].index("total ms")] == "FAILED"
+
+
+def test_report_shows_an_e2e_file_as_its_table4_and_target_tables(tmp_path):
+    (tmp_path / "e2e_h100.json").write_text(json.dumps(DATA))
+    tables = load_results(tmp_path)
+    assert len(tables) == 2
+    assert all(t["card"] == DATA["card"] and t["command"] == "bench" for t in tables)
+    met = sum(m for _, m in EXPECTED.values())
+    assert tables[1]["title"].startswith(f"Issue 15's targets on these rows: {met} of {len(EXPECTED)} met")
+    assert e2e_tables(DATA)[1]["rows"] == tables[1]["rows"]
+
+
+def test_report_names_a_malformed_e2e_file(tmp_path):
+    (tmp_path / "e2e_bad.json").write_text(json.dumps({"columns": ["shape"], "rows": [["slots3_text200"]]}))
+    with pytest.raises(ResultsError, match="e2e_bad.json: not an e2e results file"):
+        load_results(tmp_path)
+
+
+def test_check_exits_1_on_a_missed_target(tmp_path, capsys):
+    path = tmp_path / "e2e_h100.json"
+    path.write_text(json.dumps(DATA))
+    assert main([str(path)]) == 0
+    assert main([str(path), "--check"]) == 1
+    met_only = {**DATA, "rows": [r for r in ROWS if r[2] == "eager" and r[3] != "geoscaffold+drop_padding"]}
+    path.write_text(json.dumps(met_only))
+    assert main([str(path), "--check"]) == 0
+    assert "| saving_kept |" in capsys.readouterr().out
+
+
+def _bench_e2e():
+    spec = importlib.util.spec_from_file_location("bench_e2e", ROOT / "benchmarks" / "bench_e2e.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path):
+    pytest.importorskip("lerobot")
+    bench = _bench_e2e()
+    args = ["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engines", "eager", "--shapes",
+            "slots3_text200", "--batches", "1", "--steps", "2", "--iters", "1", "--resume"]
+    first = args + ["--methods", "unpruned,geoscaffold@0.8+drop_padding"]
+    assert bench.main(first) == 0
+    path = tmp_path / "e2e_cpu.json"
+    data = json.loads(path.read_text())
+    rows = {(r["method"], r["ratio"]): r for r in rows_of(data)}
+    assert set(rows) == {("unpruned", "-"), ("geoscaffold+drop_padding", 0.8)}
+    assert rows[("unpruned", "-")]["max_diff"] == 0.0
+    assert all(isinstance(r["total_ms"], float) and isinstance(r["prefill_ms"], float) for r in rows.values())
+    # a new method reruns the group whole (speedups against the same run's unpruned row); the command says both
+    second = args + ["--methods", "unpruned,geoscaffold@0.8+drop_padding,fastv@0.8"]
+    assert bench.main(second) == 0
+    data = json.loads(path.read_text())
+    assert len(data["rows"]) == 3 and data["command"].count("bench_e2e.py") == 2
+    # everything already there: nothing reruns, nothing changes
+    assert bench.main(second) == 0
+    assert json.loads(path.read_text())["rows"] == data["rows"]
+    assert [t[0] for t in e2e_tables(data)[0]["rows"]] == ["eager"] * 3
