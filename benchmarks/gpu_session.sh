@@ -74,6 +74,10 @@ gpu_tests() {  # the three test runs at once; rc is the first failure
   for log in graphs lerobot parity; do echo "-- $log"; tail -15 "$logs/tests_$log.log"; done
   return $rc
 }
+e2e_targets() {  # the target summary and every missed target of the e2e rows so far (benchmarks/e2e_table.py)
+  local file; for file in "$out"/e2e_*.json; do
+    [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | grep -E '^### Issue|\| no \|$'; done; return 0
+}
 seed_e2e() {  # --resume goes on from the rows already in the repo (OUT is empty on every device call)
   local file; for file in benchmarks/results/e2e_*.json; do
     [[ -f "$file" && ! -f "$out/$(basename "$file")" ]] && cp "$file" "$out/"; done; return 0
@@ -93,10 +97,10 @@ run_step() {
                --benchmark-json "$out/pytest_benchmark.json" ;;
     fastpath) step fastpath "${GEOSCAFFOLD_FASTPATH_S:-420}" python -m pytest -q -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
                 -k "${GEOSCAFFOLD_FASTPATH_K:-}" ;;
-    e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-} ;;
+    e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-}; e2e_targets ;;
     e2e_compile) seed_e2e; step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
-                   --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding ;;
+                   --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding; e2e_targets ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
                     python benchmarks/bench_transformers.py --out '$out'" ;;
     *) echo "unknown step $1" ;;
