@@ -10,8 +10,9 @@ memory pool**. Inside a compiled ``mode="reduce-overhead"`` function, cudagraph 
 first created there would live in memory the pool reuses on later replays (cudagraph trees refuse to go on:
 "Detected N tensor(s) in the cudagraph pool not tracked as outputs"). Pools capture per thread (warm-up) or
 per capturing stream (recording), so a table is made on a short-lived worker thread, on that thread's
-default stream, and synchronized before use. During an actual capture nothing new may be created at all:
-the error says to run once first.
+default stream, and synchronized before use. During an actual capture no table may be created: the error
+says to run once first. A workspace whose caller says what to use instead (``in_capture``: the kernel's
+arrival counters) is then made inside the capture, uncached, and lives in the graph's own pool.
 """
 
 from __future__ import annotations
@@ -56,12 +57,20 @@ _workspaces: dict[tuple[Hashable, ...], Any] = {}
 _lock = threading.Lock()
 
 
-def cached_on_device(key: tuple[Hashable, ...], make: Callable[[], Any], device: torch.device | str) -> Any:
+def cached_on_device(key: tuple[Hashable, ...], make: Callable[[], Any], device: torch.device | str, *,
+                     in_capture: Callable[[], Any] | None = None) -> Any:
     """``make()`` once per ``(key, device)`` (a persistent workspace made on ``device``), outside every
-    CUDA-graph memory pool; later calls return the same object."""
+    CUDA-graph memory pool; later calls return the same object.
+
+    ``in_capture``: what to return, uncached, when the workspace is first needed while the current stream
+    captures a CUDA graph (it is then made inside the capture and lives in the graph's pool, as long as the
+    graph). None: raise, as for a table (see the module docstring).
+    """
     full_key = (*key, torch.device(device))
     value = _workspaces.get(full_key)
     if value is None:
+        if in_capture is not None and stream_is_capturing(full_key[-1]):
+            return in_capture()
         with _lock:
             value = _workspaces.get(full_key)
             if value is None:
@@ -69,12 +78,17 @@ def cached_on_device(key: tuple[Hashable, ...], make: Callable[[], Any], device:
     return value
 
 
+def stream_is_capturing(device: torch.device) -> bool:
+    """Whether the current stream of ``device`` is capturing a CUDA graph (never on other devices)."""
+    return device.type == "cuda" and torch.cuda.is_current_stream_capturing()
+
+
 def outside_graph_pools(make: Callable[[], Any], device: torch.device) -> Any:
     """``make()``, on CUDA run on a worker thread so that no CUDA-graph pool of this thread or of a capturing
     stream receives its allocations (see the module docstring); raises while the current stream captures."""
     if device.type != "cuda":
         return make()
-    if torch.cuda.is_current_stream_capturing():
+    if stream_is_capturing(device):
         raise RuntimeError(
             "geoscaffold: a device table was first needed during CUDA-graph capture; run the same call once "
             "before capturing it (warm-up), so tables exist outside the graph's memory pool"

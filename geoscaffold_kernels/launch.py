@@ -40,12 +40,18 @@ def _arrival_counters(device: torch.device, size: int) -> torch.Tensor:
 
     One buffer per (device, stream, capacity), so launches on different streams never share counters. A
     workspace the kernel writes, not a derived table, hence not a ``device_copies`` table; made outside
-    CUDA-graph pools like one (``device_cache.cached_on_device``): warm up once before capturing a graph.
+    CUDA-graph pools like one (``device_cache.cached_on_device``). A capture on a stream that never ran the
+    kernel before gets counters of its own instead, inside the graph (zeroed by a captured fill at every
+    replay): PyTorch's documented recipe warms up on a side stream and then captures on
+    ``torch.cuda.graph``'s own stream, which has no buffer yet and must not get a cached one made there.
     """
     stream = torch.cuda.current_stream(device).cuda_stream if device.type == "cuda" else 0
     capacity = 1 << max(max(size, 1024) - 1, 0).bit_length()
-    return cached_on_device(("arrival_counters", stream, capacity),
-                            lambda: torch.zeros(capacity, dtype=torch.int32, device=device), device)
+
+    def zeroed() -> torch.Tensor:
+        return torch.zeros(capacity, dtype=torch.int32, device=device)
+
+    return cached_on_device(("arrival_counters", stream, capacity), zeroed, device, in_capture=zeroed)
 
 
 @functools.cache

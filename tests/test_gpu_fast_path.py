@@ -58,6 +58,8 @@ def test_whole_call_graph_replays_equal_eager(pruning):
         from geoscaffold_kernels.lerobot_tools.inputs import make_batch
 
         observation = make_batch(policy, 1, 3, (1,), (9,), seed=5, max_length=24)["observation"]
+        if pruning == "drop_padding":  # select_action packs present cameras first: camera 2 runs in slot 1
+            handle.pin_drop_plan(DropPlan((0, 1), 24))
         policy.select_action(observation)
         policy.reset()
         policy.select_action(observation)

@@ -279,6 +279,24 @@ def test_select_action_through_the_policy(policy):
     assert bool(torch.isfinite(action).all())
 
 
+def test_select_action_runs_a_missing_camera_in_the_last_slot(policy):
+    """What ``DropPlan``'s docstring and the README say: through ``predict_action_chunk`` lerobot puts the
+    cameras an observation has first, so without camera 1 of 3 the pinned plan keeps slots (0, 1)."""
+    from geoscaffold_kernels.integrations.lerobot import DropPlan
+
+    observation = batch_for(policy, seed=23, masked=(1,))["observation"]
+    with enable_pruning(policy, ratio=0.8, drop_padding=True) as handle:
+        torch.manual_seed(0)
+        read = policy.predict_action_chunk(observation)
+        assert handle.last_drop_plan.views == (0, 1)
+        handle.pin_drop_plan(DropPlan((0, 1), MAX_LENGTH))
+        torch.manual_seed(0)
+        torch.testing.assert_close(policy.predict_action_chunk(observation), read, atol=1e-5, rtol=0)
+        handle.pin_drop_plan(DropPlan((0, 2), MAX_LENGTH))
+        with pytest.raises(ValueError, match="missing ones last"):
+            policy.predict_action_chunk(observation)
+
+
 def test_inner_model_and_batch_of_one():
     policy = tiny_policy("pi05")
     batch = batch_for(policy, seed=19, batch_size=1, prompts=(24,), masked=())

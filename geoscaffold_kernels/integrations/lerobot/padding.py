@@ -24,6 +24,10 @@ class DropPlan:
     """What ``drop_padding`` keeps: the camera slots run (indices into the policy's slots), and the text
     length kept (valid tokens first, then padding up to it).
 
+    Slots are the model's: ``sample_actions``' ``images`` list. Through ``policy.select_action`` lerobot
+    builds that list with the cameras present in the observation first, in ``config.image_features``
+    order, and the missing ones (masked) last, so a run without camera 1 of 3 has slots (0, 1) valid.
+
     Every shape of the pruned call follows from it, so a CUDA graph captured under one plan is valid for
     every batch that fits it (:meth:`fits`); pin one with ``enable_pruning(..., drop_plan=plan)`` or
     ``handle.pin_drop_plan(plan)``.

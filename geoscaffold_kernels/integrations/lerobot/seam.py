@@ -230,8 +230,9 @@ class PruningHandle:
             fits = plan.fits(img_masks, text_masks)
             if sync_checks_allowed(fits) and not bool(fits):
                 raise ValueError(f"this batch does not fit the pinned drop_padding plan {plan} (a camera slot "
-                                 "it drops has valid images, or a prompt is longer than its text length); "
-                                 "pin_drop_plan(None) to read the plan from each batch again")
+                                 "it drops has valid images, or a prompt is longer than its text length; "
+                                 "select_action puts the cameras an observation has first, missing ones "
+                                 "last); pin_drop_plan(None) to read the plan from each batch again")
             if self._keeps_tensors(fits):
                 self.last_plan_fits = fits
         self.last_drop_plan = plan
