@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 import time
 import traceback
@@ -39,6 +40,7 @@ LAYER = 2
 VIEWS, GRID = 2, (16, 16)
 PROMPT, ACTIONS = 40, 56  # OFT LIBERO: 8 x 7 action placeholders
 FAST_CAMERAS, FAST_PROMPT, FAST_VALID, FAST_STEPS = 2, 48, 40, 256
+FAST_ROUNDS = 3  # timed rounds of the pi0-FAST table (--smoke: 1)
 FAST_COLUMNS = ["batch", "method", "ratio", "prefix_tokens_after_K", "decode_steps", "first_token_ms", "total_ms",
                 "ms_per_decode_step", "first_token_speedup", "decode_step_speedup", "total_speedup"]
 COLUMNS = ["batch", "method", "ratio", "mode", "tokens_after_K", "ms", "speedup_vs_unpruned", "ideal_ms",
@@ -156,6 +158,34 @@ def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.
     return rows
 
 
+def profile_decode(model: Any, decode: Any, variants: tuple, path: Path) -> None:
+    """``torch.profiler`` tables (time per op: CUDA where there is one, else CPU) of 8 decode steps of each
+    variant, to ``path``."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from geoscaffold_kernels.integrations.lerobot.pi0_fast import enable_pruning_fast
+
+    cuda = next(model.parameters()).is_cuda
+    activities = [ProfilerActivity.CPU, ProfilerActivity.CUDA] if cuda else [ProfilerActivity.CPU]
+    sections = []
+    for name, ratio in variants:
+        handle = enable_pruning_fast(model, ratio=ratio, method=name) if ratio is not None else None
+        try:
+            with torch.no_grad():
+                decode(9)
+                with profile(activities=activities) as prof:
+                    decode(9)
+                    if cuda:
+                        torch.cuda.synchronize()
+        finally:
+            if handle is not None:
+                handle.disable()
+        table = prof.key_averages().table(sort_by="cuda_time_total" if cuda else "cpu_time_total", row_limit=30)
+        sections.append(f"== {name} ratio={ratio}: sample_actions_fast_kv_cache, 9 tokens\n{table}")
+    path.write_text("\n\n".join(sections))
+    print(f"    wrote {path}", flush=True)
+
+
 def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.dtype, rows: list[list],
                    save: Any) -> None:
     """lerobot pi0-FAST: ``sample_actions_fast_kv_cache`` (encode + prefill + sampled decode), pruned or not.
@@ -185,25 +215,38 @@ def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.
                            for _ in range(FAST_CAMERAS)],
                 "img_masks": [torch.ones(batch, dtype=torch.bool, device=device)] * FAST_CAMERAS,
                 "tokens": torch.randint(4, 1000, (batch, FAST_PROMPT), device=device, generator=gen), "masks": masks}
-        base = None
-        for name, ratio in (("unpruned", None), ("fastv", 0.875), ("geoscaffold", 0.75), ("geoscaffold", 0.875)):
-            handle = enable_pruning_fast(model, ratio=ratio, method=name) if ratio is not None else None
-            try:
-                with torch.no_grad():
-                    def decode(n: int, call: dict = call) -> Any:
-                        return model.sample_actions_fast_kv_cache(**call, max_decoding_steps=n, temperature=1.0)
+        variants = (("unpruned", None), ("fastv", 0.875), ("geoscaffold", 0.75), ("geoscaffold", 0.875))
 
-                    first = measure(lambda: decode(1), device=device, warmup=1, iters=3 if args.smoke else 5)
-                    total = measure(lambda: decode(steps), device=device, warmup=1, iters=2 if args.smoke else 3)
-            finally:
-                if handle is not None:
-                    handle.disable()
+        def decode(n: int, call: dict = call) -> Any:
+            return model.sample_actions_fast_kv_cache(**call, max_decoding_steps=n, temperature=1.0)
+
+        # Round by round, every variant once per round (round 0 warms up and is dropped): a 256-step call takes
+        # seconds, and timing the variants one after another lets clock or thermal drift favour the first.
+        timed: dict[tuple[str, float | None], tuple[list[float], list[float]]] = {v: ([], []) for v in variants}
+        for round_ in range((1 if args.smoke else FAST_ROUNDS) + 1):
+            for name, ratio in variants:
+                handle = enable_pruning_fast(model, ratio=ratio, method=name) if ratio is not None else None
+                try:
+                    with torch.no_grad():
+                        first = measure(lambda: decode(1), device=device, warmup=0, iters=2)
+                        total = measure(lambda: decode(steps), device=device, warmup=0, iters=1)
+                finally:
+                    if handle is not None:
+                        handle.disable()
+                if round_:
+                    timed[(name, ratio)][0].append(first)
+                    timed[(name, ratio)][1].append(total)
+        base = None
+        for name, ratio in variants:
+            first, total = (statistics.median(times) for times in timed[(name, ratio)])
             after = prefix if ratio is None else prefix - FAST_CAMERAS * (tokens - keep_count(tokens, ratio))
             per_step = (total - first) / (steps - 1)
             base = base or (first, total, per_step)
             rows.append([batch, name, ratio, after, steps, round(first, 3), round(total, 3), round(per_step, 4),
                          round(base[0] / first, 3), round(base[2] / per_step, 3), round(base[1] / total, 3)])
             print("   ", rows[-1], flush=True)
+        if args.profile_decode:
+            profile_decode(model, decode, variants, args.out / f"pi0_fast_decode_profile_b{batch}.txt")
         save()
 
 
@@ -213,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--smoke", action="store_true", help="tiny random Llama on the CPU (checks the script)")
     parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--skip-pi0-fast", action="store_true", help="only the OFT-shaped decoder table")
+    parser.add_argument("--profile-decode", action="store_true",
+                        help="also write torch.profiler tables of pi0-FAST decode steps per variant to --out")
     args = parser.parse_args(argv)
     started = time.perf_counter()
     device = torch.device("cpu" if args.smoke or not torch.cuda.is_available() else "cuda")
@@ -234,7 +279,8 @@ def main(argv: list[str] | None = None) -> int:
     fast_title = (f"lerobot pi0-FAST ({'tiny' if args.smoke else 'full'}, {str(dtype).split('.')[-1]}, random weights), "
                   f"{FAST_CAMERAS} camera slots + {FAST_PROMPT}-token prompt ({FAST_VALID} valid) + BOS, "
                   "sample_actions_fast_kv_cache, sampled at temperature 1 (runs every step). first_token = encode + prefill + 1 token; "
-                  "ms_per_decode_step = (total - first_token) / (steps - 1); anchor layer K = 2; eager")
+                  f"ms_per_decode_step = (total - first_token) / (steps - 1); anchor layer K = 2; eager; medians of "
+                  f"{1 if args.smoke else FAST_ROUNDS} rounds, each timing every row once")
     result = {"title": title, **header, "card": card, "columns": COLUMNS, "rows": rows,
               "tables": [{"title": title, "columns": COLUMNS, "rows": rows},
                          {"title": fast_title, "columns": FAST_COLUMNS, "rows": fast_rows}]}

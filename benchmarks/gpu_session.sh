@@ -102,7 +102,7 @@ run_step() {
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
                    --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding; e2e_targets ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
-                    tests=\$?; python benchmarks/bench_transformers.py --out '$out' && exit \$tests" ;;
+                    tests=\$?; python benchmarks/bench_transformers.py --out '$out' --profile-decode && exit \$tests" ;;
     *) echo "unknown step $1" ;;
   esac
 }

@@ -18,7 +18,7 @@ def test_smoke_run_writes_a_results_table(tmp_path):
     spec = importlib.util.spec_from_file_location("bench_transformers", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    assert bench.main(["--smoke", "--batch-sizes", "1", "--out", str(tmp_path)]) == 0
+    assert bench.main(["--smoke", "--batch-sizes", "1", "--profile-decode", "--out", str(tmp_path)]) == 0
     data = json.loads((tmp_path / "transformers_cpu.json").read_text())
     methods = {(row[1], row[2]) for row in data["rows"]}
     assert methods == {("unpruned", None), ("ideal", 0.75), ("ideal", 0.875), ("fastv", 0.75), ("fastv", 0.875),
@@ -32,3 +32,5 @@ def test_smoke_run_writes_a_results_table(tmp_path):
     if importlib.util.find_spec("lerobot") is not None:  # the pi0-FAST table needs lerobot
         assert set(fast) == {("unpruned", None), ("fastv", 0.875), ("geoscaffold", 0.75), ("geoscaffold", 0.875)}
         assert fast[("geoscaffold", 0.875)][3] == 2 * 32 + 48 + 1  # prefix tokens after K
+        profile = (tmp_path / "pi0_fast_decode_profile_b1.txt").read_text()
+        assert profile.count("== ") == 4 and "aten::" in profile  # one op table per variant
