@@ -7,10 +7,13 @@ random bfloat16 weights, initialised directly on the GPU, reads the OFT input on
 code read it on the host, which no CUDA graph can contain, pruned or not). For B = 1 and 8 it times the
 forward eagerly and replayed from a CUDA graph: unpruned, FastV and GeoScaffold at R = 0.75 / 0.875
 (``geoscaffold_kernels.integrations.transformers.enable_pruning``, anchor layer K = 2, OFT's prompt as
-queries), and in the same run the *ideal* loop: the same layers with a fixed kept set (first ``keep`` tokens of
-each view + every non-visual token) given in advance, no scoring and no selection, and the same output
-(scattered back to S rows, final norm, logits of every row). ``vs_ideal_pct`` is the pruned forward's
-overhead over that loop.
+queries), and in the same run two references with a fixed kept set (first ``keep`` tokens of each view + every
+non-visual token) given in advance, no scoring and no selection, and the same output (scattered back to S rows,
+final norm, logits of every row): *ideal*, the model's own forward through the same seam with the selection
+replaced by that set, and *ideal_loop*, a bare loop over the layers without the model's forward around it.
+``vs_ideal_pct`` is the pruned forward's overhead over *ideal*: what scoring and selection cost. Rows are
+timed round by round (every row once per round, medians of the rounds), since a launch-bound B = 1 forward
+drifts by more than the overhead being measured.
 
     python benchmarks/bench_transformers.py --out benchmarks/results     # GPU (~3 min with model init)
     python benchmarks/bench_transformers.py --smoke --out /tmp/x         # tiny config on CPU (seconds)
@@ -41,6 +44,7 @@ VIEWS, GRID = 2, (16, 16)
 PROMPT, ACTIONS = 40, 56  # OFT LIBERO: 8 x 7 action placeholders
 FAST_CAMERAS, FAST_PROMPT, FAST_VALID, FAST_STEPS = 2, 48, 40, 256
 FAST_ROUNDS = 3  # timed rounds of the pi0-FAST table (--smoke: 1)
+OFT_ROUNDS = 5  # timed rounds of the OFT table, each 5 calls of every row (--smoke: 1)
 FAST_COLUMNS = ["batch", "method", "ratio", "prefix_tokens_after_K", "decode_steps", "first_token_ms", "total_ms",
                 "ms_per_decode_step", "first_token_speedup", "decode_step_speedup", "total_speedup"]
 COLUMNS = ["batch", "method", "ratio", "mode", "tokens_after_K", "ms", "speedup_vs_unpruned", "ideal_ms",
@@ -95,7 +99,26 @@ def first_keep(keep: int, length: int, device: torch.device) -> torch.Tensor:
     return torch.cat(parts + [torch.arange(visual_end, length)]).to(device)
 
 
+def fixed_selection(handle: Any, kept: torch.Tensor) -> None:
+    """Make ``handle`` run layers ``>= K`` on the fixed kept set ``kept: [S']`` with no scoring and no
+    selection: the ideal row goes through the model's own forward and the same gathers / scatter as the
+    pruned rows, so ``vs_ideal_pct`` is what scoring + selection cost (benchmark-only; shadows a private
+    method of this handle instance)."""
+    from geoscaffold_kernels.integrations.transformers.anchor import ForwardState
+
+    def prune(hidden: torch.Tensor, anchor: tuple, cache: Any) -> ForwardState:
+        cols = kept.expand(hidden.shape[0], -1)
+        return ForwardState(cols=cols, rows=cols, run_len=cols.shape[1], residual=hidden)
+
+    handle._prune = prune
+
+
 def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.device) -> list[list]:
+    """Every variant x mode of one batch size, timed round by round (medians of ``OFT_ROUNDS`` rounds).
+
+    A B = 1 eager forward is launch-bound and drifts by more than a ms over a run; timing the variants one
+    after another would let that drift decide the ``vs_ideal_pct`` column.
+    """
     from geoscaffold_kernels import keep_count
     from geoscaffold_kernels.integrations.transformers import enable_pruning
     from geoscaffold_kernels.lerobot_tools.timing import measure
@@ -105,56 +128,78 @@ def bench_batch(model: Any, batch: int, args: argparse.Namespace, device: torch.
     embeds = torch.randn(batch, length, model.config.hidden_size, device=device, generator=gen,
                          dtype=model.dtype)
     embeds[:, -ACTIONS - 1:-1] = 0  # OFT zeroes the placeholders' embeddings
-    warmup, iters = (1, 2) if args.smoke else (3, 10)
+    rounds, iters = (1, 2) if args.smoke else (OFT_ROUNDS, 5)
     tokens = GRID[0] * GRID[1]
 
     def forward() -> torch.Tensor:
         return model(inputs_embeds=embeds, use_cache=False).logits
 
-    variants: list[tuple[str, float | None]] = [("unpruned", None)] + [("ideal", r) for r in RATIOS]
-    variants += [(method, r) for method in ("fastv", "geoscaffold") for r in RATIOS]
-    results: dict[tuple[str, float | None, str], float] = {}
-    rows: list[list] = []
-    for name, ratio in variants:
-        handle = None
-        if name in ("fastv", "geoscaffold"):
-            handle = enable_pruning(model, visual_start=visual_start, num_views=VIEWS, grid=GRID, ratio=ratio,
-                                    layer=LAYER, method=name, queries=(prompt_start, -(ACTIONS + 1)))
-            fn = forward
-        elif name == "ideal":
+    variants: list[tuple[str, float | None]] = [("unpruned", None)]
+    variants += [(name, r) for name in ("ideal", "ideal_loop", "fastv", "geoscaffold") for r in RATIOS]
+
+    def enable(name: str, ratio: float | None) -> Any:
+        if name in ("unpruned", "ideal_loop"):
+            return None
+        handle = enable_pruning(model, visual_start=visual_start, num_views=VIEWS, grid=GRID, ratio=ratio,
+                                layer=LAYER, method="geoscaffold" if name == "ideal" else name,
+                                queries=(prompt_start, -(ACTIONS + 1)))
+        if name == "ideal":
+            fixed_selection(handle, first_keep(keep_count(tokens, ratio), length, device))
+        return handle
+
+    def call(name: str, ratio: float | None) -> Any:
+        if name == "ideal_loop":
             kept = first_keep(keep_count(tokens, ratio), length, device)
-            fn = lambda kept=kept: ideal_loop(model, embeds, kept)
-        else:
-            fn = forward
-        after = length if ratio is None else length - VIEWS * (tokens - keep_count(tokens, ratio))
-        try:
-            with torch.no_grad():
+            return lambda: ideal_loop(model, embeds, kept)
+        return forward
+
+    # Set-up: each variant's eager output and (CUDA) its graph, captured while its handle is enabled; a
+    # replay only replays kernels, so the graphs are timed later with any handle state.
+    runs: dict[tuple[str, float | None, str], tuple[Any, float]] = {}
+    graphs = []
+    with torch.no_grad():
+        for name, ratio in variants:
+            handle = enable(name, ratio)
+            try:
+                fn = call(name, ratio)
                 eager_out = fn().float()
-                modes = [("eager", fn, 0.0)]
-                graph = None
+                runs[(name, ratio, "eager")] = (fn, 0.0)
                 if device.type == "cuda":
                     try:
                         graph, graph_out = _graph(fn)
                         graph.replay()
-                        diff = float((graph_out.float() - eager_out).abs().max())
-                        modes.append(("cuda_graph", graph.replay, diff))
+                        graphs.append(graph)
+                        runs[(name, ratio, "cuda_graph")] = (graph.replay, float((graph_out.float() - eager_out).abs().max()))
                     except Exception:  # noqa: BLE001  (keep the eager row)
                         traceback.print_exc()
-                for mode, run, diff in modes:
-                    ms = measure(run, device=device, warmup=warmup, iters=iters)
-                    results[(name, ratio, mode)] = ms
-                    base = results.get(("unpruned", None, mode), ms)
-                    ideal = results.get(("ideal", ratio, mode)) if name != "ideal" else None
-                    rows.append([batch, name, ratio, mode, after, round(ms, 3), round(base / ms, 3),
-                                 None if ideal is None else round(ideal, 3),
-                                 None if ideal is None else round(100 * (ms / ideal - 1), 2), diff])
-                    print("   ", rows[-1], flush=True)
-                del graph, eager_out
-        finally:
-            if handle is not None:
-                handle.disable()
-            if device.type == "cuda":
-                torch.cuda.empty_cache()
+                del eager_out
+            finally:
+                if handle is not None:
+                    handle.disable()
+        timed: dict[tuple[str, float | None, str], list[float]] = {key: [] for key in runs}
+        for _ in range(rounds + 1):  # round 0 warms up and is dropped
+            for name, ratio in variants:
+                handle = enable(name, ratio)
+                try:
+                    for key in [k for k in runs if k[:2] == (name, ratio)]:
+                        timed[key].append(measure(runs[key][0], device=device, warmup=1, iters=iters))
+                finally:
+                    if handle is not None:
+                        handle.disable()
+    rows: list[list] = []
+    for (name, ratio, mode), times in timed.items():
+        ms = statistics.median(times[1:])
+        base = statistics.median(timed.get(("unpruned", None, mode), times)[1:])
+        ideal_times = timed.get(("ideal", ratio, mode)) if name in ("fastv", "geoscaffold") else None
+        ideal = None if ideal_times is None else statistics.median(ideal_times[1:])
+        after = length if ratio is None else length - VIEWS * (tokens - keep_count(tokens, ratio))
+        rows.append([batch, name, ratio, mode, after, round(ms, 3), round(base / ms, 3),
+                     None if ideal is None else round(ideal, 3),
+                     None if ideal is None else round(100 * (ms / ideal - 1), 2), runs[(name, ratio, mode)][1]])
+        print("   ", rows[-1], flush=True)
+    del graphs
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
     return rows
 
 
@@ -273,7 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     title = (f"OpenVLA-OFT one-pass forward ({size} LlamaForCausalLM, {str(dtype).split('.')[-1]}, random weights, "
              f"SDPA), S = {length}: BOS + 2 x 256 visual + proprio + {PROMPT} prompt + {ACTIONS} action + stop, "
              f"anchor layer K = {LAYER}, queries = the prompt. ms = median forward incl. logits of every row; "
-             "ideal = fixed kept set, no scoring / selection")
+             "ideal = the model's forward on a fixed kept set, no scoring / selection; ideal_loop = the bare layer loop on it; "
+             f"medians of {1 if args.smoke else OFT_ROUNDS} rounds, each timing every row")
     rows: list[list] = []
     fast_rows: list[list] = []
     fast_title = (f"lerobot pi0-FAST ({'tiny' if args.smoke else 'full'}, {str(dtype).split('.')[-1]}, random weights), "

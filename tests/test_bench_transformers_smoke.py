@@ -21,7 +21,8 @@ def test_smoke_run_writes_a_results_table(tmp_path):
     assert bench.main(["--smoke", "--batch-sizes", "1", "--profile-decode", "--out", str(tmp_path)]) == 0
     data = json.loads((tmp_path / "transformers_cpu.json").read_text())
     methods = {(row[1], row[2]) for row in data["rows"]}
-    assert methods == {("unpruned", None), ("ideal", 0.75), ("ideal", 0.875), ("fastv", 0.75), ("fastv", 0.875),
+    assert methods == {("unpruned", None), ("ideal", 0.75), ("ideal", 0.875), ("ideal_loop", 0.75), ("ideal_loop", 0.875),
+                       ("fastv", 0.75), ("fastv", 0.875),
                        ("geoscaffold", 0.75), ("geoscaffold", 0.875)}
     by_name = {(row[1], row[2]): row for row in data["rows"]}
     assert by_name[("geoscaffold", 0.875)][4] == 1 + 2 * 32 + 1 + 40 + 56 + 1  # tokens after K
