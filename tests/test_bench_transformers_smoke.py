@@ -7,17 +7,45 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 pytest.importorskip("transformers")
 
 from benchmarks.report import load_results
 
 
-def test_smoke_run_writes_a_results_table(tmp_path):
+def _bench():
     path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_transformers.py"
     spec = importlib.util.spec_from_file_location("bench_transformers", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
+    return bench
+
+
+def test_ideal_row_computes_what_the_bare_loop_computes():
+    """The ``ideal`` reference (the model's forward through the seam, selection replaced by a fixed set) and
+    ``ideal_loop`` run the same layers on the same kept set: same logits, and not the unpruned ones."""
+    from geoscaffold_kernels import keep_count
+    from geoscaffold_kernels.integrations.transformers import enable_pruning
+
+    bench = _bench()
+    model = bench.build(True, torch.device("cpu"), torch.float32)
+    visual_start, prompt_start, length = bench.oft_layout()
+    embeds = torch.randn(2, length, model.config.hidden_size, generator=torch.Generator().manual_seed(0))
+    kept = bench.first_keep(keep_count(256, 0.875), length, torch.device("cpu"))
+    with torch.no_grad():
+        unpruned = model(inputs_embeds=embeds, use_cache=False).logits
+        loop = bench.ideal_loop(model, embeds, kept)
+        with enable_pruning(model, visual_start=visual_start, num_views=bench.VIEWS, grid=bench.GRID, ratio=0.875,
+                            layer=bench.LAYER, queries=(prompt_start, -(bench.ACTIONS + 1))) as handle:
+            bench.fixed_selection(handle, kept)
+            seam = model(inputs_embeds=embeds, use_cache=False).logits
+    torch.testing.assert_close(seam, loop, atol=1e-5, rtol=1e-5)
+    assert (seam - unpruned).abs().max() > 1e-3
+
+
+def test_smoke_run_writes_a_results_table(tmp_path):
+    bench = _bench()
     assert bench.main(["--smoke", "--batch-sizes", "1", "--profile-decode", "--out", str(tmp_path)]) == 0
     data = json.loads((tmp_path / "transformers_cpu.json").read_text())
     methods = {(row[1], row[2]) for row in data["rows"]}
