@@ -290,9 +290,9 @@ def bench_pi0_fast(args: argparse.Namespace, device: torch.device, dtype: torch.
             rows.append([batch, name, ratio, after, steps, round(first, 3), round(total, 3), round(per_step, 4),
                          round(base[0] / first, 3), round(base[2] / per_step, 3), round(base[1] / total, 3)])
             print("   ", rows[-1], flush=True)
+        save()  # before the profile: a call that runs out while profiling keeps this batch size's rows
         if args.profile_decode:
             profile_decode(model, decode, variants, args.out / f"pi0_fast_decode_profile_b{batch}.txt")
-        save()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -95,8 +95,8 @@ run_step() {
     breakdown) step breakdown 180 python benchmarks/prefill_breakdown.py ;;
     pybench) step pybench 90 python -m pytest -q -p no:cacheprovider benchmarks/test_bench_select.py --benchmark-enable \
                --benchmark-json "$out/pytest_benchmark.json" ;;
-    fastpath) step fastpath "${GEOSCAFFOLD_FASTPATH_S:-420}" python -m pytest -q -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
-                -k "${GEOSCAFFOLD_FASTPATH_K:-}" ;;
+    fastpath) step fastpath "${GEOSCAFFOLD_FASTPATH_S:-420}" python -m pytest -q -rA --durations=0 -p no:cacheprovider tests/test_gpu_fast_path.py \
+                tests/test_gpu_graphs.py -k "${GEOSCAFFOLD_FASTPATH_K:-}" ;;
     e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-}; e2e_targets ;;
     e2e_compile) seed_e2e; step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
