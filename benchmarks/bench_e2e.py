@@ -155,6 +155,41 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
     return row, actions.float()
 
 
+def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine: str, methods: list[str],
+               rows: list[dict[str, Any]], save: Any, device: torch.device, args: argparse.Namespace) -> None:
+    """One (engine, shape, batch) group, run whole in one process: its speedups and max_diff compare with the
+    unpruned row of the same run. Replaces the group's rows in ``rows``; ``save()`` after every row."""
+    base: dict[str, Any] | None = None
+    base_actions = None
+    rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != (shape, batch, engine)]
+    for method in methods:
+        name, ratio, drop = _parse_method(method)
+        label = name + ("+drop_padding" if drop else "")
+        print(f"-- {engine} {shape} B={batch} {method}", flush=True)
+        try:
+            row, actions = _run_row(policy, inputs, engine, method, args.steps, device, args.iters)
+        except Exception:  # noqa: BLE001 - one failed row must not stop the others
+            traceback.print_exc()
+            rows.append({"shape": shape, "batch": batch, "engine": engine, "method": label,
+                         "ratio": ratio if ratio else "-", "total_ms": "FAILED"})
+            save()
+            continue
+        row = {"shape": shape, "batch": batch, "engine": engine, **row}
+        if name == "unpruned":
+            base, base_actions = row, actions
+        if base is not None and base_actions is not None:
+            row["max_diff"] = float((actions - base_actions).abs().max())
+            row["total_speedup"] = round(base["total_ms"] / row["total_ms"], 3)
+            if "prefill_ms" in row and "prefill_ms" in base:
+                row["prefill_speedup"] = round(base["prefill_ms"] / row["prefill_ms"], 3)
+        for key in ("encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms", "total_ms"):
+            if isinstance(row.get(key), float):
+                row[key] = round(row[key], 3)
+        rows.append(row)
+        save()
+        print("   " + ", ".join(f"{k}={row.get(k)}" for k in COLUMNS if row.get(k) is not None), flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True)
@@ -215,57 +250,34 @@ def main(argv: list[str] | None = None) -> int:
                 "rows": [[r.get(c) for c in COLUMNS] for r in rows]}
         path.write_text(json.dumps(meta, indent=1))
 
-    for engine in engines:
-        compile_mode = engine.partition(":")[2] or None
-        for shape in args.shapes.split(","):
-            cameras, masked, valid, max_length = SHAPES[shape]
-            print(f"\n== {engine} {shape}: building pi0.5 ({args.size}, {dtype})", flush=True)
+    # The eager and graph engines run on one build of the model (the graph engine captures and then gives the
+    # model back as built); each compile mode needs its own build (lerobot compiles in the constructor). A build
+    # whose groups are all in the file is skipped.
+    plain = [e for e in engines if not e.startswith("compile:")]
+    builds = ([(plain, None)] if plain else []) + [([e], e.partition(":")[2]) for e in engines if e not in plain]
+    batches = [int(b) for b in args.batches.split(",")]
+    methods = args.methods.split(",")
+    for shape in args.shapes.split(","):
+        cameras, masked, valid, max_length = SHAPES[shape]
+        for build_engines, compile_mode in builds:
+            groups = {(engine, batch): [(shape, batch, engine, *_row_key(m)) for m in methods]
+                      for batch in batches for engine in build_engines}
+            if all(key in done for group in groups.values() for key in group):
+                continue
+            print(f"\n== {'/'.join(build_engines)} {shape}: building pi0.5 ({args.size}, {dtype})", flush=True)
             t0 = time.perf_counter()
             if compile_mode:
                 torch._dynamo.reset()
             policy = build_pi05(args.size, dtype=dtype, device=str(device), num_cameras=cameras,
                                 compile_model=compile_mode is not None, compile_mode=compile_mode or "max-autotune")
             print(f"   built in {time.perf_counter() - t0:.1f}s", flush=True)
-            for batch in (int(b) for b in args.batches.split(",")):
+            for batch in batches:
                 inputs = make_batch(policy, batch, cameras, masked, (valid,) * batch, seed=batch,
                                     max_length=max_length)["model_inputs"]
-                base: dict[str, Any] | None = None
-                base_actions = eager_actions = None
-                group = [(shape, batch, engine, *_row_key(m)) for m in args.methods.split(",")]
-                if all(key in done for key in group):
-                    continue
-                # A group (engine, shape, batch) runs whole in one process: its speedups and max_diff compare
-                # with the unpruned row of the same run.
-                rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != (shape, batch, engine)]
-                for method in args.methods.split(","):
-                    name, ratio, drop = _parse_method(method)
-                    label = name + ("+drop_padding" if drop else "")
-                    print(f"-- {engine} {shape} B={batch} {method}", flush=True)
-                    try:
-                        row, actions = _run_row(policy, inputs, engine, method, args.steps, device, args.iters)
-                    except Exception:  # noqa: BLE001 - one failed row must not stop the others
-                        traceback.print_exc()
-                        rows.append({"shape": shape, "batch": batch, "engine": engine, "method": label,
-                                     "ratio": ratio if ratio else "-", "total_ms": "FAILED"})
-                        save()
+                for engine in build_engines:
+                    if all(key in done for key in groups[engine, batch]):
                         continue
-                    row = {"shape": shape, "batch": batch, "engine": engine, **row}
-                    if name == "unpruned":
-                        base, base_actions = row, actions
-                    if engine == "eager":
-                        eager_actions = actions if name == "unpruned" else eager_actions
-                    if base is not None and base_actions is not None:
-                        row["max_diff"] = float((actions - base_actions).abs().max())
-                        row["total_speedup"] = round(base["total_ms"] / row["total_ms"], 3)
-                        if "prefill_ms" in row and "prefill_ms" in base:
-                            row["prefill_speedup"] = round(base["prefill_ms"] / row["prefill_ms"], 3)
-                    for key in ("encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms", "total_ms"):
-                        if isinstance(row.get(key), float):
-                            row[key] = round(row[key], 3)
-                    rows.append(row)
-                    save()
-                    print("   " + ", ".join(f"{k}={row.get(k)}" for k in COLUMNS if row.get(k) is not None),
-                          flush=True)
+                    _run_group(policy, inputs, shape, batch, engine, methods, rows, save, device, args)
             del policy
             torch.cuda.empty_cache() if device.type == "cuda" else None
     save()

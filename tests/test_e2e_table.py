@@ -116,9 +116,14 @@ def _bench_e2e():
     return module
 
 
-def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path):
+def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path, monkeypatch):
     pytest.importorskip("lerobot")
+    from geoscaffold_kernels.lerobot_tools import build
+
     bench = _bench_e2e()
+    builds = []
+    real_build = build.build_pi05
+    monkeypatch.setattr(build, "build_pi05", lambda *a, **k: builds.append(k) or real_build(*a, **k))
     args = ["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engines", "eager", "--shapes",
             "slots3_text200", "--batches", "1", "--steps", "2", "--iters", "1", "--resume"]
     first = args + ["--methods", "unpruned,geoscaffold@0.8+drop_padding"]
@@ -134,7 +139,9 @@ def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path):
     assert bench.main(second) == 0
     data = json.loads(path.read_text())
     assert len(data["rows"]) == 3 and data["command"].count("bench_e2e.py") == 2
-    # everything already there: nothing reruns, nothing changes
+    # everything already there: nothing reruns, nothing changes, and the model is not even built
+    assert len(builds) == 2
     assert bench.main(second) == 0
     assert json.loads(path.read_text())["rows"] == data["rows"]
+    assert len(builds) == 2
     assert [t[0] for t in e2e_tables(data)[0]["rows"]] == ["eager"] * 3
