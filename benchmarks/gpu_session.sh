@@ -27,6 +27,7 @@
 # GEOSCAFFOLD_FASTPATH_K: pytest -k filter of the fastpath step (default: every test).
 # GEOSCAFFOLD_FASTPATH_S: seconds the fastpath step may take (default 420).
 # GEOSCAFFOLD_E2E_ARGS: extra arguments of the e2e step (e.g. "--batches 1").
+# "e2e_b1 e2e" runs the B = 1 rows first and goes on with the rest (both resume from the same file) in one call.
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 set -uo pipefail
 out="${1:-benchmarks/results}"
@@ -97,6 +98,7 @@ run_step() {
                --benchmark-json "$out/pytest_benchmark.json" ;;
     fastpath) step fastpath "${GEOSCAFFOLD_FASTPATH_S:-420}" python -m pytest -q -rA --durations=0 -p no:cacheprovider tests/test_gpu_fast_path.py \
                 tests/test_gpu_graphs.py -k "${GEOSCAFFOLD_FASTPATH_K:-}" ;;
+    e2e_b1) seed_e2e; step e2e_b1 540 python benchmarks/bench_e2e.py --out "$out" --resume --batches 1; e2e_targets ;;
     e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-}; e2e_targets ;;
     e2e_compile) seed_e2e; step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
