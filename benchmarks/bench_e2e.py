@@ -24,17 +24,28 @@ row's cache: part of ``denoise_ms`` for unpruned rows; pruned rows read the pref
         --shapes slots3_text200 --methods unpruned,geoscaffold@0.8
     python benchmarks/bench_e2e.py --size tiny --device cpu --out /tmp/x --engines eager   # CPU smoke test
 
-Writes ``<out>/e2e_<card>.json`` after every row (``--resume`` skips the (engine, shape, batch) groups whose rows are all in
-it and reruns the others whole, so an interrupted run goes on where it stopped).
+Float32 matmul precision: lerobot keeps SigLIP's tower (and projector) in float32, and its ``compile_model=True``
+sets ``torch.set_float32_matmul_precision("high")`` (TF32) process-wide. Every group runs at one stated precision
+(``--float32-matmul-precision``, default ``high`` like the compiled engine; the file records it per engine): at
+torch's default (``highest``) the graph-replayed encode is full FP32, 44 of 91 ms (H200, B = 1, 3 slots).
+
+Writes ``<out>/e2e_<card>.json`` after every row. ``--resume`` skips the (engine, shape, batch) groups whose rows
+are all in it and reruns the other eager / graph groups whole, so an interrupted run goes on where it stopped;
+compile groups resume row by row (each row is a cold compile of minutes, so a group cannot fit one device call),
+against their unpruned row's actions, which the file keeps (``reference_actions``). Rows measured at another
+precision than asked for are measured again.
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
 import json
+import statistics
 import sys
 import time
 import traceback
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +60,8 @@ SHAPES = {  # name -> (camera slots, masked slots, valid prompt length, padded p
 }
 METHODS = ["unpruned", "fastv@0.8", "fastv@0.875", "fastv@0.9", "geoscaffold@0.8", "geoscaffold@0.875",
            "geoscaffold@0.9", "geoscaffold@0.8+drop_padding"]
+# files written before bench_e2e recorded it: eager and graph at torch's default, compile at lerobot's 'high'
+PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "compile": "high"}
 COLUMNS = ["shape", "batch", "engine", "method", "ratio", "encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms",
            "total_ms", "total_speedup", "prefill_speedup", "capture_s", "compile_s", "max_diff", "diff_vs_eager"]
 
@@ -155,30 +168,97 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
     return row, actions.float()
 
 
-def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine: str, methods: list[str],
-               rows: list[dict[str, Any]], save: Any, device: torch.device, args: argparse.Namespace) -> None:
-    """One (engine, shape, batch) group, run whole in one process: its speedups and max_diff compare with the
-    unpruned row of the same run. Replaces the group's rows in ``rows``; ``save()`` after every row."""
-    base: dict[str, Any] | None = None
-    base_actions = None
-    rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != (shape, batch, engine)]
+def _encode_actions(actions: torch.Tensor) -> dict[str, Any]:
+    array = actions.detach().float().cpu().contiguous()
+    return {"shape": list(array.shape), "float32_base64": base64.b64encode(array.numpy().tobytes()).decode()}
+
+
+def _decode_actions(stored: dict[str, Any]) -> torch.Tensor:
+    raw = bytearray(base64.b64decode(stored["float32_base64"]))
+    return torch.frombuffer(raw, dtype=torch.float32).reshape(stored["shape"])
+
+
+def _try_row(policy: Any, inputs: dict[str, Any], label: str, engine: str, method: str, device: torch.device,
+             args: argparse.Namespace, iters: int) -> tuple[dict[str, Any] | None, torch.Tensor | None]:
+    print(f"-- {label} {method}", flush=True)
+    try:
+        return _run_row(policy, inputs, engine, method, args.steps, device, iters)
+    except Exception:  # noqa: BLE001 - one failed row must not stop the others
+        traceback.print_exc()
+        return None, None
+
+
+def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine: str, methods: list[str],
+             device: torch.device, args: argparse.Namespace
+             ) -> Iterator[tuple[str, dict[str, Any] | None, torch.Tensor | None]]:
+    """``(method, row, actions)`` per method, ``row=None`` where it failed. The eager engine is host-bound and its
+    host's speed drifts (its unpruned call took 469 ms on one H200 host, 291 ms on another): its methods are
+    measured in ``--eager-rounds`` interleaved rounds, each stage's median over the rounds, so that a slow phase
+    of the host falls on every method alike rather than on whichever row it met."""
+    label = f"{engine} {shape} B={batch}"
+    rounds = args.eager_rounds if engine == "eager" else 1
+    if rounds <= 1:
+        for method in methods:
+            yield method, *_try_row(policy, inputs, label, engine, method, device, args, args.iters)
+        return
+    iters = max(1, args.iters // 2)
+    samples: dict[str, list[dict[str, Any]]] = {m: [] for m in methods}
+    actions: dict[str, torch.Tensor] = {}
+    failed: set[str] = set()
+    for _ in range(rounds):
+        for method in methods:
+            if method in failed:
+                continue
+            row, out = _try_row(policy, inputs, label, engine, method, device, args, iters)
+            if row is None:
+                failed.add(method)
+                continue
+            samples[method].append(row)
+            actions[method] = out  # the same inputs and noise every round: the same actions
     for method in methods:
+        if method in failed:
+            yield method, None, None
+            continue
+        merged = dict(samples[method][0])
+        for key, value in merged.items():
+            if isinstance(value, float):
+                merged[key] = statistics.median(r[key] for r in samples[method])
+        yield method, merged, actions[method]
+
+
+def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine: str, methods: list[str],
+               rows: list[dict[str, Any]], reference: dict[str, Any], save: Any, device: torch.device,
+               args: argparse.Namespace) -> None:
+    """One (engine, shape, batch) group: speedups and max_diff compare with its unpruned row (same noise).
+
+    eager / graph groups run whole in one process (their rows are seconds each). A compile row is a cold compile
+    of several minutes (436 s unpruned on an H200), so a group of them cannot fit one device call: compile rows
+    resume row by row, against the unpruned row of an earlier process on the same card, whose actions the file
+    keeps (``reference``). Replaces or adds the group's rows in ``rows``; ``save()`` after every row."""
+    group = (shape, batch, engine)
+    per_row = engine.startswith("compile:")
+    kept = {(r["method"], str(r["ratio"])): r for r in rows if (r["shape"], r["batch"], r["engine"]) == group}
+    if not per_row or "|".join(map(str, group)) not in reference:
+        kept = {}
+    rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != group] + list(kept.values())
+    base = kept.get(("unpruned", "-"))
+    base_actions = _decode_actions(reference["|".join(map(str, group))]) if base is not None else None
+    todo = [m for m in methods if _row_key(m) not in kept]
+    for method, row, actions in _measure(policy, inputs, shape, batch, engine, todo, device, args):
         name, ratio, drop = _parse_method(method)
-        label = name + ("+drop_padding" if drop else "")
-        print(f"-- {engine} {shape} B={batch} {method}", flush=True)
-        try:
-            row, actions = _run_row(policy, inputs, engine, method, args.steps, device, args.iters)
-        except Exception:  # noqa: BLE001 - one failed row must not stop the others
-            traceback.print_exc()
-            rows.append({"shape": shape, "batch": batch, "engine": engine, "method": label,
-                         "ratio": ratio if ratio else "-", "total_ms": "FAILED"})
+        if row is None:
+            rows.append({"shape": shape, "batch": batch, "engine": engine,
+                         "method": name + ("+drop_padding" if drop else ""), "ratio": ratio if ratio else "-",
+                         "total_ms": "FAILED"})
             save()
             continue
         row = {"shape": shape, "batch": batch, "engine": engine, **row}
         if name == "unpruned":
-            base, base_actions = row, actions
+            base, base_actions = row, actions.cpu()
+            if per_row:
+                reference["|".join(map(str, group))] = _encode_actions(actions)
         if base is not None and base_actions is not None:
-            row["max_diff"] = float((actions - base_actions).abs().max())
+            row["max_diff"] = float((actions.cpu() - base_actions).abs().max())
             row["total_speedup"] = round(base["total_ms"] / row["total_ms"], 3)
             if "prefill_ms" in row and "prefill_ms" in base:
                 row["prefill_speedup"] = round(base["prefill_ms"] / row["prefill_ms"], 3)
@@ -202,7 +282,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--iters", type=int, default=5)
+    parser.add_argument("--eager-rounds", type=int, default=3,
+                        help="interleaved rounds of the eager engine's methods (each --iters // 2 timed runs a stage)")
     parser.add_argument("--resume", action="store_true", help="skip rows already in the results file")
+    parser.add_argument("--float32-matmul-precision", default="high", choices=["highest", "high", "medium"],
+                        help="torch.set_float32_matmul_precision for the eager and graph engines (compile engines "
+                             "run at 'high': lerobot's compile_model=True sets it)")
     args = parser.parse_args(argv)
 
     from geoscaffold_kernels.launch_config import current_config
@@ -217,7 +302,15 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"e2e_{_slug(card)}.json"
+    # lerobot keeps SigLIP's tower in float32, and its compile_model=True sets 'high' (TF32) process-wide: every
+    # group runs at one stated precision, or the graph / eager encode would be full FP32 against the compiled TF32
+    precision = {"eager": args.float32_matmul_precision, "graph": args.float32_matmul_precision,
+                 "compile": "high"}
+    if device.type != "cuda":
+        precision = dict.fromkeys(precision, "n/a (cpu)")
+
     rows: list[dict[str, Any]] = []
+    reference: dict[str, Any] = {}  # "engine|shape|batch" -> the unpruned actions of a compile group
     if args.resume and path.exists():
         previous = json.loads(path.read_text())
         rows = [dict(zip(COLUMNS, r)) for r in previous["rows"]]
@@ -225,6 +318,14 @@ def main(argv: list[str] | None = None) -> int:
         earlier = [c for c in str(previous.get("command", "")).split(" ; ") if c]
         header["command"] = " ; ".join(earlier + [header["command"]] * (header["command"] not in earlier))
         rows = [r for r in rows if r.get("total_ms") != "FAILED"]  # a failed row is tried again
+        measured_at = previous.get("float32_matmul_precision", PRECISION_BEFORE_IT_WAS_RECORDED)
+        stale = sorted(e for e in precision if measured_at.get(e) != precision[e])
+        if stale:  # one file, one precision per engine: those rows are measured again
+            print(f"resume: rerunning the {', '.join(stale)} rows (measured at float32 matmul precision "
+                  f"{measured_at}, now {precision})", flush=True)
+            rows = [r for r in rows if r["engine"].partition(":")[0] not in stale]
+        reference = {k: v for k, v in previous.get("reference_actions", {}).items()
+                     if k.partition("|")[0].partition(":")[0] not in stale}
     done = {(r["shape"], r["batch"], r["engine"], r["method"], str(r["ratio"])) for r in rows}
     dtype = "bfloat16" if device.type == "cuda" else "float32"
     launch_config = current_config(device).as_dict() if device.type == "cuda" else None
@@ -237,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         # whichever row comes later
         from torch._inductor import config as inductor_config
 
+        caches_were_disabled = inductor_config.force_disable_caches
         inductor_config.force_disable_caches = True
         # and none of them pays the process's one-time compile costs (inductor's imports, its worker pool, the
         # first C++ / Triton toolchain run): a throwaway compile takes them before the first row
@@ -246,8 +348,9 @@ def main(argv: list[str] | None = None) -> int:
     def save() -> None:
         meta = {"title": "pi0.5 whole action call per stage (ms): engines x pruning methods, "
                          f"{args.steps} denoise steps, random weights, {dtype}", **header, "card": card,
+                "float32_matmul_precision": {e: precision[e] for e in ("eager", "graph", "compile")},
                 "launch_config": launch_config, "columns": COLUMNS,
-                "rows": [[r.get(c) for c in COLUMNS] for r in rows]}
+                "rows": [[r.get(c) for c in COLUMNS] for r in rows], "reference_actions": reference}
         path.write_text(json.dumps(meta, indent=1))
 
     # The eager and graph engines run on one build of the model (the graph engine captures and then gives the
@@ -277,11 +380,15 @@ def main(argv: list[str] | None = None) -> int:
                 for engine in build_engines:
                     if all(key in done for key in groups[engine, batch]):
                         continue
-                    _run_group(policy, inputs, shape, batch, engine, methods, rows, save, device, args)
+                    if device.type == "cuda":  # (the CPU smoke test leaves its process's settings alone)
+                        torch.set_float32_matmul_precision(precision[engine.partition(":")[0]])
+                    _run_group(policy, inputs, shape, batch, engine, methods, rows, reference, save, device, args)
             del policy
             torch.cuda.empty_cache() if device.type == "cuda" else None
     save()
     print(f"\nwrote {path}")
+    if any(e.startswith("compile:") for e in engines):  # (tests call main in their own process)
+        inductor_config.force_disable_caches = caches_were_disabled
     return 0
 
 

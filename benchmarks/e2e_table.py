@@ -17,7 +17,8 @@ The targets, each a ratio of two rows of one run on one card (issue 15), one lin
   shorter prefix, no cache clone) comes on top. Engines with stage timings only (eager, graph);
 - ``gs_vs_fastv``: GeoScaffold's total at most 1.02x FastV's at the same ratio;
 - ``speedup_r0.8`` / ``speedup_r0.8_drop``: total speedup over the same engine unpruned at R = 0.8 at least 1.15x,
-  and with ``drop_padding`` at least 1.35x;
+  and with ``drop_padding`` at least 1.35x (only in shapes with a masked camera slot: the issue's 1.35x is for
+  "drop_padding and the masked-camera skip", and with no masked slot there is nothing to skip);
 - ``graph_vs_compile``: our whole-call graph's unpruned total no slower than the fastest unpruned
   ``compile:<mode>`` row of the same shape and batch (only where such a row exists);
 - ``capture_s``: capturing the whole call takes at most 20 s.
@@ -28,7 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,9 @@ SHAPE_TITLES = {
     "slots3_text200": "3 camera slots (1 masked), 200 prompt tokens (60 valid)",
     "cams2_text48": "2 cameras, 48 prompt tokens (40 valid)",
 }
+# the camera slots masked for the whole batch in each shape: the masked-camera skip that speedup_r0.8_drop
+# presumes exists only where there is one (cams2_text48 has none, so its drop_padding rows only drop text padding)
+MASKED_SLOTS = {"slots3_text200": 1, "cams2_text48": 0}
 METHOD_ORDER = ["unpruned", "fastv", "geoscaffold", "geoscaffold+drop_padding"]
 TABLE4_COLUMNS = ["engine", "method", "R", "encode ms", "prefill ms", "denoise ms", "total ms", "total x",
                   "prefill x", "compile s", "capture s", "max diff"]
@@ -155,13 +159,15 @@ def _engine_targets(key: tuple[str, int, str], group: list[dict[str, Any]]) -> l
                                     GS_VS_FASTV_MAX))
         if r.get("ratio") == 0.8 and r["method"] == "geoscaffold":
             out.append(_at_least("speedup_r0.8", key, r, _number(r.get("total_speedup")), SPEEDUP_R08_MIN))
-        if r.get("ratio") == 0.8 and r["method"] == "geoscaffold+drop_padding":
+        if r.get("ratio") == 0.8 and r["method"] == "geoscaffold+drop_padding" and MASKED_SLOTS.get(key[0], 1):
             out.append(_at_least("speedup_r0.8_drop", key, r, _number(r.get("total_speedup")), SPEEDUP_R08_DROP_MIN))
     return out
 
 
-def check_targets(rows: list[dict[str, Any]]) -> list[Target]:
-    """Every target of issue 15 that the rows allow checking (module docstring), in table order."""
+def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None = None) -> list[Target]:
+    """Every target of issue 15 that the rows allow checking (module docstring), in table order. ``precision``:
+    the file's float32 matmul precision per engine; ``graph_vs_compile`` says when the two differ."""
+    unlike = precision is not None and precision.get("graph") != precision.get("compile")
     targets: list[Target | None] = []
     for (shape, batch), group in _groups(rows):
         engines = sorted({r["engine"] for r in group}, key=_engine_rank)
@@ -171,20 +177,25 @@ def check_targets(rows: list[dict[str, Any]]) -> list[Target]:
         compiled = [float(r["total_ms"]) for r in group if r["engine"].startswith("compile:")
                     and r["method"] == "unpruned" and _number(r.get("total_ms"))]
         if graph is not None and compiled and _number(graph.get("total_ms")):
-            targets.append(_at_most("graph_vs_compile", (shape, batch, "graph"), graph,
-                                    float(graph["total_ms"]) / min(compiled), 1.0))
+            target = _at_most("graph_vs_compile", (shape, batch, "graph"), graph,
+                              float(graph["total_ms"]) / min(compiled), 1.0)
+            if target is not None and unlike:
+                target = replace(target, needed=f"{target.needed} (graph at float32 matmul precision "
+                                                f"{precision['graph']}, compile at {precision['compile']})")
+            targets.append(target)
     return [t for t in targets if t is not None]
 
 
 def e2e_tables(data: dict) -> list[dict[str, Any]]:
     """The Table-4 tables and the target table of one e2e results file (keys of the file inherited by each)."""
     rows = rows_of(data)
-    meta = {k: v for k, v in data.items() if k not in ("title", "columns", "rows", "tables")}
-    targets = check_targets(rows)
+    meta = {k: v for k, v in data.items()
+            if k not in ("title", "columns", "rows", "tables", "notes", "reference_actions")}
+    targets = check_targets(rows, data.get("float32_matmul_precision"))
     met = sum(t.met for t in targets)
     target_table = {"title": f"Issue 15's targets on these rows: {met} of {len(targets)} met "
                              "(value: the ratio each target bounds; benchmarks/e2e_table.py)",
-                    "columns": TARGET_COLUMNS, "rows": [t.cells() for t in targets]}
+                    "columns": TARGET_COLUMNS, "rows": [t.cells() for t in targets], "notes": data.get("notes")}
     return [{**meta, **t} for t in (*table4(rows), target_table)]
 
 
@@ -198,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
 
     data = json.loads(args.results.read_text())
     print("\n\n".join(render_table(t) for t in e2e_tables(data)))
-    missed = [t for t in check_targets(rows_of(data)) if not t.met]
+    missed = [t for t in check_targets(rows_of(data), data.get("float32_matmul_precision")) if not t.met]
     return 1 if args.check and missed else 0
 
 

@@ -79,10 +79,14 @@ e2e_targets() {  # the target summary and every missed target of the e2e rows so
   local file; for file in "$out"/e2e_*.json; do
     [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | grep -E '^### Issue|\| no \|$'; done; return 0
 }
-seed_e2e() {  # --resume goes on from the rows already in the repo (OUT is empty on every device call)
-  local file; for file in benchmarks/results/e2e_*.json; do
+# --resume goes on from the rows so far. OUT is empty on every device call, so they come from .gpu_state/ (git-ignored:
+# the device tool keeps ignored files between calls on one warm machine, so back-to-back calls continue each
+# other) or else from the repo's committed file.
+seed_e2e() {
+  local file; for file in .gpu_state/e2e_*.json benchmarks/results/e2e_*.json; do
     [[ -f "$file" && ! -f "$out/$(basename "$file")" ]] && cp "$file" "$out/"; done; return 0
 }
+keep_e2e() { mkdir -p .gpu_state && cp "$out"/e2e_*.json .gpu_state/ 2>/dev/null; e2e_targets; }
 run_step() {
   case $1 in
     tune) step tune 120 python benchmarks/tune_kernel.py --out "$out" --budget-s "${GEOSCAFFOLD_TUNE_S:-100}"
@@ -98,11 +102,11 @@ run_step() {
                --benchmark-json "$out/pytest_benchmark.json" ;;
     fastpath) step fastpath "${GEOSCAFFOLD_FASTPATH_S:-420}" python -m pytest -q -rA --durations=0 -p no:cacheprovider tests/test_gpu_fast_path.py \
                 tests/test_gpu_graphs.py -k "${GEOSCAFFOLD_FASTPATH_K:-}" ;;
-    e2e_b1) seed_e2e; step e2e_b1 540 python benchmarks/bench_e2e.py --out "$out" --resume --batches 1; e2e_targets ;;
-    e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-}; e2e_targets ;;
+    e2e_b1) seed_e2e; step e2e_b1 540 python benchmarks/bench_e2e.py --out "$out" --resume --batches 1; keep_e2e ;;
+    e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-}; keep_e2e ;;
     e2e_compile) seed_e2e; step e2e_compile 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
-                   --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding; e2e_targets ;;
+                   --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding; keep_e2e ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
                     tests=\$?; python benchmarks/bench_transformers.py --out '$out' --profile-decode && exit \$tests" ;;
     *) echo "unknown step $1" ;;

@@ -56,6 +56,14 @@ def render_table(t: dict, *, level: int = 3) -> str:
     if t.get("launch_config"):
         lines.append("")
         lines.append("launch config: " + ", ".join(f"{k}={v}" for k, v in t["launch_config"].items()))
+    if t.get("float32_matmul_precision"):
+        lines.append("")
+        lines.append("float32 matmul precision: "
+                     + ", ".join(f"{k} {v}" for k, v in t["float32_matmul_precision"].items()))
+    notes = t.get("notes") or ()
+    for note in [notes] if isinstance(notes, str) else notes:
+        lines.append("")
+        lines.append(f"- {_fmt(note)}")
     lines.append("")
     cols = [_fmt(c) for c in t["columns"]]
     lines.append("| " + " | ".join(cols) + " |")

@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from benchmarks.e2e_table import check_targets, e2e_tables, main, rows_of, table4
 from benchmarks.report import ResultsError, load_results
@@ -116,7 +117,7 @@ def _bench_e2e():
     return module
 
 
-def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path, monkeypatch):
+def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path, monkeypatch, capsys):
     pytest.importorskip("lerobot")
     from geoscaffold_kernels.lerobot_tools import build
 
@@ -126,8 +127,11 @@ def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(build, "build_pi05", lambda *a, **k: builds.append(k) or real_build(*a, **k))
     args = ["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engines", "eager", "--shapes",
             "slots3_text200", "--batches", "1", "--steps", "2", "--iters", "1", "--resume"]
-    first = args + ["--methods", "unpruned,geoscaffold@0.8+drop_padding"]
+    first = args + ["--methods", "unpruned,geoscaffold@0.8+drop_padding", "--eager-rounds", "2"]
     assert bench.main(first) == 0
+    # the eager methods are measured in interleaved rounds (a slow phase of the host falls on all of them)
+    started = [line.split()[-1] for line in capsys.readouterr().out.splitlines() if line.startswith("-- eager")]
+    assert started == ["unpruned", "geoscaffold@0.8+drop_padding"] * 2
     path = tmp_path / "e2e_cpu.json"
     data = json.loads(path.read_text())
     rows = {(r["method"], r["ratio"]): r for r in rows_of(data)}
@@ -144,4 +148,80 @@ def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path, monkeypatch):
     assert bench.main(second) == 0
     assert json.loads(path.read_text())["rows"] == data["rows"]
     assert len(builds) == 2
+    # rows measured at another float32 matmul precision (a file from before it was recorded: eager at torch's
+    # default) are measured again, not mixed into one table
+    del data["float32_matmul_precision"]
+    path.write_text(json.dumps(data))
+    assert bench.main(second) == 0
+    assert len(builds) == 3
+    assert json.loads(path.read_text())["float32_matmul_precision"]["eager"] == "n/a (cpu)"
     assert [t[0] for t in e2e_tables(data)[0]["rows"]] == ["eager"] * 3
+
+
+def test_bench_e2e_compile_rows_resume_one_by_one_against_the_stored_unpruned_actions(tmp_path, monkeypatch):
+    # a cold compile of full-size pi0.5 takes minutes (436 s on an H200), so compile rows must resume row by row
+    pytest.importorskip("lerobot")
+    from geoscaffold_kernels.lerobot_tools import build
+
+    bench = _bench_e2e()
+    builds = []
+    real_build = build.build_pi05
+    monkeypatch.setattr(build, "build_pi05", lambda *a, **k: builds.append(k) or real_build(*a, **k))
+    args = ["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engines", "compile", "--compile-modes",
+            "default", "--shapes", "slots3_text200", "--batches", "1", "--steps", "2", "--iters", "1", "--resume"]
+    assert bench.main(args + ["--methods", "unpruned"]) == 0
+    path = tmp_path / "e2e_cpu.json"
+    first = json.loads(path.read_text())
+    (stored,) = first["reference_actions"].values()
+    unpruned_actions = bench._decode_actions(stored)
+    # the stored actions are the compiled unpruned call's: the eager call on the same inputs and noise agrees
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
+
+    policy = real_build("tiny", dtype="float32", device="cpu", num_cameras=3)
+    cameras, masked, valid, max_length = bench.SHAPES["slots3_text200"]
+    inputs = make_batch(policy, 1, cameras, masked, (valid,), seed=1, max_length=max_length)["model_inputs"]
+    with torch.no_grad():
+        eager = policy.model.sample_actions(**inputs, num_steps=2).float()
+    torch.testing.assert_close(unpruned_actions, eager, atol=1e-4, rtol=1e-4)
+
+    assert bench.main(args + ["--methods", "unpruned,geoscaffold@0.8"]) == 0
+    second = json.loads(path.read_text())
+    rows = {(r["method"], r["ratio"]): r for r in rows_of(second)}
+    assert len(builds) == 2  # one compile per row: the unpruned row was not compiled again
+    assert rows[("unpruned", "-")] == dict(zip(bench.COLUMNS, first["rows"][0]))
+    pruned = rows[("geoscaffold", 0.8)]
+    assert isinstance(pruned["compile_s"], float) and pruned["max_diff"] > 0
+    assert pruned["total_speedup"] == round(rows[("unpruned", "-")]["total_ms"] / pruned["total_ms"], 3)
+
+
+def test_the_drop_padding_speedup_is_checked_only_where_a_camera_slot_is_masked():
+    rows = [["cams2_text48", *r[1:]] for r in ROWS]  # the same rows in the shape without a masked slot
+    names = {(t.name, t.engine) for t in check_targets(rows_of({**DATA, "rows": rows}))}
+    assert ("speedup_r0.8", "eager") in names and ("speedup_r0.8_drop", "eager") not in names
+
+
+def test_graph_vs_compile_says_when_the_two_ran_at_different_matmul_precisions():
+    precision = {"eager": "highest", "graph": "highest", "compile": "high"}
+    (target,) = [t for t in check_targets(rows_of(DATA), precision) if t.name == "graph_vs_compile"]
+    assert "graph at float32 matmul precision highest, compile at high" in target.needed
+    (same,) = [t for t in check_targets(rows_of(DATA), dict(precision, graph="high"))
+               if t.name == "graph_vs_compile"]
+    assert same.needed == "<= 1.0"
+
+
+def test_the_rendered_tables_state_the_precision_and_the_target_table_carries_the_notes():
+    from geoscaffold_kernels.markdown import render_table
+
+    data = {**DATA, "float32_matmul_precision": {"eager": "high", "graph": "high", "compile": "high"},
+            "notes": ["merged by hand from two calls"], "reference_actions": {"x": {"shape": [1]}}}
+    table, targets = (render_table(t) for t in e2e_tables(data))
+    assert "float32 matmul precision: eager high, graph high, compile high" in table
+    assert "merged by hand" not in table and "- merged by hand from two calls" in targets
+    assert "reference_actions" not in e2e_tables(data)[0]
+
+
+def test_a_single_note_string_is_one_bullet():
+    from geoscaffold_kernels.markdown import render_table
+
+    text = render_table({"title": "t", "columns": ["a"], "rows": [[1]], "notes": "one note"})
+    assert "- one note" in text and "- o\n" not in text

@@ -164,3 +164,47 @@ def test_select_action_goes_through_the_graph():
     torch.manual_seed(0)
     torch.testing.assert_close(policy.select_action(batch), first, atol=0, rtol=0)
     torch.testing.assert_close(second, first, atol=0, rtol=0)
+
+
+@pytest.fixture
+def restore_fp32_precision():
+    backends = torch.backends
+    saved = (backends.fp32_precision, backends.cuda.matmul.fp32_precision, backends.cudnn.conv.fp32_precision)
+    yield
+    backends.fp32_precision, backends.cuda.matmul.fp32_precision, backends.cudnn.conv.fp32_precision = saved
+
+
+def test_a_changed_matmul_precision_is_a_new_graph_not_a_stale_replay(restore_fp32_precision):
+    # cuBLAS picks TF32 kernels or not when a graph is recorded: a replay after the setting changed would
+    # no longer equal the eager call
+    policy = tiny_policy("pi05")
+    with CpuReplay(policy) as graphs:
+        a = _inputs(policy, 1)
+        policy.model.sample_actions(**a, num_steps=NUM_STEPS)
+        policy.model.sample_actions(**a, num_steps=NUM_STEPS)
+        assert len(graphs.stats.captures) == 1 and graphs.stats.replays == 1
+        torch.backends.cuda.matmul.fp32_precision = "tf32"
+        policy.model.sample_actions(**a, num_steps=NUM_STEPS)
+        assert len(graphs.stats.captures) == 2
+        torch.backends.cudnn.conv.fp32_precision = "ieee"
+        policy.model.sample_actions(**a, num_steps=NUM_STEPS)
+        assert len(graphs.stats.captures) == 3
+
+
+def test_the_full_fp32_hint_names_the_setting_only_for_mixed_precision_models(restore_fp32_precision):
+    from geoscaffold_kernels.integrations.lerobot.graphs import _full_fp32_hint
+
+    model = tiny_policy("pi05").model
+    torch.backends.cuda.matmul.fp32_precision = "ieee"
+    assert _full_fp32_hint(model) is None  # all float32: the user asked for float32
+    model.to(torch.bfloat16)
+    assert _full_fp32_hint(model) is None  # nothing kept in float32
+    vision = model.paligemma_with_expert.paligemma.model.vision_tower
+    vision.to(torch.float32)  # what lerobot's to_bfloat16_for_selected_params does
+    hint = _full_fp32_hint(model)
+    assert hint is not None and "set_float32_matmul_precision('high')" in hint
+    torch.backends.cuda.matmul.fp32_precision = "tf32"
+    assert _full_fp32_hint(model) is None
+    torch.backends.cuda.matmul.fp32_precision = "none"  # defers to the global setting
+    torch.backends.fp32_precision = "tf32"
+    assert _full_fp32_hint(model) is None

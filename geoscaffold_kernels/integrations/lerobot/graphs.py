@@ -30,7 +30,7 @@ contain; the warm-up records each one and the capture reuses those device tensor
 which checks that the values are the same).
 
 Replayed actions equal the eager call on the same inputs and noise: the graph replays the eager call's own
-kernels (bit-identical on the H100 where tested, see ``benchmarks/results/e2e_*.json``; the GPU tests
+kernels (bit-identical in all 32 graph rows of ``benchmarks/results/e2e_h200.json``, H200; the GPU tests
 allow ``1e-5`` for kernels whose algorithm choice could change between processes).
 """
 
@@ -202,6 +202,7 @@ class WholeCallGraph:
         self.failures: dict[Any, str] = {}
         self._graphs: OrderedDict[Any, _Captured] = OrderedDict()
         self._pool: Any = None
+        self._hinted = False
         # The uncompiled method, also under lerobot's compile_model=True (whose torch.compile'd attribute is
         # shadowed, and restored by disable()).
         self._eager: Callable[..., Tensor] = type(model).sample_actions.__get__(model)
@@ -240,7 +241,7 @@ class WholeCallGraph:
         if why is None:
             tensors: list[Tensor] = []
             try:
-                key = (_flatten(args, tensors), _flatten(sorted(kwargs.items()), tensors),
+                key = (_flatten(args, tensors), _flatten(sorted(kwargs.items()), tensors), _arithmetic_key(),
                        *self._pruning_key(args, kwargs))
             except TypeError as error:
                 why = str(error)
@@ -294,6 +295,11 @@ class WholeCallGraph:
 
     def _capture(self, key: Any, args: tuple, kwargs: dict, tensors: list[Tensor]) -> Tensor:
         started = time.perf_counter()
+        if not self._hinted and _on_cuda(tensors):
+            self._hinted = True
+            hint = _full_fp32_hint(self.model)
+            if hint is not None:
+                warnings.warn(hint, UserWarning, stacklevel=3)
         inputs = [t.clone() for t in tensors]
         position = [0]
         static_args = _rebuild(args, inputs, position)
@@ -335,6 +341,46 @@ class WholeCallGraph:
         s = self.stats
         return (f"WholeCallGraph({'enabled' if self.enabled else 'disabled'}, {len(self._graphs)} graphs, "
                 f"{s.replays} replays, {s.eager_calls} eager calls)")
+
+
+def _arithmetic_key() -> tuple[str, str, str, bool]:
+    """The process-wide math settings a capture bakes into its kernels (cuBLAS / cuDNN choose TF32 or not when
+    recorded): a replay after one of them changes would no longer equal the eager call, so it is a new key.
+    Read through torch's per-backend ``fp32_precision`` API: the legacy ``torch.get_float32_matmul_precision()``
+    raises once a user has mixed the two APIs."""
+    backends = torch.backends
+    return (backends.fp32_precision, backends.cuda.matmul.fp32_precision, backends.cudnn.conv.fp32_precision,
+            backends.cuda.matmul.allow_bf16_reduced_precision_reduction)
+
+
+def _on_cuda(tensors: list[Tensor]) -> bool:
+    return bool(tensors) and tensors[0].device.type == "cuda"
+
+
+def _full_fp32_hint(model: torch.nn.Module) -> str | None:
+    """The warning a capture gives once when a reduced-precision model keeps float32 matrices (lerobot keeps
+    SigLIP's tower and projector in float32) and float32 matmuls run without TF32, torch's default; lerobot's
+    ``compile_model=True`` sets ``torch.set_float32_matmul_precision('high')`` (TF32) process-wide. On an H200
+    (pi0.5, B = 1, 3 camera slots) that full-FP32 encode is 44 of the graph-replayed call's 91 ms. ``None``
+    when it does not apply (a model all in float32 asked for full float32)."""
+    if not _full_fp32_matmuls():
+        return None
+    matrices = {p.dtype for p in model.parameters() if p.dim() >= 2}
+    if torch.float32 not in matrices or not matrices & {torch.bfloat16, torch.float16}:
+        return None
+    return ("geoscaffold: this bfloat16/float16 model keeps float32 weights (lerobot keeps the vision tower in "
+            "float32), and float32 matmuls run without TF32 (torch's default), so the whole-call graph replays "
+            "full-FP32 matmuls there. lerobot's compile_model=True sets torch.set_float32_matmul_precision('high') "
+            "(TF32) process-wide; set it too (before the first call) for the same arithmetic and a several times "
+            "faster image encode.")
+
+
+def _full_fp32_matmuls() -> bool:
+    """Whether float32 matmuls run without TF32 (``'none'`` defers to the global setting, whose default is IEEE)."""
+    precision = torch.backends.cuda.matmul.fp32_precision
+    if precision == "none":
+        precision = torch.backends.fp32_precision
+    return precision != "tf32"
 
 
 class _DoesNotFit(Exception):
