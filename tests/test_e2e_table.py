@@ -117,14 +117,20 @@ def _bench_e2e():
     return module
 
 
-def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path, monkeypatch, capsys):
+@pytest.fixture
+def counted_bench(monkeypatch):
+    """bench_e2e.py as a module, and the list that each pi0.5 build it makes appends to."""
     pytest.importorskip("lerobot")
     from geoscaffold_kernels.lerobot_tools import build
 
-    bench = _bench_e2e()
     builds = []
     real_build = build.build_pi05
     monkeypatch.setattr(build, "build_pi05", lambda *a, **k: builds.append(k) or real_build(*a, **k))
+    return _bench_e2e(), builds
+
+
+def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path, counted_bench, capsys):
+    bench, builds = counted_bench
     args = ["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engines", "eager", "--shapes",
             "slots3_text200", "--batches", "1", "--steps", "2", "--iters", "1", "--resume"]
     first = args + ["--methods", "unpruned,geoscaffold@0.8+drop_padding", "--eager-rounds", "2"]
@@ -158,15 +164,9 @@ def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path, monkeypatch, capsys):
     assert [t[0] for t in e2e_tables(data)[0]["rows"]] == ["eager"] * 3
 
 
-def test_bench_e2e_compile_rows_resume_one_by_one_against_the_stored_unpruned_actions(tmp_path, monkeypatch):
+def test_bench_e2e_compile_rows_resume_one_by_one_against_the_stored_unpruned_actions(tmp_path, counted_bench):
     # a cold compile of full-size pi0.5 takes minutes (436 s on an H200), so compile rows must resume row by row
-    pytest.importorskip("lerobot")
-    from geoscaffold_kernels.lerobot_tools import build
-
-    bench = _bench_e2e()
-    builds = []
-    real_build = build.build_pi05
-    monkeypatch.setattr(build, "build_pi05", lambda *a, **k: builds.append(k) or real_build(*a, **k))
+    bench, builds = counted_bench
     args = ["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engines", "compile", "--compile-modes",
             "default", "--shapes", "slots3_text200", "--batches", "1", "--steps", "2", "--iters", "1", "--resume"]
     assert bench.main(args + ["--methods", "unpruned"]) == 0
@@ -174,16 +174,6 @@ def test_bench_e2e_compile_rows_resume_one_by_one_against_the_stored_unpruned_ac
     first = json.loads(path.read_text())
     (stored,) = first["reference_actions"].values()
     unpruned_actions = bench._decode_actions(stored)
-    # the stored actions are the compiled unpruned call's: the eager call on the same inputs and noise agrees
-    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
-
-    policy = real_build("tiny", dtype="float32", device="cpu", num_cameras=3)
-    cameras, masked, valid, max_length = bench.SHAPES["slots3_text200"]
-    inputs = make_batch(policy, 1, cameras, masked, (valid,), seed=1, max_length=max_length)["model_inputs"]
-    with torch.no_grad():
-        eager = policy.model.sample_actions(**inputs, num_steps=2).float()
-    torch.testing.assert_close(unpruned_actions, eager, atol=1e-4, rtol=1e-4)
-
     assert bench.main(args + ["--methods", "unpruned,geoscaffold@0.8"]) == 0
     second = json.loads(path.read_text())
     rows = {(r["method"], r["ratio"]): r for r in rows_of(second)}
@@ -192,6 +182,16 @@ def test_bench_e2e_compile_rows_resume_one_by_one_against_the_stored_unpruned_ac
     pruned = rows[("geoscaffold", 0.8)]
     assert isinstance(pruned["compile_s"], float) and pruned["max_diff"] > 0
     assert pruned["total_speedup"] == round(rows[("unpruned", "-")]["total_ms"] / pruned["total_ms"], 3)
+    # the stored actions are the compiled unpruned call's: the eager call on the same inputs and noise agrees
+    from geoscaffold_kernels.lerobot_tools import build
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
+
+    policy = build.build_pi05("tiny", dtype="float32", device="cpu", num_cameras=3)
+    cameras, masked, valid, max_length = bench.SHAPES["slots3_text200"]
+    inputs = make_batch(policy, 1, cameras, masked, (valid,), seed=1, max_length=max_length)["model_inputs"]
+    with torch.no_grad():
+        eager = policy.model.sample_actions(**inputs, num_steps=2).float()
+    torch.testing.assert_close(unpruned_actions, eager, atol=1e-4, rtol=1e-4)
 
 
 def test_the_drop_padding_speedup_is_checked_only_where_a_camera_slot_is_masked():
