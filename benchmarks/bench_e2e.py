@@ -114,7 +114,7 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
 
 
 def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_steps: int, device: torch.device,
-             iters: int) -> tuple[dict[str, Any], torch.Tensor]:
+             iters: int, warmup: int = 1) -> tuple[dict[str, Any], torch.Tensor]:
     from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
     from geoscaffold_kernels.lerobot_tools.timing import time_stages
 
@@ -133,7 +133,7 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                 type(model).sample_actions(model, **inputs, num_steps=num_steps)
                 handle.pin_drop_plan(handle.last_drop_plan)
             if engine == "eager":
-                row.update(time_stages(policy, inputs, num_steps=num_steps, warmup=1, iters=iters))
+                row.update(time_stages(policy, inputs, num_steps=num_steps, warmup=warmup, iters=iters))
                 actions = model.sample_actions(**inputs, num_steps=num_steps)
             elif engine == "graph":
                 graphs = capture_sample_actions(policy)
@@ -179,10 +179,11 @@ def _decode_actions(stored: dict[str, Any]) -> torch.Tensor:
 
 
 def _try_row(policy: Any, inputs: dict[str, Any], label: str, engine: str, method: str, device: torch.device,
-             args: argparse.Namespace, iters: int) -> tuple[dict[str, Any] | None, torch.Tensor | None]:
+             args: argparse.Namespace, iters: int, warmup: int = 1
+             ) -> tuple[dict[str, Any] | None, torch.Tensor | None]:
     print(f"-- {label} {method}", flush=True)
     try:
-        return _run_row(policy, inputs, engine, method, args.steps, device, iters)
+        return _run_row(policy, inputs, engine, method, args.steps, device, iters, warmup)
     except Exception:  # noqa: BLE001 - one failed row must not stop the others
         traceback.print_exc()
         return None, None
@@ -201,15 +202,16 @@ def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine
         for method in methods:
             yield method, *_try_row(policy, inputs, label, engine, method, device, args, args.iters)
         return
-    iters = max(1, args.iters // 2)
+    # about the device time of one --iters run per method: the first round warms up, later ones only time
+    iters = max(1, round(args.iters / rounds))
     samples: dict[str, list[dict[str, Any]]] = {m: [] for m in methods}
     actions: dict[str, torch.Tensor] = {}
     failed: set[str] = set()
-    for _ in range(rounds):
+    for round_ in range(rounds):
         for method in methods:
             if method in failed:
                 continue
-            row, out = _try_row(policy, inputs, label, engine, method, device, args, iters)
+            row, out = _try_row(policy, inputs, label, engine, method, device, args, iters, int(round_ == 0))
             if row is None:
                 failed.add(method)
                 continue
@@ -283,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--iters", type=int, default=5)
     parser.add_argument("--eager-rounds", type=int, default=3,
-                        help="interleaved rounds of the eager engine's methods (each --iters // 2 timed runs a stage)")
+                        help="interleaved rounds of the eager engine's methods (each round times a stage --iters / rounds "
+                             "times)")
     parser.add_argument("--resume", action="store_true", help="skip rows already in the results file")
     parser.add_argument("--float32-matmul-precision", default="high", choices=["highest", "high", "medium"],
                         help="torch.set_float32_matmul_precision for the eager and graph engines (compile engines "
