@@ -178,6 +178,9 @@ def test_a_changed_matmul_precision_is_a_new_graph_not_a_stale_replay(restore_fp
     # cuBLAS picks TF32 kernels or not when a graph is recorded: a replay after the setting changed would
     # no longer equal the eager call
     policy = tiny_policy("pi05")
+    # from a known state: lerobot's compile_model=True (other tests) sets TF32 process-wide
+    torch.backends.cuda.matmul.fp32_precision = "ieee"
+    torch.backends.cudnn.conv.fp32_precision = "tf32"
     with CpuReplay(policy) as graphs:
         a = _inputs(policy, 1)
         policy.model.sample_actions(**a, num_steps=NUM_STEPS)
