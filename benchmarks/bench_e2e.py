@@ -32,8 +32,11 @@ torch's default (``highest``) the graph-replayed encode is full FP32, 44 of 91 m
 Writes ``<out>/e2e_<card>.json`` after every row. ``--resume`` skips the (engine, shape, batch) groups whose rows
 are all in it and reruns the other eager / graph groups whole, so an interrupted run goes on where it stopped;
 compile groups resume row by row (each row is a cold compile of minutes, so a group cannot fit one device call),
-against their unpruned row's actions, which the file keeps (``reference_actions``). Rows measured at another
-precision than asked for are measured again.
+in whichever order: the file keeps every compile row's actions (``reference_actions``) and works out max_diff
+once a row and its unpruned row both have them. Each compile row also records what dynamo did
+(``compile_checks``: frames, graphs and graph breaks of its first call, seconds per compile phase, and the graphs
+a new observation of the same shapes compiled, 0 expected). Rows measured at another precision than asked for
+are measured again.
 """
 
 from __future__ import annotations
@@ -90,6 +93,28 @@ def _synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+# inductor / dynamo phases worth a line in a compile row's ``compile_checks`` (seconds, summed over its frames)
+COMPILE_PHASES = ("bytecode_tracing", "create_aot_dispatcher_function", "_recursive_joint_graph_passes",
+                  "_recursive_post_grad_passes", "Scheduler.__init__", "Scheduler.codegen", "async_compile.wait",
+                  "build_guards")
+
+
+def _dynamo_snapshot() -> dict[str, float]:
+    """Process-wide dynamo counters and compile-phase times so far; the difference of two is what happened in
+    between (frames traced, graphs compiled, graph breaks, seconds per phase)."""
+    from torch._dynamo.utils import compilation_time_metrics, counters
+
+    snapshot = {"frames": float(counters["frames"]["total"]), "graphs": float(counters["stats"]["unique_graphs"]),
+                "graph_breaks": float(sum(counters["graph_break"].values()))}
+    snapshot.update({f"{phase}_s": float(sum(compilation_time_metrics.get(phase, ()))) for phase in COMPILE_PHASES})
+    return snapshot
+
+
+def _since(before: dict[str, float]) -> dict[str, float]:
+    return {k: round(v - before[k], 1) if k.endswith("_s") else int(v - before[k])
+            for k, v in _dynamo_snapshot().items()}
+
+
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
                   iters: int) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise)."""
@@ -114,7 +139,11 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
 
 
 def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_steps: int, device: torch.device,
-             iters: int, warmup: int = 1) -> tuple[dict[str, Any], torch.Tensor]:
+             iters: int, warmup: int = 1, new_inputs: dict[str, Any] | None = None
+             ) -> tuple[dict[str, Any], torch.Tensor]:
+    """One row's timings and its actions. A compile row also gets ``compile_checks``: what dynamo did in its
+    first call (frames, graphs, graph breaks, seconds per phase) and on ``new_inputs``, a new observation of the
+    same shapes (``graphs`` there must be 0: no recompilation)."""
     from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
     from geoscaffold_kernels.lerobot_tools.timing import time_stages
 
@@ -154,14 +183,23 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                     graphs.disable()
                 row.update(_stage_graphs(model, inputs, num_steps, device, iters))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
+                before = _dynamo_snapshot()
                 t0 = time.perf_counter()
                 actions = model.sample_actions(**inputs, num_steps=num_steps)
                 _synchronize(device)
                 row["compile_s"] = round(time.perf_counter() - t0, 1)
+                checks = {"first_call": _since(before)}
                 model.sample_actions(**inputs, num_steps=num_steps)
                 row["total_ms"] = _median_ms(lambda: model.sample_actions(**inputs, num_steps=num_steps).clone(),
                                              device, iters)
                 actions = model.sample_actions(**inputs, num_steps=num_steps).clone()
+                if new_inputs is not None:
+                    before = _dynamo_snapshot()
+                    other = model.sample_actions(**new_inputs, num_steps=num_steps)
+                    _synchronize(device)
+                    checks["new_observation"] = {**{k: v for k, v in _since(before).items() if not k.endswith("_s")},
+                                                 "finite": bool(torch.isfinite(other).all())}
+                row["compile_checks"] = checks
     finally:
         if handle is not None:
             handle.disable()
@@ -179,18 +217,18 @@ def _decode_actions(stored: dict[str, Any]) -> torch.Tensor:
 
 
 def _try_row(policy: Any, inputs: dict[str, Any], label: str, engine: str, method: str, device: torch.device,
-             args: argparse.Namespace, iters: int, warmup: int = 1
+             args: argparse.Namespace, iters: int, warmup: int = 1, new_inputs: dict[str, Any] | None = None
              ) -> tuple[dict[str, Any] | None, torch.Tensor | None]:
     print(f"-- {label} {method}", flush=True)
     try:
-        return _run_row(policy, inputs, engine, method, args.steps, device, iters, warmup)
+        return _run_row(policy, inputs, engine, method, args.steps, device, iters, warmup, new_inputs)
     except Exception:  # noqa: BLE001 - one failed row must not stop the others
         traceback.print_exc()
         return None, None
 
 
 def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine: str, methods: list[str],
-             device: torch.device, args: argparse.Namespace
+             device: torch.device, args: argparse.Namespace, new_inputs: dict[str, Any] | None = None
              ) -> Iterator[tuple[str, dict[str, Any] | None, torch.Tensor | None]]:
     """``(method, row, actions)`` per method, ``row=None`` where it failed. The eager engine is host-bound and its
     host's speed drifts (its unpruned call took 469 ms on one H200 host, 291 ms on another): its methods are
@@ -200,7 +238,8 @@ def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine
     rounds = args.eager_rounds if engine == "eager" else 1
     if rounds <= 1:
         for method in methods:
-            yield method, *_try_row(policy, inputs, label, engine, method, device, args, args.iters)
+            yield method, *_try_row(policy, inputs, label, engine, method, device, args, args.iters,
+                                    new_inputs=new_inputs)
         return
     # about the device time of one --iters run per method: the first round warms up, later ones only time
     iters = max(1, round(args.iters / rounds))
@@ -228,48 +267,84 @@ def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine
         yield method, merged, actions[method]
 
 
+def _actions_key(group: tuple[str, int, str], label: str, ratio: Any) -> str:
+    """``reference_actions`` key of one compile row: ``engine|shape|batch|method|ratio``."""
+    shape, batch, engine = group
+    return f"{engine}|{shape}|{batch}|{label}|{ratio}"
+
+
 def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine: str, methods: list[str],
-               rows: list[dict[str, Any]], reference: dict[str, Any], save: Any, device: torch.device,
-               args: argparse.Namespace) -> None:
+               rows: list[dict[str, Any]], reference: dict[str, Any], checks: dict[str, Any], save: Any,
+               device: torch.device, args: argparse.Namespace, new_inputs: dict[str, Any] | None = None) -> None:
     """One (engine, shape, batch) group: speedups and max_diff compare with its unpruned row (same noise).
 
     eager / graph groups run whole in one process (their rows are seconds each). A compile row is a cold compile
     of several minutes (436 s unpruned on an H200), so a group of them cannot fit one device call: compile rows
-    resume row by row, against the unpruned row of an earlier process on the same card, whose actions the file
-    keeps (``reference``). Replaces or adds the group's rows in ``rows``; ``save()`` after every row."""
+    resume row by row, and the file keeps every compile row's actions (``reference``), so that max_diff is
+    worked out whenever both a row's and its unpruned row's actions are there, in whichever order they came.
+    A kept unpruned row whose actions are missing (a file from before they were stored) is measured again after
+    the group's missing pruned rows: those are the rows nothing else can stand in for. Replaces or adds the
+    group's rows in ``rows``; ``save()`` after every row; a compile row's ``compile_checks`` go to ``checks``."""
     group = (shape, batch, engine)
     per_row = engine.startswith("compile:")
     kept = {(r["method"], str(r["ratio"])): r for r in rows if (r["shape"], r["batch"], r["engine"]) == group}
-    if not per_row or "|".join(map(str, group)) not in reference:
+    if not per_row:
         kept = {}
-    rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != group] + list(kept.values())
-    base = kept.get(("unpruned", "-"))
-    base_actions = _decode_actions(reference["|".join(map(str, group))]) if base is not None else None
+    rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != group]
     todo = [m for m in methods if _row_key(m) not in kept]
-    for method, row, actions in _measure(policy, inputs, shape, batch, engine, todo, device, args):
-        name, ratio, drop = _parse_method(method)
-        if row is None:
-            rows.append({"shape": shape, "batch": batch, "engine": engine,
-                         "method": name + ("+drop_padding" if drop else ""), "ratio": ratio if ratio else "-",
-                         "total_ms": "FAILED"})
-            save()
-            continue
-        row = {"shape": shape, "batch": batch, "engine": engine, **row}
-        if name == "unpruned":
-            base, base_actions = row, actions.cpu()
-            if per_row:
-                reference["|".join(map(str, group))] = _encode_actions(actions)
-        if base is not None and base_actions is not None:
-            row["max_diff"] = float((actions.cpu() - base_actions).abs().max())
+    base_key = _actions_key(group, "unpruned", "-")
+    if per_row and ("unpruned", "-") in kept and base_key not in reference and "unpruned" in methods:
+        todo.append("unpruned")  # last; its kept timing stays the base until the new one replaces it
+    elif "unpruned" in todo:
+        todo = ["unpruned"] + [m for m in todo if m != "unpruned"]  # the base of the speedups comes first
+    group_rows = list(kept.values())
+
+    def relate() -> None:  # speedups and max_diff of every row against the group's unpruned row
+        base = next((r for r in group_rows if r["method"] == "unpruned"), None)
+        if base is None or not isinstance(base.get("total_ms"), float):
+            return
+        base_actions = actions_of.get(("unpruned", "-"))
+        for row in group_rows:
+            if not isinstance(row.get("total_ms"), float):
+                continue
             row["total_speedup"] = round(base["total_ms"] / row["total_ms"], 3)
-            if "prefill_ms" in row and "prefill_ms" in base:
+            if isinstance(row.get("prefill_ms"), float) and isinstance(base.get("prefill_ms"), float):
                 row["prefill_speedup"] = round(base["prefill_ms"] / row["prefill_ms"], 3)
-        for key in ("encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms", "total_ms"):
-            if isinstance(row.get(key), float):
-                row[key] = round(row[key], 3)
-        rows.append(row)
+            mine = actions_of.get((row["method"], str(row["ratio"])))
+            if base_actions is not None and mine is not None:
+                row["max_diff"] = float((mine - base_actions).abs().max())
+
+    actions_of: dict[tuple[str, str], torch.Tensor] = {}
+    if per_row:
+        for r in group_rows:
+            stored = reference.get(_actions_key(group, r["method"], r["ratio"]))
+            if stored is not None:
+                actions_of[(r["method"], str(r["ratio"]))] = _decode_actions(stored)
+    for method, row, actions in _measure(policy, inputs, shape, batch, engine, todo, device, args, new_inputs):
+        name, ratio, drop = _parse_method(method)
+        label, ratio_cell = name + ("+drop_padding" if drop else ""), ratio if ratio else "-"
+        if row is None:
+            if (label, str(ratio_cell)) not in kept:  # a kept row stays rather than become a FAILED one
+                group_rows.append({"shape": shape, "batch": batch, "engine": engine, "method": label,
+                                   "ratio": ratio_cell, "total_ms": "FAILED"})
+        else:
+            group_rows = [r for r in group_rows if (r["method"], str(r["ratio"])) != (label, str(ratio_cell))]
+            row = {"shape": shape, "batch": batch, "engine": engine, **row}
+            if "compile_checks" in row:
+                checks[_actions_key(group, label, ratio_cell)] = row.pop("compile_checks")
+            for key in ("encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms", "total_ms"):
+                if isinstance(row.get(key), float):
+                    row[key] = round(row[key], 3)
+            actions_of[(label, str(ratio_cell))] = actions.cpu()
+            if per_row:
+                reference[_actions_key(group, label, ratio_cell)] = _encode_actions(actions)
+            group_rows.append(row)
+            relate()
+        rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != group] + group_rows
         save()
-        print("   " + ", ".join(f"{k}={row.get(k)}" for k in COLUMNS if row.get(k) is not None), flush=True)
+        if row is not None:
+            print("   " + ", ".join(f"{k}={row.get(k)}" for k in COLUMNS if row.get(k) is not None), flush=True)
+    rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != group] + group_rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -313,7 +388,8 @@ def main(argv: list[str] | None = None) -> int:
         precision = dict.fromkeys(precision, "n/a (cpu)")
 
     rows: list[dict[str, Any]] = []
-    reference: dict[str, Any] = {}  # "engine|shape|batch" -> the unpruned actions of a compile group
+    reference: dict[str, Any] = {}  # _actions_key -> the actions of one compile row
+    checks: dict[str, Any] = {}  # _actions_key -> what dynamo did in that compile row (_run_row)
     if args.resume and path.exists():
         previous = json.loads(path.read_text())
         rows = [dict(zip(COLUMNS, r)) for r in previous["rows"]]
@@ -327,8 +403,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"resume: rerunning the {', '.join(stale)} rows (measured at float32 matmul precision "
                   f"{measured_at}, now {precision})", flush=True)
             rows = [r for r in rows if r["engine"].partition(":")[0] not in stale]
-        reference = {k: v for k, v in previous.get("reference_actions", {}).items()
+        # (files of session 28 keyed a group's unpruned actions "engine|shape|batch")
+        reference = {k if k.count("|") == 4 else f"{k}|unpruned|-": v
+                     for k, v in previous.get("reference_actions", {}).items()
                      if k.partition("|")[0].partition(":")[0] not in stale}
+        checks = {k: v for k, v in previous.get("compile_checks", {}).items()
+                  if k.partition("|")[0].partition(":")[0] not in stale}
     done = {(r["shape"], r["batch"], r["engine"], r["method"], str(r["ratio"])) for r in rows}
     dtype = "bfloat16" if device.type == "cuda" else "float32"
     launch_config = current_config(device).as_dict() if device.type == "cuda" else None
@@ -353,7 +433,8 @@ def main(argv: list[str] | None = None) -> int:
                          f"{args.steps} denoise steps, random weights, {dtype}", **header, "card": card,
                 "float32_matmul_precision": {e: precision[e] for e in ("eager", "graph", "compile")},
                 "launch_config": launch_config, "columns": COLUMNS,
-                "rows": [[r.get(c) for c in COLUMNS] for r in rows], "reference_actions": reference}
+                "rows": [[r.get(c) for c in COLUMNS] for r in rows], "reference_actions": reference,
+                "compile_checks": checks}
         path.write_text(json.dumps(meta, indent=1))
 
     # The eager and graph engines run on one build of the model (the graph engine captures and then gives the
@@ -380,12 +461,16 @@ def main(argv: list[str] | None = None) -> int:
             for batch in batches:
                 inputs = make_batch(policy, batch, cameras, masked, (valid,) * batch, seed=batch,
                                     max_length=max_length)["model_inputs"]
+                # a compile row calls once more on another observation of the same shapes: no recompilation
+                new_inputs = make_batch(policy, batch, cameras, masked, (valid,) * batch, seed=batch + 1000,
+                                        max_length=max_length)["model_inputs"] if compile_mode else None
                 for engine in build_engines:
                     if all(key in done for key in groups[engine, batch]):
                         continue
                     if device.type == "cuda":  # (the CPU smoke test leaves its process's settings alone)
                         torch.set_float32_matmul_precision(precision[engine.partition(":")[0]])
-                    _run_group(policy, inputs, shape, batch, engine, methods, rows, reference, save, device, args)
+                    _run_group(policy, inputs, shape, batch, engine, methods, rows, reference, checks, save, device,
+                               args, new_inputs)
             del policy
             torch.cuda.empty_cache() if device.type == "cuda" else None
     save()

@@ -21,7 +21,10 @@ The targets, each a ratio of two rows of one run on one card (issue 15), one lin
   "drop_padding and the masked-camera skip", and with no masked slot there is nothing to skip);
 - ``graph_vs_compile``: our whole-call graph's unpruned total no slower than the fastest unpruned
   ``compile:<mode>`` row of the same shape and batch (only where such a row exists);
-- ``capture_s``: capturing the whole call takes at most 20 s.
+- ``capture_s``: capturing the whole call takes at most 20 s;
+- ``recompiles`` / ``graph_breaks_added`` (from the file's ``compile_checks``): a ``compile:<mode>`` row compiles
+  no graph on a new observation of the same shapes, and a pruned row's first call breaks the graph no more often
+  than the same mode's unpruned one (lerobot's own breaks are not ours to count).
 """
 
 from __future__ import annotations
@@ -164,15 +167,39 @@ def _engine_targets(key: tuple[str, int, str], group: list[dict[str, Any]]) -> l
     return out
 
 
-def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None = None) -> list[Target]:
+def _compile_check_targets(key: tuple[str, int, str], group: list[dict[str, Any]],
+                           checks: dict[str, Any]) -> list[Target | None]:
+    shape, batch, engine = key
+
+    def of(row: dict[str, Any]) -> dict[str, Any]:
+        return checks.get(f"{engine}|{shape}|{batch}|{row['method']}|{row['ratio']}", {})
+
+    base = next((of(r) for r in group if r["method"] == "unpruned"), {})
+    out: list[Target | None] = []
+    for r in group:
+        mine = of(r)
+        if "new_observation" in mine:
+            out.append(_at_most("recompiles", key, r, float(mine["new_observation"]["graphs"]), 0))
+        if r["method"] != "unpruned" and "first_call" in mine and "first_call" in base:
+            added = mine["first_call"]["graph_breaks"] - base["first_call"]["graph_breaks"]
+            out.append(_at_most("graph_breaks_added", key, r, float(added), 0))
+    return out
+
+
+def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None = None,
+                  checks: dict[str, Any] | None = None) -> list[Target]:
     """Every target of issue 15 that the rows allow checking (module docstring), in table order. ``precision``:
-    the file's float32 matmul precision per engine; ``graph_vs_compile`` says when the two differ."""
+    the file's float32 matmul precision per engine; ``graph_vs_compile`` says when the two differ. ``checks``:
+    the file's ``compile_checks`` (``bench_e2e.py``)."""
     unlike = precision is not None and precision.get("graph") != precision.get("compile")
     targets: list[Target | None] = []
     for (shape, batch), group in _groups(rows):
         engines = sorted({r["engine"] for r in group}, key=_engine_rank)
         for engine in engines:
             targets += _engine_targets((shape, batch, engine), [r for r in group if r["engine"] == engine])
+            if engine.startswith("compile:") and checks:
+                targets += _compile_check_targets((shape, batch, engine),
+                                                  [r for r in group if r["engine"] == engine], checks)
         graph = next((r for r in group if r["engine"] == "graph" and r["method"] == "unpruned"), None)
         compiled = [float(r["total_ms"]) for r in group if r["engine"].startswith("compile:")
                     and r["method"] == "unpruned" and _number(r.get("total_ms"))]
@@ -190,8 +217,8 @@ def e2e_tables(data: dict) -> list[dict[str, Any]]:
     """The Table-4 tables and the target table of one e2e results file (keys of the file inherited by each)."""
     rows = rows_of(data)
     meta = {k: v for k, v in data.items()
-            if k not in ("title", "columns", "rows", "tables", "notes", "reference_actions")}
-    targets = check_targets(rows, data.get("float32_matmul_precision"))
+            if k not in ("title", "columns", "rows", "tables", "notes", "reference_actions", "compile_checks")}
+    targets = check_targets(rows, data.get("float32_matmul_precision"), data.get("compile_checks"))
     met = sum(t.met for t in targets)
     target_table = {"title": f"Issue 15's targets on these rows: {met} of {len(targets)} met "
                              "(value: the ratio each target bounds; benchmarks/e2e_table.py)",
@@ -209,7 +236,8 @@ def main(argv: list[str] | None = None) -> int:
 
     data = json.loads(args.results.read_text())
     print("\n\n".join(render_table(t) for t in e2e_tables(data)))
-    missed = [t for t in check_targets(rows_of(data), data.get("float32_matmul_precision")) if not t.met]
+    missed = [t for t in check_targets(rows_of(data), data.get("float32_matmul_precision"),
+                                       data.get("compile_checks")) if not t.met]
     return 1 if args.check and missed else 0
 
 

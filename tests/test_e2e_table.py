@@ -182,6 +182,17 @@ def test_bench_e2e_compile_rows_resume_one_by_one_against_the_stored_unpruned_ac
     pruned = rows[("geoscaffold", 0.8)]
     assert isinstance(pruned["compile_s"], float) and pruned["max_diff"] > 0
     assert pruned["total_speedup"] == round(rows[("unpruned", "-")]["total_ms"] / pruned["total_ms"], 3)
+    # what dynamo did: the first call compiled, a new observation of the same shapes compiled nothing, and
+    # pruning added no graph break (the targets e2e_table checks on these records)
+    checks = second["compile_checks"]
+    key = "compile:default|slots3_text200|1|{}"
+    unpruned_checks, pruned_checks = checks[key.format("unpruned|-")], checks[key.format("geoscaffold|0.8")]
+    assert unpruned_checks["first_call"]["graphs"] >= 1 and pruned_checks["first_call"]["graphs"] >= 1
+    assert unpruned_checks["new_observation"] == pruned_checks["new_observation"] == {
+        "frames": 0, "graphs": 0, "graph_breaks": 0, "finite": True}
+    assert pruned_checks["first_call"]["graph_breaks"] <= unpruned_checks["first_call"]["graph_breaks"]
+    targets = {t.name: t for t in check_targets(rows_of(second), checks=checks)}
+    assert targets["recompiles"].met and targets["graph_breaks_added"].met
     # the stored actions are the compiled unpruned call's: the eager call on the same inputs and noise agrees
     from geoscaffold_kernels.lerobot_tools import build
     from geoscaffold_kernels.lerobot_tools.inputs import make_batch
@@ -192,6 +203,45 @@ def test_bench_e2e_compile_rows_resume_one_by_one_against_the_stored_unpruned_ac
     with torch.no_grad():
         eager = policy.model.sample_actions(**inputs, num_steps=2).float()
     torch.testing.assert_close(unpruned_actions, eager, atol=1e-4, rtol=1e-4)
+
+
+def test_compile_rows_without_stored_unpruned_actions_run_the_pruned_rows_first(tmp_path, monkeypatch):
+    # a file of session 28 kept the unpruned compile row's timing but not its actions: the pruned rows (which
+    # nothing can stand in for) are measured first, the unpruned one again last, and max_diff of the earlier
+    # rows is filled in once it is there
+    bench = _bench_e2e()
+    order = []
+
+    def fake_measure(policy, inputs, shape, batch, engine, methods, device, args, new_inputs=None):
+        for method in methods:
+            order.append(method)
+            name, _, _ = bench._parse_method(method)
+            yield method, {"method": name, "ratio": "-" if name == "unpruned" else 0.8,
+                           "total_ms": 40.0 if name == "unpruned" else 32.0, "compile_s": 100.0,
+                           "compile_checks": {"new_observation": {"graphs": 0}}}, torch.full(
+                (1, 2), 1.0 if name == "unpruned" else 1.5)
+
+    monkeypatch.setattr(bench, "_measure", fake_measure)
+    group = ("slots3_text200", 1, "compile:reduce-overhead")
+    rows = [{"shape": group[0], "batch": 1, "engine": group[2], "method": "unpruned", "ratio": "-",
+             "total_ms": 36.0, "compile_s": 436.0}]
+    reference, checks, saved = {}, {}, []
+    bench._run_group(None, {}, *group, ["unpruned", "geoscaffold@0.8"], rows, reference, checks,
+                     lambda: saved.append([dict(r) for r in rows]), torch.device("cpu"), None)
+    assert order == ["geoscaffold@0.8", "unpruned"]
+    # after the first save the pruned row is against the old unpruned timing, with no max_diff yet
+    (first_pruned,) = [r for r in saved[0] if r["method"] == "geoscaffold"]
+    assert first_pruned["total_speedup"] == round(36.0 / 32.0, 3) and "max_diff" not in first_pruned
+    final = {r["method"]: r for r in rows}
+    assert final["geoscaffold"]["max_diff"] == 0.5 and final["geoscaffold"]["total_speedup"] == 1.25
+    assert set(reference) == {"compile:reduce-overhead|slots3_text200|1|unpruned|-",
+                              "compile:reduce-overhead|slots3_text200|1|geoscaffold|0.8"}
+    assert set(checks) == set(reference)
+    # with every row and its actions there, nothing is measured again
+    order.clear()
+    bench._run_group(None, {}, *group, ["unpruned", "geoscaffold@0.8"], rows, reference, checks,
+                     lambda: None, torch.device("cpu"), None)
+    assert order == [] and {r["method"] for r in rows} == {"unpruned", "geoscaffold"}
 
 
 def test_the_drop_padding_speedup_is_checked_only_where_a_camera_slot_is_masked():
