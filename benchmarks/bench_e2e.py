@@ -387,7 +387,13 @@ def main(argv: list[str] | None = None) -> int:
     if device.type != "cuda":
         precision = dict.fromkeys(precision, "n/a (cpu)")
 
+    engines = []
+    for engine in args.engines.split(","):
+        engines += [f"compile:{m}" for m in args.compile_modes.split(",")] if engine == "compile" else [engine]
+    running = {e.partition(":")[0] for e in engines}
+
     rows: list[dict[str, Any]] = []
+    notes: list[str] = []  # the file's notes (how it was put together) stay with it
     reference: dict[str, Any] = {}  # _actions_key -> the actions of one compile row
     checks: dict[str, Any] = {}  # _actions_key -> what dynamo did in that compile row (_run_row)
     if args.resume and path.exists():
@@ -397,9 +403,14 @@ def main(argv: list[str] | None = None) -> int:
         earlier = [c for c in str(previous.get("command", "")).split(" ; ") if c]
         header["command"] = " ; ".join(earlier + [header["command"]] * (header["command"] not in earlier))
         rows = [r for r in rows if r.get("total_ms") != "FAILED"]  # a failed row is tried again
+        notes = previous.get("notes") or []
+        notes = [notes] if isinstance(notes, str) else list(notes)
         measured_at = previous.get("float32_matmul_precision", PRECISION_BEFORE_IT_WAS_RECORDED)
-        stale = sorted(e for e in precision if measured_at.get(e) != precision[e])
-        if stale:  # one file, one precision per engine: those rows are measured again
+        # one file, one precision per engine: the rows of an engine this run measures at another precision are
+        # measured again; an engine it does not run keeps its rows and their recorded precision
+        precision = {e: p if e in running else measured_at.get(e, p) for e, p in precision.items()}
+        stale = sorted(e for e in running if measured_at.get(e) != precision[e])
+        if stale:
             print(f"resume: rerunning the {', '.join(stale)} rows (measured at float32 matmul precision "
                   f"{measured_at}, now {precision})", flush=True)
             rows = [r for r in rows if r["engine"].partition(":")[0] not in stale]
@@ -412,9 +423,6 @@ def main(argv: list[str] | None = None) -> int:
     done = {(r["shape"], r["batch"], r["engine"], r["method"], str(r["ratio"])) for r in rows}
     dtype = "bfloat16" if device.type == "cuda" else "float32"
     launch_config = current_config(device).as_dict() if device.type == "cuda" else None
-    engines = []
-    for engine in args.engines.split(","):
-        engines += [f"compile:{m}" for m in args.compile_modes.split(",")] if engine == "compile" else [engine]
     if any(e.startswith("compile:") for e in engines):
         # every compile_s is a cold compile: with inductor's caches on, the rows after the first would reuse the
         # first row's compiled kernels (vision tower, expert) and the pruned / unpruned ratio would favour
@@ -432,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
         meta = {"title": "pi0.5 whole action call per stage (ms): engines x pruning methods, "
                          f"{args.steps} denoise steps, random weights, {dtype}", **header, "card": card,
                 "float32_matmul_precision": {e: precision[e] for e in ("eager", "graph", "compile")},
-                "launch_config": launch_config, "columns": COLUMNS,
+                "launch_config": launch_config, **({"notes": notes} if notes else {}), "columns": COLUMNS,
                 "rows": [[r.get(c) for c in COLUMNS] for r in rows], "reference_actions": reference,
                 "compile_checks": checks}
         path.write_text(json.dumps(meta, indent=1))

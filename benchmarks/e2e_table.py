@@ -24,7 +24,7 @@ The targets, each a ratio of two rows of one run on one card (issue 15), one lin
 - ``capture_s``: capturing the whole call takes at most 20 s;
 - ``recompiles`` / ``graph_breaks_added`` (from the file's ``compile_checks``): a ``compile:<mode>`` row compiles
   no graph on a new observation of the same shapes, and a pruned row's first call breaks the graph no more often
-  than the same mode's unpruned one (lerobot's own breaks are not ours to count).
+  than the same mode's unpruned one (lerobot's own breaks are not ours to count; with no unpruned record, than 0).
 """
 
 from __future__ import annotations
@@ -180,8 +180,10 @@ def _compile_check_targets(key: tuple[str, int, str], group: list[dict[str, Any]
         mine = of(r)
         if "new_observation" in mine:
             out.append(_at_most("recompiles", key, r, float(mine["new_observation"]["graphs"]), 0))
-        if r["method"] != "unpruned" and "first_call" in mine and "first_call" in base:
-            added = mine["first_call"]["graph_breaks"] - base["first_call"]["graph_breaks"]
+        if r["method"] != "unpruned" and "first_call" in mine:
+            # no unpruned record (a row of before bench_e2e kept them): against none, which lerobot's pi0.5 call
+            # has (one graph, 0 breaks, in every unpruned record so far)
+            added = mine["first_call"]["graph_breaks"] - base.get("first_call", {}).get("graph_breaks", 0)
             out.append(_at_most("graph_breaks_added", key, r, float(added), 0))
     return out
 

@@ -78,6 +78,15 @@ gpu_tests() {  # the three test runs at once; rc is the first failure
   for log in graphs lerobot parity; do echo "-- $log"; tail -15 "$logs/tests_$log.log"; done
   return $rc
 }
+fastpath_tests() {  # one pytest process per test: a step cut short by its limit (the compile tests take minutes
+  # each) still logs the result and traceback of every test that finished; rc is 1 when one failed
+  local rc=0 id
+  while read -r id; do
+    python -m pytest -q -rA --tb=short --durations=0 -p no:cacheprovider "$id" || rc=1
+  done < <(python -m pytest -q --collect-only -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
+             -k "$GEOSCAFFOLD_FASTPATH_K" | grep '::')
+  return $rc
+}
 e2e_targets() {  # the target summary and every missed target of the e2e rows so far (benchmarks/e2e_table.py)
   local file; for file in "$out"/e2e_*.json; do
     [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | grep -E '^### Issue|\| no \|$'; done; return 0
@@ -103,8 +112,9 @@ run_step() {
     breakdown) step breakdown 180 python benchmarks/prefill_breakdown.py ;;
     pybench) step pybench 90 python -m pytest -q -p no:cacheprovider benchmarks/test_bench_select.py --benchmark-enable \
                --benchmark-json "$out/pytest_benchmark.json" ;;
-    fastpath) step fastpath "${GEOSCAFFOLD_FASTPATH_S:-420}" python -m pytest -q -rA --durations=0 -p no:cacheprovider tests/test_gpu_fast_path.py \
-                tests/test_gpu_graphs.py -k "${GEOSCAFFOLD_FASTPATH_K:-}" ;;
+    fastpath) export -f fastpath_tests; export GEOSCAFFOLD_FASTPATH_K="${GEOSCAFFOLD_FASTPATH_K:-}"
+              step fastpath "${GEOSCAFFOLD_FASTPATH_S:-420}" bash -c fastpath_tests
+              grep -E '^(PASSED|FAILED|ERROR) |^E  ' "$logs/fastpath.log" | head -40 ;;
     e2e_b1) seed_e2e; step e2e_b1 540 python benchmarks/bench_e2e.py --out "$out" --resume --batches 1; keep_e2e ;;
     e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-}; keep_e2e ;;
     e2e_compile) seed_e2e; TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \

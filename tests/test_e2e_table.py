@@ -244,6 +244,49 @@ def test_compile_rows_without_stored_unpruned_actions_run_the_pruned_rows_first(
     assert order == [] and {r["method"] for r in rows} == {"unpruned", "geoscaffold"}
 
 
+def test_a_compile_only_run_keeps_the_other_engines_rows_their_precision_and_the_notes(tmp_path, monkeypatch,
+                                                                                      counted_bench):
+    # session 29's first compile call dropped every eager and graph row of the file: their recorded precision
+    # differed from the one the (compile-only) run would have measured them at
+    bench, _ = counted_bench
+    measured = []
+
+    def fake_measure(policy, inputs, shape, batch, engine, methods, device, args, new_inputs=None):
+        for method in methods:
+            measured.append((engine, method))
+            yield method, {"method": "unpruned", "ratio": "-", "total_ms": 40.0, "compile_s": 100.0}, torch.zeros(1)
+
+    monkeypatch.setattr(bench, "_measure", fake_measure)
+    eager_row = {"shape": "slots3_text200", "batch": 1, "engine": "eager", "method": "unpruned", "ratio": "-",
+                 "total_ms": 300.0}
+    path = tmp_path / "e2e_cpu.json"
+    path.write_text(json.dumps({"command": "earlier", "notes": ["merged by hand"], "columns": bench.COLUMNS,
+                                "float32_matmul_precision": {"eager": "highest", "graph": "highest",
+                                                             "compile": "n/a (cpu)"},
+                                "rows": [[eager_row.get(c) for c in bench.COLUMNS]]}))
+    assert bench.main(["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engines", "compile",
+                       "--compile-modes", "default", "--shapes", "slots3_text200", "--batches", "1",
+                       "--methods", "unpruned", "--resume"]) == 0
+    data = json.loads(path.read_text())
+    assert measured == [("compile:default", "unpruned")]
+    assert {r["engine"] for r in rows_of(data)} == {"eager", "compile:default"}
+    assert data["float32_matmul_precision"]["eager"] == "highest" and data["notes"] == ["merged by hand"]
+
+
+def test_compile_checks_give_the_recompile_and_graph_break_targets():
+    key = "compile:reduce-overhead|slots3_text200|1|{}"
+    checks = {key.format("unpruned|-"): {"first_call": {"graph_breaks": 1}, "new_observation": {"graphs": 0}},
+              key.format("geoscaffold|0.8"): {"first_call": {"graph_breaks": 3}, "new_observation": {"graphs": 2}}}
+    got = {(t.name, t.row): (t.value, t.met) for t in check_targets(rows_of(DATA), checks=checks)
+           if t.name in ("recompiles", "graph_breaks_added")}
+    assert got == {("recompiles", "unpruned"): (0.0, True), ("recompiles", "geoscaffold@0.8"): (2.0, False),
+                   ("graph_breaks_added", "geoscaffold@0.8"): (2.0, False)}
+    # with no unpruned record a pruned row's breaks count against none
+    del checks[key.format("unpruned|-")]
+    (breaks,) = [t for t in check_targets(rows_of(DATA), checks=checks) if t.name == "graph_breaks_added"]
+    assert breaks.value == 3.0 and not breaks.met
+
+
 def test_the_drop_padding_speedup_is_checked_only_where_a_camera_slot_is_masked():
     rows = [["cams2_text48", *r[1:]] for r in ROWS]  # the same rows in the shape without a masked slot
     names = {(t.name, t.engine) for t in check_targets(rows_of({**DATA, "rows": rows}))}

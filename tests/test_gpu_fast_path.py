@@ -78,20 +78,33 @@ def test_lerobot_compile_model_with_pruning(mode):
     torch._dynamo.reset()
     compiled = _policy(compile_model=True, compile_mode=mode)
     eager = _policy()
-    with (enable_pruning(compiled, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24)) as a,
-          enable_pruning(eager, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))):
-        counters.clear()
-        for seed in (11, 12, 13):
-            inputs = _inputs(compiled, seed)
-            got = compiled.model.sample_actions(**inputs, num_steps=3).clone()
-            torch.testing.assert_close(got, eager.model.sample_actions(**inputs, num_steps=3), atol=2e-3, rtol=0)
-        assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
-        assert not counters["graph_break"], dict(counters["graph_break"])
-        assert a.last_indices is None  # nothing of a compiled call left on the handle
-    inputs = _inputs(compiled, 14)
-    torch.testing.assert_close(compiled.model.sample_actions(**inputs, num_steps=3).clone(),
-                               eager.model.sample_actions(**inputs, num_steps=3), atol=2e-3, rtol=0)
-    torch._dynamo.reset()
+    # lerobot's constructor set TF32 ('high') process-wide; at TF32 max-autotune's Triton GEMMs and cuBLAS round
+    # differently, and a near-tie at the anchor layer can then keep another token: a different action, not a
+    # bug. This test is about the compiled program, so both run at full FP32 (the e2e benchmark runs TF32).
+    precision = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("highest")
+    try:
+        with (enable_pruning(compiled, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24)) as a,
+              enable_pruning(eager, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))):
+            counters.clear()
+            pairs = []
+            for seed in (11, 12, 13):
+                inputs = _inputs(compiled, seed)
+                pairs.append((compiled.model.sample_actions(**inputs, num_steps=3).clone(),
+                              eager.model.sample_actions(**inputs, num_steps=3)))
+            # the program first (one graph across observations, no break), then its numbers
+            assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
+            assert not counters["graph_break"], dict(counters["graph_break"])
+            assert a.last_indices is None  # nothing of a compiled call left on the handle
+            for seed, (got, want) in zip((11, 12, 13), pairs, strict=True):
+                torch.testing.assert_close(got, want, atol=2e-3, rtol=0,
+                                           msg=lambda m, seed=seed: f"{mode}, observation seed {seed}: {m}")
+        inputs = _inputs(compiled, 14)  # disabled: lerobot's compiled call as before
+        torch.testing.assert_close(compiled.model.sample_actions(**inputs, num_steps=3).clone(),
+                                   eager.model.sample_actions(**inputs, num_steps=3), atol=2e-3, rtol=0)
+    finally:
+        torch.set_float32_matmul_precision(precision)
+        torch._dynamo.reset()
 
 
 def test_select_op_under_reduce_overhead_creates_no_pool_tables():
