@@ -668,7 +668,10 @@ def test_the_integration_does_not_import_the_tools():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_lerobots_compile_model_with_inductor_on_cpu():
+# max-autotune-no-cudagraphs: inductor's GEMM autotuning around the op (on the CPU its C++ GEMM templates, about
+# two minutes), the code generation that differs from "default"; "max-autotune" on the CPU is the same program
+@pytest.mark.parametrize("mode", ["default", "max-autotune-no-cudagraphs"])
+def test_lerobots_compile_model_with_inductor_on_cpu(mode):
     """lerobot's own ``compile_model=True`` with the real inductor backend (CPU: no CUDA graphs): one graph
     across observations, no graph break, pruned actions equal the eager pruned call."""
     from torch._dynamo.utils import counters
@@ -677,7 +680,7 @@ def test_lerobots_compile_model_with_inductor_on_cpu():
     from geoscaffold_kernels.lerobot_tools.build import build_pi05
 
     torch._dynamo.reset()
-    compiled = build_pi05("tiny", compile_model=True, compile_mode="default")
+    compiled = build_pi05("tiny", compile_model=True, compile_mode=mode)
     eager = tiny_policy("pi05")
     plan = DropPlan(tuple(v for v in range(CAMERAS) if v not in MASKED), 24)
     with (enable_pruning(compiled, ratio=0.8, drop_padding=True, drop_plan=plan),
