@@ -36,7 +36,9 @@ in whichever order: the file keeps every compile row's actions (``reference_acti
 once a row and its unpruned row both have them. Each compile row also records what dynamo did
 (``compile_checks``: frames, graphs and graph breaks of its first call, seconds per compile phase, and the graphs
 a new observation of the same shapes compiled, 0 expected). Rows measured at another precision than asked for
-are measured again.
+are measured again. ``--parallel-compiles N`` compiles up to N compile rows side by side, one process each, and
+times each alone (``e2e_workers.py``): a cold full-size compile takes 7-8 minutes, nearly all of it
+single-threaded, so a group fits one device call only that way.
 """
 
 from __future__ import annotations
@@ -44,11 +46,13 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import signal
 import statistics
 import sys
+import tempfile
 import time
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -139,11 +143,12 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
 
 
 def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_steps: int, device: torch.device,
-             iters: int, warmup: int = 1, new_inputs: dict[str, Any] | None = None
-             ) -> tuple[dict[str, Any], torch.Tensor]:
+             iters: int, warmup: int = 1, new_inputs: dict[str, Any] | None = None,
+             before_timing: Callable[[], Any] | None = None) -> tuple[dict[str, Any], torch.Tensor]:
     """One row's timings and its actions. A compile row also gets ``compile_checks``: what dynamo did in its
     first call (frames, graphs, graph breaks, seconds per phase) and on ``new_inputs``, a new observation of the
-    same shapes (``graphs`` there must be 0: no recompilation)."""
+    same shapes (``graphs`` there must be 0: no recompilation). ``before_timing`` runs between a compile row's
+    first call and its timing (a worker waits there for the rows compiling beside it: ``e2e_workers.py``)."""
     from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
     from geoscaffold_kernels.lerobot_tools.timing import time_stages
 
@@ -189,6 +194,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                 _synchronize(device)
                 row["compile_s"] = round(time.perf_counter() - t0, 1)
                 checks = {"first_call": _since(before)}
+                if before_timing is not None:
+                    before_timing()
                 model.sample_actions(**inputs, num_steps=num_steps)
                 row["total_ms"] = _median_ms(lambda: model.sample_actions(**inputs, num_steps=num_steps).clone(),
                                              device, iters)
@@ -217,11 +224,12 @@ def _decode_actions(stored: dict[str, Any]) -> torch.Tensor:
 
 
 def _try_row(policy: Any, inputs: dict[str, Any], label: str, engine: str, method: str, device: torch.device,
-             args: argparse.Namespace, iters: int, warmup: int = 1, new_inputs: dict[str, Any] | None = None
-             ) -> tuple[dict[str, Any] | None, torch.Tensor | None]:
+             args: argparse.Namespace, iters: int, warmup: int = 1, new_inputs: dict[str, Any] | None = None,
+             before_timing: Callable[[], Any] | None = None) -> tuple[dict[str, Any] | None, torch.Tensor | None]:
     print(f"-- {label} {method}", flush=True)
     try:
-        return _run_row(policy, inputs, engine, method, args.steps, device, iters, warmup, new_inputs)
+        return _run_row(policy, inputs, engine, method, args.steps, device, iters, warmup, new_inputs,
+                        before_timing)
     except Exception:  # noqa: BLE001 - one failed row must not stop the others
         traceback.print_exc()
         return None, None
@@ -235,6 +243,16 @@ def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine
     measured in ``--eager-rounds`` interleaved rounds, each stage's median over the rounds, so that a slow phase
     of the host falls on every method alike rather than on whichever row it met."""
     label = f"{engine} {shape} B={batch}"
+    if engine.startswith("compile:") and args.parallel_compiles > 1:  # one worker process per row
+        from e2e_workers import run_workers
+
+        worker_argv = ["--size", args.size, "--device", args.device, "--engines", "compile", "--compile-modes",
+                       engine.partition(":")[2], "--shapes", shape, "--batches", str(batch), "--steps",
+                       str(args.steps), "--iters", str(args.iters), "--out", str(Path(args.out) / "workers")]
+        workdir = Path(tempfile.mkdtemp(prefix="e2e_workers_"))
+        yield from run_workers(Path(__file__).resolve(), worker_argv, methods, workdir, args.parallel_compiles,
+                               args.deadline)
+        return
     rounds = args.eager_rounds if engine == "eager" else 1
     if rounds <= 1:
         for method in methods:
@@ -347,6 +365,51 @@ def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engi
     rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != group] + group_rows
 
 
+def _build(args: argparse.Namespace, shape: str, dtype: str, device: torch.device, compile_mode: str | None) -> Any:
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
+
+    return build_pi05(args.size, dtype=dtype, device=str(device), num_cameras=SHAPES[shape][0],
+                      compile_model=compile_mode is not None, compile_mode=compile_mode or "max-autotune")
+
+
+def _inputs(policy: Any, shape: str, batch: int, compile_mode: str | None
+            ) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """The group's inputs (seeded by the batch size, so every process makes the same ones) and, for a compile
+    row, another observation of the same shapes (its no-recompilation check)."""
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
+
+    cameras, masked, valid, max_length = SHAPES[shape]
+    inputs = make_batch(policy, batch, cameras, masked, (valid,) * batch, seed=batch,
+                        max_length=max_length)["model_inputs"]
+    new_inputs = make_batch(policy, batch, cameras, masked, (valid,) * batch, seed=batch + 1000,
+                            max_length=max_length)["model_inputs"] if compile_mode else None
+    return inputs, new_inputs
+
+
+def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
+    """One compile row in its own process (``--worker``, started by ``e2e_workers.run_workers``): build, compile,
+    wait for the rows compiling beside it, time holding the lock, hand the row and actions to the parent."""
+    from e2e_workers import wait_then_lock, write_result
+
+    workdir, mode, shape, batch = Path(args.worker_dir), args.compile_modes, args.shapes, int(args.batches)
+    held = []
+    row = actions = None
+    try:
+        policy = _build(args, shape, dtype, device, mode)
+        inputs, new_inputs = _inputs(policy, shape, batch, mode)
+        if device.type == "cuda":
+            torch.set_float32_matmul_precision("high")  # (lerobot's constructor set it already: stated here)
+        row, actions = _try_row(policy, inputs, f"compile:{mode} {shape} B={batch}", f"compile:{mode}",
+                                args.methods, device, args, args.iters, new_inputs=new_inputs,
+                                before_timing=lambda: held.append(wait_then_lock(workdir, args.worker, args.workers,
+                                                                                 args.deadline)))
+        if row is not None:
+            row["compile_checks"]["side_by_side"] = args.workers
+    finally:
+        write_result(workdir, args.worker, row, actions.cpu() if actions is not None else None)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True)
@@ -366,11 +429,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--float32-matmul-precision", default="high", choices=["highest", "high", "medium"],
                         help="torch.set_float32_matmul_precision for the eager and graph engines (compile engines "
                              "run at 'high': lerobot's compile_model=True sets it)")
+    parser.add_argument("--parallel-compiles", type=int, default=1,
+                        help="compile rows compiled side by side, one process each, timed one at a time "
+                             "(benchmarks/e2e_workers.py; 1: one after the other in this process)")
+    parser.add_argument("--time-budget-s", type=float, default=None,
+                        help="seconds this run may take: compile workers still waiting for the rows beside them "
+                             "time their own row while there is time left")
+    # a compile worker's own arguments (e2e_workers.run_workers passes them)
+    parser.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--worker-dir", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--workers", type=int, default=1, help=argparse.SUPPRESS)
+    parser.add_argument("--deadline", type=float, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.worker is None:
+        args.deadline = time.time() + args.time_budget_s if args.time_budget_s else None
 
     from geoscaffold_kernels.launch_config import current_config
-    from geoscaffold_kernels.lerobot_tools.build import build_pi05
-    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
     from geoscaffold_kernels.provenance import provenance
 
     device = torch.device(args.device)
@@ -435,6 +509,10 @@ def main(argv: list[str] | None = None) -> int:
         # first C++ / Triton toolchain run): a throwaway compile takes them before the first row
         torch.compile(lambda x: torch.sin(x) + 1)(torch.ones(8, device=device))
         _synchronize(device)
+    if args.worker is not None:
+        return _worker(args, device, dtype)
+    if args.parallel_compiles > 1:  # a time limit's SIGTERM unwinds, so the workers are killed with this process
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
 
     def save() -> None:
         meta = {"title": "pi0.5 whole action call per stage (ms): engines x pruning methods, "
@@ -453,25 +531,22 @@ def main(argv: list[str] | None = None) -> int:
     batches = [int(b) for b in args.batches.split(",")]
     methods = args.methods.split(",")
     for shape in args.shapes.split(","):
-        cameras, masked, valid, max_length = SHAPES[shape]
         for build_engines, compile_mode in builds:
             groups = {(engine, batch): [(shape, batch, engine, *_row_key(m)) for m in methods]
                       for batch in batches for engine in build_engines}
             if all(key in done for group in groups.values() for key in group):
                 continue
-            print(f"\n== {'/'.join(build_engines)} {shape}: building pi0.5 ({args.size}, {dtype})", flush=True)
-            t0 = time.perf_counter()
-            if compile_mode:
-                torch._dynamo.reset()
-            policy = build_pi05(args.size, dtype=dtype, device=str(device), num_cameras=cameras,
-                                compile_model=compile_mode is not None, compile_mode=compile_mode or "max-autotune")
-            print(f"   built in {time.perf_counter() - t0:.1f}s", flush=True)
+            in_workers = compile_mode is not None and args.parallel_compiles > 1  # each worker builds its own
+            policy = None
+            if not in_workers:
+                print(f"\n== {'/'.join(build_engines)} {shape}: building pi0.5 ({args.size}, {dtype})", flush=True)
+                t0 = time.perf_counter()
+                if compile_mode:
+                    torch._dynamo.reset()
+                policy = _build(args, shape, dtype, device, compile_mode)
+                print(f"   built in {time.perf_counter() - t0:.1f}s", flush=True)
             for batch in batches:
-                inputs = make_batch(policy, batch, cameras, masked, (valid,) * batch, seed=batch,
-                                    max_length=max_length)["model_inputs"]
-                # a compile row calls once more on another observation of the same shapes: no recompilation
-                new_inputs = make_batch(policy, batch, cameras, masked, (valid,) * batch, seed=batch + 1000,
-                                        max_length=max_length)["model_inputs"] if compile_mode else None
+                inputs, new_inputs = (None, None) if in_workers else _inputs(policy, shape, batch, compile_mode)
                 for engine in build_engines:
                     if all(key in done for key in groups[engine, batch]):
                         continue

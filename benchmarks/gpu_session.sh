@@ -31,7 +31,8 @@
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
 # GEOSCAFFOLD_SESSION_BUDGET=592 with the device tool's 600 s) and logs dynamo's graph breaks and recompiles
-# (TORCH_LOGS, default graph_breaks,recompiles).
+# (TORCH_LOGS, default graph_breaks,recompiles). GEOSCAFFOLD_COMPILE_PARALLEL: rows compiled side by side, one
+# process each, timed one at a time (default 4: a whole group in one call; 1: one after the other).
 set -uo pipefail
 out="${1:-benchmarks/results}"
 shift || true
@@ -117,8 +118,10 @@ run_step() {
               grep -E '^(PASSED|FAILED|ERROR) |^E  ' "$logs/fastpath.log" | head -40 ;;
     e2e_b1) seed_e2e; step e2e_b1 540 python benchmarks/bench_e2e.py --out "$out" --resume --batches 1; keep_e2e ;;
     e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-}; keep_e2e ;;
-    e2e_compile) seed_e2e; TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \
+    e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
+                 TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \
                    step e2e_compile 590 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
+                   --parallel-compiles "${GEOSCAFFOLD_COMPILE_PARALLEL:-4}" --time-budget-s $((budget - 10)) \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
                    --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding; keep_e2e ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \

@@ -205,6 +205,63 @@ def test_bench_e2e_compile_rows_resume_one_by_one_against_the_stored_unpruned_ac
     torch.testing.assert_close(unpruned_actions, eager, atol=1e-4, rtol=1e-4)
 
 
+def test_compile_rows_compiled_side_by_side_in_worker_processes(tmp_path, counted_bench):
+    # --parallel-compiles: one process per row (a cold full-size compile is 7-8 minutes, so a group of four fits
+    # one device call only side by side); each row timed alone, the parent merges rows, actions and checks
+    bench, builds = counted_bench
+    args = ["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engines", "compile", "--compile-modes",
+            "default", "--shapes", "slots3_text200", "--batches", "1", "--steps", "2", "--iters", "1", "--resume",
+            "--parallel-compiles", "2", "--time-budget-s", "900", "--methods", "unpruned,geoscaffold@0.8"]
+    assert bench.main(args) == 0
+    assert builds == []  # the parent built nothing: each worker built its own model
+    data = json.loads((tmp_path / "e2e_cpu.json").read_text())
+    rows = {(r["method"], r["ratio"]): r for r in rows_of(data)}
+    assert set(rows) == {("unpruned", "-"), ("geoscaffold", 0.8)}
+    pruned = rows[("geoscaffold", 0.8)]
+    assert isinstance(pruned["compile_s"], float) and pruned["max_diff"] > 0
+    assert pruned["total_speedup"] == round(rows[("unpruned", "-")]["total_ms"] / pruned["total_ms"], 3)
+    key = "compile:default|slots3_text200|1|{}"
+    for row in ("unpruned|-", "geoscaffold|0.8"):
+        assert data["compile_checks"][key.format(row)]["side_by_side"] == 2
+        assert data["compile_checks"][key.format(row)]["new_observation"]["graphs"] == 0
+    # the workers' actions are the model's: another process building it again gets the same unpruned call
+    from geoscaffold_kernels.lerobot_tools import build
+    from geoscaffold_kernels.lerobot_tools.inputs import make_batch
+
+    policy = build.build_pi05("tiny", dtype="float32", device="cpu", num_cameras=3)
+    cameras, masked, valid, max_length = bench.SHAPES["slots3_text200"]
+    inputs = make_batch(policy, 1, cameras, masked, (valid,), seed=1, max_length=max_length)["model_inputs"]
+    with torch.no_grad():
+        eager = policy.model.sample_actions(**inputs, num_steps=2).float()
+    stored = bench._decode_actions(data["reference_actions"][key.format("unpruned|-")])
+    torch.testing.assert_close(stored, eager, atol=1e-4, rtol=0)
+
+
+def test_a_compile_worker_that_dies_is_a_failed_row_and_does_not_hold_up_the_others(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from e2e_workers import run_workers
+
+    # a stand-in worker script: index 0 dies before compiling, index 1 waits for it, then reports a row
+    script = tmp_path / "worker.py"
+    script.write_text(
+        "import sys, torch\n"
+        f"sys.path.insert(0, {str(ROOT / 'benchmarks')!r})\n"
+        "from e2e_workers import wait_then_lock, write_result\n"
+        "from pathlib import Path\n"
+        "argv = sys.argv\n"
+        "index, workdir = int(argv[argv.index('--worker') + 1]), Path(argv[argv.index('--worker-dir') + 1])\n"
+        "if index == 0:\n"
+        "    raise SystemExit(3)\n"
+        "lock = wait_then_lock(workdir, index, 2, None)\n"
+        "write_result(workdir, index, {'method': 'fastv', 'ratio': 0.8, 'total_ms': 1.0}, torch.ones(2))\n")
+    got = list(run_workers(script, [], ["unpruned", "fastv@0.8"], tmp_path / "work", 2, None))
+    assert sorted((m, r is None) for m, r, _ in got) == [("fastv@0.8", False), ("unpruned", True)]
+    (actions,) = [a for m, _, a in got if m == "fastv@0.8"]
+    assert torch.equal(actions, torch.ones(2))
+
+
 def test_compile_rows_without_stored_unpruned_actions_run_the_pruned_rows_first(tmp_path, monkeypatch):
     # a file of session 28 kept the unpruned compile row's timing but not its actions: the pruned rows (which
     # nothing can stand in for) are measured first, the unpruned one again last, and max_diff of the earlier

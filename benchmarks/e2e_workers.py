@@ -1,0 +1,103 @@
+"""A compile group's cold compiles side by side: one process per row, each timed alone (``bench_e2e.py
+--parallel-compiles N``).
+
+A cold compile of full-size pi0.5 takes 7-8 minutes (H200: 436 s unpruned, 478 s GeoScaffold R = 0.8), nearly
+all of it inductor's single-threaded Python passes over one graph (``compile_checks`` in the results file). One
+after the other, the four rows of a compile group need four 600 s device calls, and their compile_s ratios then
+compare processes on different hosts. Side by side on one 16-core host they fit one call:
+
+- the parent (:func:`run_workers`) starts one ``bench_e2e.py --worker I`` process per row, at most N at once;
+- each worker builds the model, compiles its row (its first call: ``compile_s``), then waits in
+  :func:`wait_then_lock` until every worker of its wave has compiled or exited (or the time left would not cover
+  the timing), and times its row holding a file lock, so that no row is timed while another one compiles or is
+  timed;
+- each worker writes its row and actions with :func:`write_result`; the parent yields them as they come, so the
+  results file is saved after every row, as in a sequential run.
+
+Rows of one wave compile on a shared host alike, so their compile_s ratio is one inside a run; each compile_s is
+longer than it would be alone (the row count of a wave goes into ``compile_checks`` as ``side_by_side``).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+
+TIMING_RESERVE_S = 30.0  # what one worker's timing may take once compiled (warm calls, iters, a new observation)
+POLL_S = 1.0
+
+
+def _marker(workdir: Path, kind: str, index: int) -> Path:
+    return workdir / f"{kind}_{index}"
+
+
+def wait_then_lock(workdir: Path, index: int, workers: int, deadline: float | None) -> Any:
+    """Worker ``index`` has compiled: wait for the wave, then take the timing lock. Returns the open lock file
+    (the lock is held until it is closed or the process exits)."""
+    _marker(workdir, "compiled", index).touch()
+    while True:
+        settled = sum(_marker(workdir, "compiled", i).exists() or _marker(workdir, "exited", i).exists()
+                      for i in range(workers))
+        if settled >= workers:
+            break
+        if deadline is not None and time.time() > deadline - TIMING_RESERVE_S * workers:
+            break  # the rows still compiling would not be timed anyway; time this one while there is time
+        time.sleep(POLL_S)
+    lock = open(workdir / "timing.lock", "w")  # noqa: SIM115 - held past this function, closed at exit
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    return lock
+
+
+def write_result(workdir: Path, index: int, row: dict[str, Any] | None, actions: torch.Tensor | None) -> None:
+    """Worker ``index``'s row (None where it failed) for the parent; marks the worker exited."""
+    if row is not None:
+        torch.save({"row": row, "actions": actions}, workdir / f"result_{index}.pt")
+    _marker(workdir, "exited", index).touch()
+
+
+def run_workers(script: Path, base_argv: list[str], methods: list[str], workdir: Path, parallel: int,
+                deadline: float | None) -> Iterator[tuple[str, dict[str, Any] | None, torch.Tensor | None]]:
+    """``(method, row, actions)`` per method as its worker finishes (``row=None`` where it failed), in waves of
+    ``parallel`` workers. ``base_argv``: ``bench_e2e.py`` arguments naming the engine, shape and batch."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    threads = str(max(1, (os.cpu_count() or 1) // max(1, min(parallel, len(methods)))))
+    for start in range(0, len(methods), parallel):
+        wave = methods[start:start + parallel]
+        wave_dir = workdir / f"wave_{start // parallel}"
+        wave_dir.mkdir()
+        env = {**os.environ, "TORCHINDUCTOR_COMPILE_THREADS": threads}  # the host's cores shared by the wave
+        procs = {}
+        for index, method in enumerate(wave):
+            argv = [sys.executable, str(script), *base_argv, "--methods", method, "--worker", str(index),
+                    "--worker-dir", str(wave_dir), "--workers", str(len(wave))]
+            if deadline is not None:
+                argv += ["--deadline", repr(deadline)]
+            procs[index] = subprocess.Popen(argv, env=env, start_new_session=True)
+        try:
+            while procs:
+                for index, proc in list(procs.items()):
+                    if proc.poll() is None:
+                        continue
+                    del procs[index]
+                    _marker(wave_dir, "exited", index).touch()  # (a worker killed before it could say so)
+                    result = wave_dir / f"result_{index}.pt"
+                    if proc.returncode == 0 and result.exists():
+                        saved = torch.load(result, weights_only=False)
+                        yield wave[index], saved["row"], saved["actions"]
+                    else:
+                        print(f"   worker {index} ({wave[index]}) exited with {proc.returncode}", flush=True)
+                        yield wave[index], None, None
+                time.sleep(POLL_S)
+        finally:  # the parent stopped (its time limit, an error): no worker outlives it
+            for proc in procs.values():
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
