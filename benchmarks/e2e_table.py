@@ -188,6 +188,22 @@ def _compile_check_targets(key: tuple[str, int, str], group: list[dict[str, Any]
     return out
 
 
+def _side_by_side_note(target: Target | None, checks: dict[str, Any]) -> Target | None:
+    """A ``compiles`` target whose two rows compiled beside different numbers of other rows (``side_by_side``;
+    missing: alone) says so: the ratio is then not one of like conditions."""
+    if target is None or target.name != "compiles":
+        return target
+    method, _, ratio = target.row.partition("@")
+
+    def count(label: str, r: str) -> int:
+        return checks.get(f"{target.engine}|{target.shape}|{target.batch}|{label}|{r}", {}).get("side_by_side", 1)
+
+    mine, base = count(method, ratio), count("unpruned", "-")
+    if mine == base:
+        return target
+    return replace(target, needed=f"{target.needed} (compiled {mine} side by side, the unpruned row {base})")
+
+
 def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None = None,
                   checks: dict[str, Any] | None = None) -> list[Target]:
     """Every target of issue 15 that the rows allow checking (module docstring), in table order. ``precision``:
@@ -202,6 +218,7 @@ def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None =
             if engine.startswith("compile:") and checks:
                 targets += _compile_check_targets((shape, batch, engine),
                                                   [r for r in group if r["engine"] == engine], checks)
+                targets = [_side_by_side_note(t, checks) for t in targets]
         graph = next((r for r in group if r["engine"] == "graph" and r["method"] == "unpruned"), None)
         compiled = [float(r["total_ms"]) for r in group if r["engine"].startswith("compile:")
                     and r["method"] == "unpruned" and _number(r.get("total_ms"))]

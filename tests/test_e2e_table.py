@@ -338,6 +338,13 @@ def test_compile_checks_give_the_recompile_and_graph_break_targets():
            if t.name in ("recompiles", "graph_breaks_added")}
     assert got == {("recompiles", "unpruned"): (0.0, True), ("recompiles", "geoscaffold@0.8"): (2.0, False),
                    ("graph_breaks_added", "geoscaffold@0.8"): (2.0, False)}
+    # a compile-time ratio of rows compiled beside different numbers of others says so
+    (compiles,) = [t for t in check_targets(rows_of(DATA), checks=checks) if t.name == "compiles"]
+    assert compiles.needed == "<= 1.5"
+    checks[key.format("unpruned|-")]["side_by_side"] = 3
+    (compiles,) = [t for t in check_targets(rows_of(DATA), checks=checks) if t.name == "compiles"]
+    assert compiles.needed == "<= 1.5 (compiled 1 side by side, the unpruned row 3)"
+    assert compiles.value == 70.0 / 40.0 and not compiles.met
     # with no unpruned record a pruned row's breaks count against none
     del checks[key.format("unpruned|-")]
     (breaks,) = [t for t in check_targets(rows_of(DATA), checks=checks) if t.name == "graph_breaks_added"]
