@@ -99,5 +99,8 @@ def run_workers(script: Path, base_argv: list[str], methods: list[str], workdir:
                 time.sleep(POLL_S)
         finally:  # the parent stopped (its time limit, an error): no worker outlives it
             for proc in procs.values():
-                os.killpg(proc.pid, signal.SIGKILL)
+                try:  # the worker's whole session: its inductor compile pool too
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:  # it exited since the last poll
+                    pass
                 proc.wait()
