@@ -262,6 +262,44 @@ def test_a_compile_worker_that_dies_is_a_failed_row_and_does_not_hold_up_the_oth
     assert torch.equal(actions, torch.ones(2))
 
 
+def test_compile_workers_do_not_outlive_a_parent_that_stops(tmp_path):
+    import os
+    import sys
+    import time
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from e2e_workers import run_workers
+
+    # index 0 reports at once; index 1 would compile for ten minutes (a parent cut short by its time limit)
+    script = tmp_path / "worker.py"
+    script.write_text(
+        "import os, sys, time, torch\n"
+        f"sys.path.insert(0, {str(ROOT / 'benchmarks')!r})\n"
+        "from e2e_workers import write_result\n"
+        "from pathlib import Path\n"
+        "argv = sys.argv\n"
+        "index, workdir = int(argv[argv.index('--worker') + 1]), Path(argv[argv.index('--worker-dir') + 1])\n"
+        "(workdir / f'pid_{index}').write_text(str(os.getpid()))\n"
+        "if index == 1:\n"
+        "    time.sleep(600)\n"
+        "write_result(workdir, index, {'method': 'unpruned', 'ratio': '-', 'total_ms': 1.0}, torch.ones(1))\n")
+    results = run_workers(script, [], ["unpruned", "fastv@0.8"], tmp_path / "work", 2, None)
+    method, row, _ = next(results)
+    assert method == "unpruned" and row["total_ms"] == 1.0
+    pid_file = tmp_path / "work" / "wave_0" / "pid_1"
+    for _ in range(100):
+        if pid_file.exists():
+            break
+        time.sleep(0.1)
+    sleeper = int(pid_file.read_text())
+    results.close()  # what a SIGTERM's SystemExit or an error in the parent does to the generator
+    try:
+        os.kill(sleeper, 0)
+    except ProcessLookupError:
+        return
+    raise AssertionError(f"worker {sleeper} outlived the parent")
+
+
 def test_compile_rows_without_stored_unpruned_actions_run_the_pruned_rows_first(tmp_path, monkeypatch):
     # a file of session 28 kept the unpruned compile row's timing but not its actions: the pruned rows (which
     # nothing can stand in for) are measured first, the unpruned one again last, and max_diff of the earlier
