@@ -237,52 +237,53 @@ def test_compile_rows_compiled_side_by_side_in_worker_processes(tmp_path, counte
     torch.testing.assert_close(stored, eager, atol=1e-4, rtol=0)
 
 
-def test_a_compile_worker_that_dies_is_a_failed_row_and_does_not_hold_up_the_others(tmp_path):
+@pytest.fixture
+def stand_in_worker(tmp_path):
+    """``(run_workers, write(body) -> script)``: a worker script that has ``index``, ``workdir`` and
+    e2e_workers' helpers, then runs ``body`` in place of bench_e2e.py's compile."""
     import sys
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from e2e_workers import run_workers
 
-    # a stand-in worker script: index 0 dies before compiling, index 1 waits for it, then reports a row
-    script = tmp_path / "worker.py"
-    script.write_text(
-        "import sys, torch\n"
-        f"sys.path.insert(0, {str(ROOT / 'benchmarks')!r})\n"
-        "from e2e_workers import wait_then_lock, write_result\n"
-        "from pathlib import Path\n"
-        "argv = sys.argv\n"
-        "index, workdir = int(argv[argv.index('--worker') + 1]), Path(argv[argv.index('--worker-dir') + 1])\n"
-        "if index == 0:\n"
-        "    raise SystemExit(3)\n"
-        "lock = wait_then_lock(workdir, index, 2, None)\n"
-        "write_result(workdir, index, {'method': 'fastv', 'ratio': 0.8, 'total_ms': 1.0}, torch.ones(2))\n")
+    def write(body: str) -> Path:
+        script = tmp_path / "worker.py"
+        script.write_text(
+            "import os, sys, time, torch\n"
+            f"sys.path.insert(0, {str(ROOT / 'benchmarks')!r})\n"
+            "from e2e_workers import wait_then_lock, write_result\n"
+            "from pathlib import Path\n"
+            "argv = sys.argv\n"
+            "index, workdir = int(argv[argv.index('--worker') + 1]), Path(argv[argv.index('--worker-dir') + 1])\n"
+            + body)
+        return script
+
+    return run_workers, write
+
+
+def test_a_compile_worker_that_dies_is_a_failed_row_and_does_not_hold_up_the_others(tmp_path, stand_in_worker):
+    run_workers, write = stand_in_worker
+    # index 0 dies before compiling, index 1 waits for it, then reports a row
+    script = write("if index == 0:\n"
+                   "    raise SystemExit(3)\n"
+                   "lock = wait_then_lock(workdir, index, 2, None)\n"
+                   "write_result(workdir, index, {'method': 'fastv', 'ratio': 0.8, 'total_ms': 1.0}, torch.ones(2))\n")
     got = list(run_workers(script, [], ["unpruned", "fastv@0.8"], tmp_path / "work", 2, None))
     assert sorted((m, r is None) for m, r, _ in got) == [("fastv@0.8", False), ("unpruned", True)]
     (actions,) = [a for m, _, a in got if m == "fastv@0.8"]
     assert torch.equal(actions, torch.ones(2))
 
 
-def test_compile_workers_do_not_outlive_a_parent_that_stops(tmp_path):
+def test_compile_workers_do_not_outlive_a_parent_that_stops(tmp_path, stand_in_worker):
     import os
-    import sys
     import time
 
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from e2e_workers import run_workers
-
+    run_workers, write = stand_in_worker
     # index 0 reports at once; index 1 would compile for ten minutes (a parent cut short by its time limit)
-    script = tmp_path / "worker.py"
-    script.write_text(
-        "import os, sys, time, torch\n"
-        f"sys.path.insert(0, {str(ROOT / 'benchmarks')!r})\n"
-        "from e2e_workers import write_result\n"
-        "from pathlib import Path\n"
-        "argv = sys.argv\n"
-        "index, workdir = int(argv[argv.index('--worker') + 1]), Path(argv[argv.index('--worker-dir') + 1])\n"
-        "(workdir / f'pid_{index}').write_text(str(os.getpid()))\n"
-        "if index == 1:\n"
-        "    time.sleep(600)\n"
-        "write_result(workdir, index, {'method': 'unpruned', 'ratio': '-', 'total_ms': 1.0}, torch.ones(1))\n")
+    script = write("(workdir / f'pid_{index}').write_text(str(os.getpid()))\n"
+                   "if index == 1:\n"
+                   "    time.sleep(600)\n"
+                   "write_result(workdir, index, {'method': 'unpruned', 'ratio': '-', 'total_ms': 1.0}, torch.ones(1))\n")
     results = run_workers(script, [], ["unpruned", "fastv@0.8"], tmp_path / "work", 2, None)
     method, row, _ = next(results)
     assert method == "unpruned" and row["total_ms"] == 1.0
