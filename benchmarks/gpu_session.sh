@@ -32,7 +32,9 @@
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
 # GEOSCAFFOLD_SESSION_BUDGET=592 with the device tool's 600 s) and logs dynamo's graph breaks and recompiles
 # (TORCH_LOGS, default graph_breaks,recompiles). GEOSCAFFOLD_COMPILE_PARALLEL: rows compiled side by side, one
-# process each, timed one at a time (default 4: a whole group in one call; 1: one after the other).
+# process each, timed one at a time (default 2; 1: one after the other). Not 4: one row compiled alone took about
+# 530 of a call's ~590 s (session 29), so side-by-side rows each have ~10% slack, and a row whose compile has not
+# ended by the limit is lost; a wave of 2 on the 16-core machine is the least contention that still doubles a call.
 set -uo pipefail
 out="${1:-benchmarks/results}"
 shift || true
@@ -121,7 +123,7 @@ run_step() {
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \
                    step e2e_compile 590 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
-                   --parallel-compiles "${GEOSCAFFOLD_COMPILE_PARALLEL:-4}" --time-budget-s $((budget - 10)) \
+                   --parallel-compiles "${GEOSCAFFOLD_COMPILE_PARALLEL:-2}" --time-budget-s $((budget - 10)) \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
                    --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding; keep_e2e ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
