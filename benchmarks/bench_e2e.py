@@ -35,7 +35,8 @@ compile groups resume row by row (each row is a cold compile of minutes, so a gr
 in whichever order: the file keeps every compile row's actions (``reference_actions``) and works out max_diff
 once a row and its unpruned row both have them. Each compile row also records what dynamo did
 (``compile_checks``: frames, graphs and graph breaks of its first call, seconds per compile phase, and the graphs
-a new observation of the same shapes compiled, 0 expected). Rows measured at another precision than asked for
+a new observation of the same shapes compiled, 0 expected; ``wait_s`` / ``timing_s``: seconds spent waiting for the
+rows compiling beside it and then timing; in a worker, ``build_s`` and ``side_by_side``). Rows measured at another precision than asked for
 are measured again. ``--parallel-compiles N`` compiles up to N compile rows side by side, one process each, and
 times each alone (``e2e_workers.py``): a cold full-size compile takes 7-8 minutes, nearly all of it
 single-threaded, so a group fits one device call only that way.
@@ -193,9 +194,14 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                 actions = model.sample_actions(**inputs, num_steps=num_steps)
                 _synchronize(device)
                 row["compile_s"] = round(time.perf_counter() - t0, 1)
-                checks = {"first_call": _since(before)}
+                checks: dict[str, Any] = {"first_call": _since(before)}
+                t0 = time.perf_counter()
                 if before_timing is not None:
                     before_timing()
+                # seconds this row waited for the rows compiling beside it, then took to time (how much of a
+                # device call a row needs beyond its compile: what --parallel-compiles has to leave room for)
+                checks["wait_s"] = round(time.perf_counter() - t0, 1)
+                t0 = time.perf_counter()
                 model.sample_actions(**inputs, num_steps=num_steps)
                 row["total_ms"] = _median_ms(lambda: model.sample_actions(**inputs, num_steps=num_steps).clone(),
                                              device, iters)
@@ -206,6 +212,7 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                     _synchronize(device)
                     checks["new_observation"] = {**{k: v for k, v in _since(before).items() if not k.endswith("_s")},
                                                  "finite": bool(torch.isfinite(other).all())}
+                checks["timing_s"] = round(time.perf_counter() - t0, 1)
                 row["compile_checks"] = checks
     finally:
         if handle is not None:
@@ -395,7 +402,9 @@ def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
     held = []
     row = actions = None
     try:
+        t0 = time.perf_counter()
         policy = _build(args, shape, dtype, device, mode)
+        build_s = round(time.perf_counter() - t0, 1)
         inputs, new_inputs = _inputs(policy, shape, batch, mode)
         if device.type == "cuda":
             torch.set_float32_matmul_precision("high")  # (lerobot's constructor set it already: stated here)
@@ -404,7 +413,7 @@ def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
                                 before_timing=lambda: held.append(wait_then_lock(workdir, args.worker, args.workers,
                                                                                  args.deadline)))
         if row is not None:
-            row["compile_checks"]["side_by_side"] = args.workers
+            row["compile_checks"].update(side_by_side=args.workers, build_s=build_s)
     finally:
         write_result(workdir, args.worker, row, actions.cpu() if actions is not None else None)
     return 0

@@ -222,8 +222,11 @@ def test_compile_rows_compiled_side_by_side_in_worker_processes(tmp_path, counte
     assert pruned["total_speedup"] == round(rows[("unpruned", "-")]["total_ms"] / pruned["total_ms"], 3)
     key = "compile:default|slots3_text200|1|{}"
     for row in ("unpruned|-", "geoscaffold|0.8"):
-        assert data["compile_checks"][key.format(row)]["side_by_side"] == 2
-        assert data["compile_checks"][key.format(row)]["new_observation"]["graphs"] == 0
+        checks = data["compile_checks"][key.format(row)]
+        assert checks["side_by_side"] == 2
+        assert checks["new_observation"]["graphs"] == 0
+        # where a worker's call went besides compiling (how much room --parallel-compiles must leave a row)
+        assert checks["build_s"] > 0 and checks["timing_s"] > 0 and checks["wait_s"] >= 0
     # the workers' actions are the model's: another process building it again gets the same unpruned call
     from geoscaffold_kernels.lerobot_tools import build
     from geoscaffold_kernels.lerobot_tools.inputs import make_batch
