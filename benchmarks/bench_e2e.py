@@ -6,6 +6,8 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
 - ``eager``: lerobot as shipped (``sample_actions`` end to end; stages timed one by one);
 - ``graph``: our whole-call CUDA graph (``capture_sample_actions``; its ``capture_s`` column); stages are
   each replayed from their own graph;
+- ``graph+blocks``: the same with ``compile_blocks=True`` (inductor's SigLIP layers, Gemma MLPs and RMSNorms
+  recorded in the graph; ``capture_s`` includes their compile, which inductor's on-disk cache may shorten);
 - ``compile:<mode>``: lerobot's ``compile_model=True`` with ``compile_mode=<mode>`` (``--compile-modes``),
   its first call's time in ``compile_s`` (cold: inductor's caches are off for this engine); total only (stages
   inside one compiled graph are not separable).
@@ -14,7 +16,7 @@ Methods: unpruned, FastV and GeoScaffold at R = 0.8 / 0.875 / 0.9, GeoScaffold R
 ``drop_padding`` plan (dead camera slots skip the vision tower). Shapes: 3 camera slots (1 masked) + 200
 language tokens (60 valid), and 2 cameras + 48 tokens (40 valid); B = 1 and 8. ``max_diff`` is the largest
 action difference to the same engine's unpruned call (same noise); ``diff_vs_eager`` the difference to the
-eager call of the same method (the graph replays it exactly: 0 expected). ``cache_clone_ms`` (graph engine) is
+eager call of the same method (the graph replays it exactly: 0 expected; ``graph+blocks``: inductor's rounding). ``cache_clone_ms`` (graph engine) is
 what lerobot's per-step copy of the whole prefix KV cache (``clone_past_key_values``, 10 copies) costs on that
 row's cache: part of ``denoise_ms`` for unpruned rows; pruned rows read the prefix in place and skip it
 (``integrations/lerobot/denoise.py``), so there it is the saving on top of the shorter prefix.
@@ -46,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
 import json
 import signal
 import statistics
@@ -70,6 +73,7 @@ METHODS = ["unpruned", "fastv@0.8", "fastv@0.875", "fastv@0.9", "geoscaffold@0.8
            "geoscaffold@0.9", "geoscaffold@0.8+drop_padding"]
 # files written before bench_e2e recorded it: eager and graph at torch's default, compile at lerobot's 'high'
 PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "compile": "high"}
+GRAPH_ENGINES = ("graph", "graph+blocks")  # the whole-call graph, without and with compile_blocks
 COLUMNS = ["shape", "batch", "engine", "method", "ratio", "encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms",
            "total_ms", "total_speedup", "prefill_speedup", "capture_s", "compile_s", "max_diff", "diff_vs_eager"]
 
@@ -121,17 +125,19 @@ def _since(before: dict[str, float]) -> dict[str, float]:
 
 
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
-                  iters: int) -> dict[str, float]:
-    """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise)."""
+                  iters: int, blocks: Any = None) -> dict[str, float]:
+    """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise), recorded
+    with ``blocks`` (a ``CompiledBlocks``) active when given."""
     from lerobot.policies.common.vla_utils import clone_past_key_values
 
     from geoscaffold_kernels.integrations.lerobot.graphs import record_graph
     from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
     runner = StageRunner(model, inputs, num_steps)
-    encode, prefix, _, keep_a = record_graph(runner.encode, device)
-    prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
-    denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device)
+    with blocks.active() if blocks is not None else contextlib.nullcontext():
+        encode, prefix, _, keep_a = record_graph(runner.encode, device)
+        prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
+        denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device)
     # lerobot clones the whole prefix cache in every denoise step (clone_past_key_values): its share of an
     # unpruned denoise; a pruned denoise step skips it
     clone, _, _, keep_d = record_graph(lambda: clone_past_key_values(cache), device)
@@ -170,8 +176,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
             if engine == "eager":
                 row.update(time_stages(policy, inputs, num_steps=num_steps, warmup=warmup, iters=iters))
                 actions = model.sample_actions(**inputs, num_steps=num_steps)
-            elif engine == "graph":
-                graphs = capture_sample_actions(policy)
+            elif engine in GRAPH_ENGINES:
+                graphs = capture_sample_actions(policy, compile_blocks=engine == "graph+blocks")
                 try:
                     t0 = time.perf_counter()
                     actions = model.sample_actions(**inputs, num_steps=num_steps)
@@ -187,7 +193,7 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                     actions = replayed
                 finally:
                     graphs.disable()
-                row.update(_stage_graphs(model, inputs, num_steps, device, iters))
+                row.update(_stage_graphs(model, inputs, num_steps, device, iters, graphs.blocks))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 before = _dynamo_snapshot()
                 t0 = time.perf_counter()
@@ -424,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, graph, compile")
+    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, graph, graph+blocks, compile")
     parser.add_argument("--compile-modes", default="reduce-overhead", help="comma list of lerobot compile_mode")
     parser.add_argument("--shapes", default=",".join(SHAPES))
     parser.add_argument("--batches", default="1,8")
@@ -466,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     # lerobot keeps SigLIP's tower in float32, and its compile_model=True sets 'high' (TF32) process-wide: every
     # group runs at one stated precision, or the graph / eager encode would be full FP32 against the compiled TF32
     precision = {"eager": args.float32_matmul_precision, "graph": args.float32_matmul_precision,
-                 "compile": "high"}
+                 "graph+blocks": args.float32_matmul_precision, "compile": "high"}
     if device.type != "cuda":
         precision = dict.fromkeys(precision, "n/a (cpu)")
 
@@ -526,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
     def save() -> None:
         meta = {"title": "pi0.5 whole action call per stage (ms): engines x pruning methods, "
                          f"{args.steps} denoise steps, random weights, {dtype}", **header, "card": card,
-                "float32_matmul_precision": {e: precision[e] for e in ("eager", "graph", "compile")},
+                "float32_matmul_precision": precision,
                 "launch_config": launch_config, **({"notes": notes} if notes else {}), "columns": COLUMNS,
                 "rows": [[r.get(c) for c in COLUMNS] for r in rows], "reference_actions": reference,
                 "compile_checks": checks}

@@ -14,14 +14,15 @@ The targets, each a ratio of two rows of one run on one card (issue 15), one lin
   its stage timings predict. Predicted saving = the prefill stage's saving, plus the encode stage's for
   ``drop_padding`` rows (the masked-camera skip). The denoise stage's saving is left out of the prediction on
   purpose: the issue asks that nothing of the prefill's saving is lost in integration, and the denoise saving (a
-  shorter prefix, no cache clone) comes on top. Engines with stage timings only (eager, graph);
+  shorter prefix, no cache clone) comes on top. Engines with stage timings only (eager, graph, graph+blocks);
 - ``gs_vs_fastv``: GeoScaffold's total at most 1.02x FastV's at the same ratio;
 - ``speedup_r0.8`` / ``speedup_r0.8_drop``: total speedup over the same engine unpruned at R = 0.8 at least 1.15x,
   and with ``drop_padding`` at least 1.35x (only in shapes with a masked camera slot: the issue's 1.35x is for
   "drop_padding and the masked-camera skip", and with no masked slot there is nothing to skip);
 - ``graph_vs_compile``: our whole-call graph's unpruned total no slower than the fastest unpruned
-  ``compile:<mode>`` row of the same shape and batch (only where such a row exists);
-- ``capture_s``: capturing the whole call takes at most 20 s;
+  ``compile:<mode>`` row of the same shape and batch (only where such a row exists), for ``graph`` and for
+  ``graph+blocks`` (``compile_blocks=True``) each;
+- ``capture_s``: capturing the whole call (``graph``, nothing compiled) takes at most 20 s;
 - ``recompiles`` / ``graph_breaks_added`` (from the file's ``compile_checks``): a ``compile:<mode>`` row compiles
   no graph on a new observation of the same shapes, and a pruned row's first call breaks the graph no more often
   than the same mode's unpruned one (lerobot's own breaks are not ours to count; with no unpruned record, than 0).
@@ -44,6 +45,7 @@ SHAPE_TITLES = {
 # the camera slots masked for the whole batch in each shape: the masked-camera skip that speedup_r0.8_drop
 # presumes exists only where there is one (cams2_text48 has none, so its drop_padding rows only drop text padding)
 MASKED_SLOTS = {"slots3_text200": 1, "cams2_text48": 0}
+GRAPH_ENGINES = ("graph", "graph+blocks")  # bench_e2e.py's whole-call graph engines
 METHOD_ORDER = ["unpruned", "fastv", "geoscaffold", "geoscaffold+drop_padding"]
 TABLE4_COLUMNS = ["engine", "method", "R", "encode ms", "prefill ms", "denoise ms", "total ms", "total x",
                   "prefill x", "compile s", "capture s", "max diff"]
@@ -80,7 +82,7 @@ def rows_of(data: dict) -> list[dict[str, Any]]:
 
 
 def _engine_rank(engine: str) -> tuple[int, str]:
-    return ({"eager": 0, "graph": 1}.get(engine, 2), engine)
+    return ({"eager": 0, "graph": 1, "graph+blocks": 2}.get(engine, 3), engine)
 
 
 def _method_rank(row: dict[str, Any]) -> tuple[int, float]:
@@ -148,7 +150,7 @@ def _engine_targets(key: tuple[str, int, str], group: list[dict[str, Any]]) -> l
             out.append(_at_most("capture_s", key, r, _number(r.get("capture_s")), CAPTURE_S_MAX))
         if failed or base is None or r is base or base.get("total_ms") == "FAILED":
             continue
-        if engine in ("eager", "graph") and _number(r.get("prefill_ms")) is not None:
+        if engine in ("eager", *GRAPH_ENGINES) and _number(r.get("prefill_ms")) is not None:
             predicted = float(base["prefill_ms"]) - float(r["prefill_ms"])
             if r["method"].endswith("+drop_padding"):
                 predicted += float(base["encode_ms"]) - float(r["encode_ms"])
@@ -209,7 +211,6 @@ def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None =
     """Every target of issue 15 that the rows allow checking (module docstring), in table order. ``precision``:
     the file's float32 matmul precision per engine; ``graph_vs_compile`` says when the two differ. ``checks``:
     the file's ``compile_checks`` (``bench_e2e.py``)."""
-    unlike = precision is not None and precision.get("graph") != precision.get("compile")
     targets: list[Target | None] = []
     for (shape, batch), group in _groups(rows):
         engines = sorted({r["engine"] for r in group}, key=_engine_rank)
@@ -219,15 +220,17 @@ def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None =
                 targets += _compile_check_targets((shape, batch, engine),
                                                   [r for r in group if r["engine"] == engine], checks)
                 targets = [_side_by_side_note(t, checks) for t in targets]
-        graph = next((r for r in group if r["engine"] == "graph" and r["method"] == "unpruned"), None)
         compiled = [float(r["total_ms"]) for r in group if r["engine"].startswith("compile:")
                     and r["method"] == "unpruned" and _number(r.get("total_ms"))]
-        if graph is not None and compiled and _number(graph.get("total_ms")):
-            target = _at_most("graph_vs_compile", (shape, batch, "graph"), graph,
+        for engine in GRAPH_ENGINES:  # the whole-call graph, without and with compiled blocks
+            graph = next((r for r in group if r["engine"] == engine and r["method"] == "unpruned"), None)
+            if graph is None or not compiled or not _number(graph.get("total_ms")):
+                continue
+            target = _at_most("graph_vs_compile", (shape, batch, engine), graph,
                               float(graph["total_ms"]) / min(compiled), 1.0)
-            if target is not None and unlike:
-                target = replace(target, needed=f"{target.needed} (graph at float32 matmul precision "
-                                                f"{precision['graph']}, compile at {precision['compile']})")
+            if target is not None and precision is not None and precision.get(engine) != precision.get("compile"):
+                target = replace(target, needed=f"{target.needed} ({engine} at float32 matmul precision "
+                                                f"{precision.get(engine)}, compile at {precision['compile']})")
             targets.append(target)
     return [t for t in targets if t is not None]
 

@@ -36,6 +36,8 @@ ROWS = [
     _row("compile:reduce-overhead", "unpruned", total=35.0, speedup=1.0, compile_s=40.0),
     _row("compile:reduce-overhead", "fastv", 0.8, total="FAILED"),
     _row("compile:max-autotune", "unpruned", total=33.0, speedup=1.0, compile_s=300.0),
+    _row("graph+blocks", "geoscaffold", 0.8, 2.0, 5.0, 29.0, 34 / 29, capture=50.0),
+    _row("graph+blocks", "unpruned", encode=2.0, prefill=8.0, total=34.0, speedup=1.0, capture=45.0),
 ]
 DATA = {"card": "NVIDIA H100 80GB HBM3", "torch": "2.11.0", "date": "2026-12-18", "command": "bench", "title": "raw",
         "columns": COLUMNS, "rows": ROWS}
@@ -55,6 +57,10 @@ EXPECTED = {
     ("saving_kept", "graph", "geoscaffold@0.8"): (6 / 4, True),
     ("speedup_r0.8", "graph", "geoscaffold@0.8"): (1.25, True),
     ("graph_vs_compile", "graph", "unpruned"): (30 / 33, True),  # the faster of the two compiled modes
+    # graph+blocks: its capture includes a compile, so no capture_s target; slower than compile here
+    ("saving_kept", "graph+blocks", "geoscaffold@0.8"): (5 / 3, True),
+    ("speedup_r0.8", "graph+blocks", "geoscaffold@0.8"): (34 / 29, True),
+    ("graph_vs_compile", "graph+blocks", "unpruned"): (34 / 33, False),
     # compiled: a failed row, a pruned compile 1.75x the unpruned one; no FastV total to compare with
     ("runs", "compile:reduce-overhead", "fastv@0.8"): ("FAILED", False),
     ("compiles", "compile:reduce-overhead", "geoscaffold@0.8"): (70 / 40, False),
@@ -76,10 +82,11 @@ def test_table4_orders_engines_and_methods_and_keeps_failed_rows():
     order = [(r[0], r[1], r[2]) for r in table["rows"]]
     assert order == [("eager", "unpruned", "-"), ("eager", "fastv", 0.8), ("eager", "geoscaffold", 0.8),
                      ("eager", "geoscaffold+drop_padding", 0.8), ("graph", "unpruned", "-"),
-                     ("graph", "geoscaffold", 0.8), ("compile:max-autotune", "unpruned", "-"),
+                     ("graph", "geoscaffold", 0.8), ("graph+blocks", "unpruned", "-"),
+                     ("graph+blocks", "geoscaffold", 0.8), ("compile:max-autotune", "unpruned", "-"),
                      ("compile:reduce-overhead", "unpruned", "-"), ("compile:reduce-overhead", "fastv", 0.8),
                      ("compile:reduce-overhead", "geoscaffold", 0.8)]
-    failed = table["rows"][8]
+    failed = table["rows"][10]
     assert failed[table["columns"].index("total ms")] == "FAILED"
 
 
@@ -401,11 +408,12 @@ def test_the_drop_padding_speedup_is_checked_only_where_a_camera_slot_is_masked(
 
 def test_graph_vs_compile_says_when_the_two_ran_at_different_matmul_precisions():
     precision = {"eager": "highest", "graph": "highest", "compile": "high"}
-    (target,) = [t for t in check_targets(rows_of(DATA), precision) if t.name == "graph_vs_compile"]
+    (target,) = [t for t in check_targets(rows_of(DATA), precision)
+                 if t.name == "graph_vs_compile" and t.engine == "graph"]
     assert "graph at float32 matmul precision highest, compile at high" in target.needed
-    (same,) = [t for t in check_targets(rows_of(DATA), dict(precision, graph="high"))
-               if t.name == "graph_vs_compile"]
-    assert same.needed == "<= 1.0"
+    same = [t for t in check_targets(rows_of(DATA), dict(precision, graph="high", **{"graph+blocks": "high"}))
+            if t.name == "graph_vs_compile"]
+    assert [t.needed for t in same] == ["<= 1.0", "<= 1.0"]
 
 
 def test_the_rendered_tables_state_the_precision_and_the_target_table_carries_the_notes():

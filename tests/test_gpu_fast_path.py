@@ -3,6 +3,7 @@
 - the whole-call CUDA graph (``capture_sample_actions``): replays of new observations equal the eager call
   on the same inputs and noise, ``noise=None`` draws fresh noise on every replay, ``select_action`` goes
   through it, pruned (with and without a pinned drop plan) and unpruned;
+- the same with ``compile_blocks=True`` (inductor's blocks recorded in the graph);
 - lerobot's own ``compile_model=True`` in every ``compile_mode``, with pruning enabled after construction:
   no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call.
 """
@@ -66,6 +67,32 @@ def test_whole_call_graph_replays_equal_eager(pruning):
         assert graphs.stats.last == "replay"
     if handle is not None:
         assert handle.last_lengths[-1] < handle.last_lengths[0]
+        handle.disable()
+
+
+@pytest.mark.parametrize("pruning", ["none", "geoscaffold"])
+def test_whole_call_graph_with_compiled_blocks(pruning):
+    """``compile_blocks=True``: the graph records inductor's SigLIP layers, MLPs and norms; replays of new
+    observations stay within 1e-4 of the eager call (fused float32 arithmetic, full FP32 matmuls)."""
+    from torch._dynamo.utils import counters
+
+    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
+
+    policy = _policy()
+    model = policy.model
+    handle = enable_pruning(policy, ratio=0.8) if pruning != "none" else None
+    counters.clear()
+    with capture_sample_actions(policy, compile_blocks=True) as graphs:
+        for seed in (1, 2, 3):
+            inputs = _inputs(policy, seed)
+            got = model.sample_actions(**inputs, num_steps=3)
+            torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=3), atol=1e-4, rtol=0)
+        assert not graphs.failures, graphs.failures
+        assert len(graphs.stats.captures) == 1 and graphs.stats.replays == 2
+        assert counters["stats"]["unique_graphs"] >= 3, dict(counters["stats"])  # compiled, not skipped
+        assert not counters["graph_break"], dict(counters["graph_break"])
+    assert all(block._compiled_call_impl is None for block in graphs.blocks.blocks)
+    if handle is not None:
         handle.disable()
 
 

@@ -200,14 +200,17 @@ def test_the_full_fp32_hint_names_the_setting_only_for_mixed_precision_models(re
     model = tiny_policy("pi05").model
     torch.backends.cuda.matmul.fp32_precision = "ieee"
     assert _full_fp32_hint(model) is None  # all float32: the user asked for float32
-    model.to(torch.bfloat16)
-    assert _full_fp32_hint(model) is None  # nothing kept in float32
-    vision = model.paligemma_with_expert.paligemma.model.vision_tower
-    vision.to(torch.float32)  # what lerobot's to_bfloat16_for_selected_params does
-    hint = _full_fp32_hint(model)
-    assert hint is not None and "set_float32_matmul_precision('high')" in hint
-    torch.backends.cuda.matmul.fp32_precision = "tf32"
-    assert _full_fp32_hint(model) is None
-    torch.backends.cuda.matmul.fp32_precision = "none"  # defers to the global setting
-    torch.backends.fp32_precision = "tf32"
-    assert _full_fp32_hint(model) is None
+    try:
+        model.to(torch.bfloat16)
+        assert _full_fp32_hint(model) is None  # nothing kept in float32
+        vision = model.paligemma_with_expert.paligemma.model.vision_tower
+        vision.to(torch.float32)  # what lerobot's to_bfloat16_for_selected_params does
+        hint = _full_fp32_hint(model)
+        assert hint is not None and "set_float32_matmul_precision('high')" in hint
+        torch.backends.cuda.matmul.fp32_precision = "tf32"
+        assert _full_fp32_hint(model) is None
+        torch.backends.cuda.matmul.fp32_precision = "none"  # defers to the global setting
+        torch.backends.fp32_precision = "tf32"
+        assert _full_fp32_hint(model) is None
+    finally:
+        model.to(torch.float32)  # the cached fixture is shared with later tests

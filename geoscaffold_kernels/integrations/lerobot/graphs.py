@@ -36,6 +36,7 @@ allow ``1e-5`` for kernels whose algorithm choice could change between processes
 
 from __future__ import annotations
 
+import contextlib
 import time
 import warnings
 from collections import OrderedDict
@@ -47,6 +48,7 @@ import torch
 from torch import Tensor
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from .blocks import CompiledBlocks
 from .padding import DropPlan, plan_for_batch
 from .seam import pruning_handle, resolve_model
 
@@ -68,6 +70,13 @@ class _HostConstants(TorchDispatchMode):
     def serve(self) -> Self:
         self.serving, self._next = True, 0
         return self
+
+    # Dynamo runs every compiled frame eagerly while a dispatch mode that does not say this is active, so
+    # ``compile_blocks=True`` would record eager kernels. With it, dynamo compiles with this mode off and runs
+    # the compiled code under it; the blocks it compiles make no host-to-device copies, so nothing is missed.
+    @classmethod
+    def ignore_compile_internals(cls) -> bool:
+        return True
 
     # ``torch.tensor(data, device=cuda)`` makes its host-to-device copy with the Python dispatch key excluded,
     # so no mode sees it, unless "only lift CPU tensors" is on (as FakeTensorMode does): then the tensor is
@@ -184,20 +193,33 @@ class WholeCallGraph:
         max_graphs: graphs kept at once (least recently used first out; each holds its activations).
         check_plan: with a pinned ``drop_padding`` plan, check on the host before each replay that the batch
             fits it (a batch that does not runs eagerly, which raises).
+        compile_blocks: ``True`` (or a :class:`~.blocks.CompiledBlocks` of this model, for another compile
+            mode) records inductor-compiled SigLIP layers, Gemma MLPs and RMSNorms instead of their eager
+            kernels (:mod:`.blocks`): the first capture per shape then compiles (tens of seconds cold;
+            inductor's on-disk cache makes later processes faster), and replays no longer equal the eager call
+            bit for bit (inductor's fused arithmetic: 5e-7 on the tiny float32 test model), they equal the
+            compiled warm-up. Calls that run eagerly run the blocks uncompiled.
 
     Attributes:
         stats: a :class:`GraphStats`.
         failures: per shape key, why its capture failed (that key then runs eagerly).
     """
 
-    def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True) -> None:
+    def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
+                 compile_blocks: bool | CompiledBlocks = False) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
+        if not isinstance(compile_blocks, (bool, CompiledBlocks)):
+            raise TypeError(f"compile_blocks must be a bool or a CompiledBlocks, got {type(compile_blocks).__name__}")
         self.model = model = resolve_model(policy)
+        if isinstance(compile_blocks, CompiledBlocks) and not compile_blocks.belongs_to(model):
+            raise ValueError("compile_blocks is a CompiledBlocks of another model")
         if "sample_actions" in model.__dict__ and isinstance(model.__dict__["sample_actions"], WholeCallGraph):
             raise RuntimeError("sample_actions is already captured by another WholeCallGraph; disable() it first")
         self.max_graphs = max_graphs
         self.check_plan = check_plan
+        self.blocks = (compile_blocks if isinstance(compile_blocks, CompiledBlocks)
+                       else CompiledBlocks(model) if compile_blocks else None)
         self.stats = GraphStats()
         self.failures: dict[Any, str] = {}
         self._graphs: OrderedDict[Any, _Captured] = OrderedDict()
@@ -310,7 +332,8 @@ class WholeCallGraph:
         try:
             if handle is not None and isinstance(plan, DropPlan):
                 handle._pinned_plan = plan  # the graph bakes this plan in (restored below)
-            graph, output, warm, constants = self._record(static_args, static_kwargs, inputs[0].device)
+            with self.blocks.active() if self.blocks is not None else contextlib.nullcontext():
+                graph, output, warm, constants = self._record(static_args, static_kwargs, inputs[0].device)
         except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager for this key
             if inputs[0].device.type == "cuda":
                 torch.cuda.synchronize()
@@ -339,8 +362,9 @@ class WholeCallGraph:
 
     def __repr__(self) -> str:
         s = self.stats
+        blocks = ", compiled blocks" if self.blocks is not None else ""
         return (f"WholeCallGraph({'enabled' if self.enabled else 'disabled'}, {len(self._graphs)} graphs, "
-                f"{s.replays} replays, {s.eager_calls} eager calls)")
+                f"{s.replays} replays, {s.eager_calls} eager calls{blocks})")
 
 
 def _arithmetic_key() -> tuple[str, str, str, bool]:
@@ -401,7 +425,8 @@ def _summary(key: Any) -> str:
     return " ".join(shapes)
 
 
-def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True) -> WholeCallGraph:
+def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
+                           compile_blocks: bool | CompiledBlocks = False) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
     shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
-    return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan)
+    return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks)

@@ -1,0 +1,115 @@
+"""The repeated blocks of a pi0.5 / pi0 model compiled by inductor, switched on only while a graph is recorded.
+
+The whole-call CUDA graph (:mod:`.graphs`) replays lerobot's eager kernels: no launch overhead, but none of
+inductor's fusion either (RMSNorm, the MLP's gated GELU and SigLIP's layer norms stay separate memory-bound
+kernels). Compiling the whole call costs minutes; compiling the blocks that repeat costs a handful of small
+graphs shared by every layer. This module does that, narrowly:
+
+- which blocks: every SigLIP encoder layer, and in both Gemma towers (PaliGemma's language model and the action
+  expert) every layer's MLP and every RMSNorm (lerobot's adaptive ones included). Attention, the KV cache and
+  lerobot's mask / position code stay eager: transformers' ``DynamicCache.update`` guards on the layer index,
+  so compiling whole decoder layers recompiles per layer and hits dynamo's recompile limit;
+- when: only inside :meth:`CompiledBlocks.active`, which the whole-call graph enters around its warm-up and
+  capture. The warm-up compiles (static shapes, ``dynamic=False``: a graph has one shape anyway), the capture
+  records the compiled kernels, and every replay runs them. Calls outside a capture (eager fallbacks, CPU
+  tensors, RTC) run the blocks uncompiled, exactly as before;
+- how: each block's ``_compiled_call_impl`` (what ``nn.Module.compile`` sets) holds our compiled callable
+  inside ``active()`` and its previous value outside, so nothing about the module changes between captures.
+
+The compiled blocks share dynamo's cache entries by block type and shape (not per layer): one entry per
+(block, shape), e.g. 5 on the tiny test model, 3 more once pruning shortens the prefix. ``active()`` raises
+dynamo's per-code recompile limit (default 8) to :data:`RECOMPILE_LIMIT` while it compiles, because every block
+compiles through ``nn.Module._call_impl``'s one code object and a few shapes x batch sizes x pruned lengths
+exceed 8; past the limit a block would silently run eagerly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import warnings
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import torch
+from torch.utils._python_dispatch import any_torch_dispatch_mode_on_stack
+
+from .seam import resolve_model
+
+# Blocks compiled, by class name: lerobot's pi0 / pi0.5 build them from transformers' SigLIP and Gemma classes
+# and its own RMSNorm (``PiGemmaRMSNorm``; ``GemmaRMSNorm`` where a build uses transformers').
+BLOCK_CLASSES = ("SiglipEncoderLayer", "GemmaMLP", "PiGemmaRMSNorm", "GemmaRMSNorm")
+RECOMPILE_LIMIT = 256  # dynamo entries per code object while blocks compile (see the module docstring)
+
+
+def find_blocks(model: torch.nn.Module) -> list[torch.nn.Module]:
+    """The modules of ``model`` that :class:`CompiledBlocks` compiles, in module order."""
+    return [module for module in model.modules() if type(module).__name__ in BLOCK_CLASSES]
+
+
+class CompiledBlocks:
+    """Inductor-compiled versions of a model's repeated blocks, used only inside :meth:`active`.
+
+    Args:
+        policy: a ``PI05Policy`` / ``PI0Policy`` or the inner model.
+        mode: ``torch.compile`` mode for the blocks (``"default"``: the CUDA graph around them already removes
+            launch overhead, so ``"reduce-overhead"``'s own graphs would only nest).
+        backend: ``torch.compile`` backend (inductor; the tests pass a counting one).
+
+    Raises ``ValueError`` when the model has none of :data:`BLOCK_CLASSES` (not a pi0 / pi0.5 model lerobot 0.6
+    builds).
+    """
+
+    def __init__(self, policy: Any, *, mode: str | None = "default",
+                 backend: str | Callable[..., Any] = "inductor") -> None:
+        if mode in ("reduce-overhead", "max-autotune"):
+            raise ValueError(f"mode must not make CUDA graphs inside the whole-call graph, got {mode!r} "
+                             "(use 'default' or 'max-autotune-no-cudagraphs')")
+        model = resolve_model(policy)
+        self.blocks = find_blocks(model)
+        if not self.blocks:
+            raise ValueError(f"model {type(model).__name__} has none of the blocks to compile {BLOCK_CLASSES}")
+        self.mode = mode
+        # one compiled callable per block, made once: its dynamo cache entries then serve every later capture
+        options = {"mode": mode} if backend == "inductor" else {}  # modes are inductor's
+        self._compiled = [torch.compile(block._call_impl, backend=backend, dynamic=False, **options)
+                          for block in self.blocks]
+
+    def belongs_to(self, model: torch.nn.Module) -> bool:
+        """Whether these are ``model``'s blocks."""
+        mine = {id(block) for block in self.blocks}
+        return any(id(module) in mine for module in model.modules())
+
+    @contextlib.contextmanager
+    def active(self) -> Iterator[None]:
+        """The blocks run compiled inside this block (compiling on first use of a shape), as before after it.
+
+        Not under another ``TorchDispatchMode`` (a user's ``FlopCounterMode``, say): dynamo skips compiled
+        frames under such a mode and marks their code skipped for the rest of the process, which for
+        ``nn.Module._call_impl`` would turn off ``module.compile()`` everywhere. There it warns and leaves the
+        blocks eager."""
+        if any_torch_dispatch_mode_on_stack():
+            warnings.warn("geoscaffold: a TorchDispatchMode is active around the capture, under which torch.compile "
+                          "skips compiled code; this capture records the blocks uncompiled", RuntimeWarning,
+                          stacklevel=3)
+            yield
+            return
+        previous = [block._compiled_call_impl for block in self.blocks]
+        limits = torch._dynamo.config.patch(
+            recompile_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit),
+            accumulated_recompile_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.accumulated_recompile_limit))
+        try:
+            with limits:
+                for block, compiled in zip(self.blocks, self._compiled):
+                    block._compiled_call_impl = compiled
+                yield
+        finally:
+            for block, before in zip(self.blocks, previous):
+                block._compiled_call_impl = before
+
+    def __repr__(self) -> str:
+        kinds: dict[str, int] = {}
+        for block in self.blocks:
+            kinds[type(block).__name__] = kinds.get(type(block).__name__, 0) + 1
+        listed = ", ".join(f"{count} {name}" for name, count in kinds.items())
+        return f"CompiledBlocks({listed}; mode={self.mode!r})"
+

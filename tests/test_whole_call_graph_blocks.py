@@ -1,0 +1,174 @@
+"""``capture_sample_actions(compile_blocks=...)`` on CPU: the whole-call graph records compiled SigLIP layers,
+Gemma MLPs and RMSNorms, and only while it records.
+
+The GPU's capture runs its warm-up and capture under the host-constant dispatch mode (``record_graph``); here a
+subclass does the same on CPU tensors, keeps the call as its "graph" and replays it with the blocks active, so
+what is tested is that dynamo's compiled blocks run under that mode (it skips compiled frames under ordinary
+dispatch modes), compile once per shape, equal the eager call, and leave nothing switched on outside a capture.
+The real capture and replay: ``tests/test_gpu_fast_path.py`` (run by ``benchmarks/gpu_session.sh fastpath``).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+pytest.importorskip("lerobot")
+
+from lerobot_fixtures import NUM_STEPS, batch_for, tiny_policy
+
+from geoscaffold_kernels.integrations.lerobot import WholeCallGraph, capture_sample_actions, enable_pruning
+from geoscaffold_kernels.integrations.lerobot.blocks import BLOCK_CLASSES, CompiledBlocks, find_blocks
+from geoscaffold_kernels.integrations.lerobot.graphs import _HostConstants
+
+
+class CountingBackend:
+    """A ``torch.compile`` backend that runs dynamo's graph as is and counts compiles and runs."""
+
+    def __init__(self) -> None:
+        self.compiled = 0
+        self.runs = 0
+
+    def __call__(self, graph_module, example_inputs):
+        self.compiled += 1
+
+        def run(*args):
+            self.runs += 1
+            return graph_module(*args)
+
+        return run
+
+
+class _Kept:
+    def __init__(self, replay):
+        self.replay = replay
+
+
+class ModeReplay(WholeCallGraph):
+    """Capture = warm-up, then the call again under the serving mode, as ``record_graph`` does; replay = the
+    call again with the blocks active (a GPU replay runs the recorded compiled kernels)."""
+
+    def _capturable(self, tensor):
+        return True
+
+    def _record(self, args, kwargs, device):
+        self.active_while_recording = [block._compiled_call_impl is not None for block in self.blocks.blocks]
+        constants = _HostConstants()
+        with constants:
+            warm = self._eager(*args, **kwargs)
+        with constants.serve():
+            output = self._eager(*args, **kwargs)
+
+        def replay():
+            with self.blocks.active():
+                output.copy_(self._eager(*args, **kwargs))
+
+        return _Kept(replay), output, warm, constants
+
+
+def _inputs(policy, seed, **kwargs):
+    return batch_for(policy, seed=seed, **kwargs)["model_inputs"]
+
+
+@pytest.mark.parametrize("kind", ["pi05", "pi0"])
+def test_the_capture_runs_compiled_blocks_and_nothing_stays_compiled_outside_it(kind):
+    policy = tiny_policy(kind)
+    model = policy.model
+    counting = CountingBackend()
+    blocks = CompiledBlocks(policy, backend=counting)
+    assert {type(b).__name__ for b in blocks.blocks} >= {"SiglipEncoderLayer", "GemmaMLP"}
+    assert len(blocks.blocks) == len(find_blocks(model)) and all(type(b).__name__ in BLOCK_CLASSES
+                                                                 for b in blocks.blocks)
+    limit = torch._dynamo.config.recompile_limit
+    a, b = _inputs(policy, 1), _inputs(policy, 2)
+    with ModeReplay(policy, compile_blocks=blocks) as graphs:
+        first = model.sample_actions(**a, num_steps=NUM_STEPS)
+        assert graphs.stats.last == "capture" and all(graphs.active_while_recording)
+        assert counting.compiled >= 3 and counting.runs > 0  # under the host-constant mode, not skipped
+        torch.testing.assert_close(first, graphs._eager(**a, num_steps=NUM_STEPS))
+        compiled, runs = counting.compiled, counting.runs
+        second = model.sample_actions(**b, num_steps=NUM_STEPS)
+        assert graphs.stats.last == "replay"
+        assert counting.compiled == compiled and counting.runs > runs  # a new observation: no recompile
+        torch.testing.assert_close(second, graphs._eager(**b, num_steps=NUM_STEPS))
+        runs = counting.runs
+        model.sample_actions(**a, num_steps=NUM_STEPS, inference_delay=2)  # RTC: eager, blocks uncompiled
+        assert graphs.stats.last.startswith("eager: RTC") and counting.runs == runs
+    assert all(block._compiled_call_impl is None for block in blocks.blocks)
+    assert torch._dynamo.config.recompile_limit == limit
+
+
+def test_under_a_users_dispatch_mode_the_blocks_stay_eager_and_compile_later():
+    # dynamo skips compiled frames under a dispatch mode that does not ignore compile internals (as
+    # _HostConstants declares it does) and marks their code skipped for good: nn.Module._call_impl would never
+    # compile again in this process. active() must not switch the blocks on there.
+    class UsersMode(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            return func(*args, **(kwargs or {}))
+
+    policy = tiny_policy("pi05")
+    counting = CountingBackend()
+    blocks = CompiledBlocks(policy, backend=counting)
+    inputs = _inputs(policy, 3)
+    with UsersMode():
+        switched_on = blocks.active()
+        with pytest.warns(RuntimeWarning, match="uncompiled"):
+            switched_on.__enter__()
+        try:
+            assert all(block._compiled_call_impl is None for block in blocks.blocks)
+            policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        finally:
+            switched_on.__exit__(None, None, None)
+    assert counting.runs == 0
+    with blocks.active(), _HostConstants():
+        policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+    assert counting.runs > 0  # still compiles: the code was not marked skipped
+
+
+def test_pruned_captures_compile_their_own_lengths_and_equal_eager_pruned():
+    policy = tiny_policy("pi05")
+    model = policy.model
+    counting = CountingBackend()
+    inputs = _inputs(policy, 4)
+    with ModeReplay(policy, compile_blocks=CompiledBlocks(policy, backend=counting)) as graphs:
+        model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        unpruned = counting.compiled
+        with enable_pruning(policy, ratio=0.8) as handle:
+            pruned = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+            assert graphs.stats.last == "capture" and handle.last_lengths[-1] < handle.last_lengths[0]
+            torch.testing.assert_close(pruned, graphs._eager(**inputs, num_steps=NUM_STEPS))
+        assert counting.compiled > unpruned  # the shorter prefix after layer K: new shapes, new entries
+
+
+def test_inductor_blocks_equal_eager_on_cpu():
+    from torch._dynamo.utils import counters
+
+    policy = tiny_policy("pi05")
+    model = policy.model
+    breaks = sum(counters["graph_break"].values())
+    with ModeReplay(policy, compile_blocks=True) as graphs:
+        assert graphs.blocks.mode == "default" and "compiled blocks" in repr(graphs)
+        for seed in (5, 6):
+            inputs = _inputs(policy, seed)
+            got = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+            torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=NUM_STEPS), atol=1e-5, rtol=1e-5)
+        assert not graphs.failures, graphs.failures
+        assert graphs.stats.replays == 1
+    assert sum(counters["graph_break"].values()) == breaks  # the blocks compile whole
+
+
+def test_compile_blocks_arguments_are_checked():
+    policy = tiny_policy("pi05")
+    with pytest.raises(TypeError, match="compile_blocks"):
+        capture_sample_actions(policy, compile_blocks="yes")
+    with pytest.raises(ValueError, match="another model"):
+        capture_sample_actions(policy, compile_blocks=CompiledBlocks(tiny_policy("pi0"), backend="eager"))
+    assert "sample_actions" not in policy.model.__dict__  # a refused capture leaves the model alone
+    for mode in ("reduce-overhead", "max-autotune"):
+        with pytest.raises(ValueError, match="mode must not make CUDA graphs"):
+            CompiledBlocks(policy, mode=mode)
+    with pytest.raises(TypeError, match="policy must be"):
+        CompiledBlocks(torch.nn.Linear(2, 2))
+    blocks = CompiledBlocks(policy, backend="eager")
+    assert blocks.belongs_to(policy.model) and "GemmaMLP" in repr(blocks)
