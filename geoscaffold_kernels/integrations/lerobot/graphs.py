@@ -29,6 +29,10 @@ device=cuda)`` (the denoise time steps, attention-mask patterns), host-to-device
 contain; the warm-up records each one and the capture reuses those device tensors (:class:`_HostConstants`,
 which checks that the values are the same).
 
+``compile_blocks=True`` records inductor-compiled SigLIP layers, Gemma MLPs and RMSNorms instead of their eager
+kernels (:mod:`.blocks`; compiled in the first capture's warm-up, and only switched on while recording), for the
+fusion a graph of eager kernels lacks; replays then equal the compiled warm-up rather than the eager call.
+
 Replayed actions equal the eager call on the same inputs and noise: the graph replays the eager call's own
 kernels (bit-identical in all 32 graph rows of ``benchmarks/results/e2e_h200.json``, H200; the GPU tests
 allow ``1e-5`` for kernels whose algorithm choice could change between processes).
