@@ -169,6 +169,25 @@ def test_compile_model_compiles_the_pruned_path(checkpoints):
     torch._dynamo.reset()
 
 
+def test_cuda_graph_fields_capture_the_whole_call(checkpoints, tmp_path):
+    from geoscaffold_kernels.integrations.lerobot import WholeCallGraph
+
+    _, wrapped = checkpoints
+    plain = load(wrapped)
+    assert plain.graphs is None and "sample_actions" not in plain.model.__dict__
+    policy = load(wrapped, cuda_graph=True)
+    assert isinstance(policy.graphs, WholeCallGraph) and policy.model.sample_actions is policy.graphs
+    assert policy.graphs.blocks is None and policy.pruning is not None
+    actions = chunk(policy)  # CPU tensors: the graph runs the call eagerly, pruned as configured
+    assert policy.graphs.stats.last.startswith("eager: CUDA graphs need CUDA tensors")
+    assert torch.equal(actions, chunk(plain))
+    assert policy.pruning.last_lengths == plain.pruning.last_lengths
+    with_blocks = load(wrapped, cuda_graph=True, cuda_graph_compile_blocks=True)
+    assert with_blocks.graphs.blocks is not None and with_blocks.graphs.blocks.belongs_to(with_blocks.model)
+    policy.save_pretrained(tmp_path)
+    assert json.loads((tmp_path / "config.json").read_text())["cuda_graph"] is True
+
+
 def test_config_errors_name_the_field():
     from lerobot_policy_geoscaffold import PI0GeoScaffoldConfig, PI05GeoScaffoldConfig
 
@@ -189,6 +208,12 @@ def test_config_errors_name_the_field():
             config_cls(pruning_regions=(4,))
         with pytest.raises(TypeError, match="pruning_regions"):
             config_cls(pruning_regions=4)
+        with pytest.raises(TypeError, match="cuda_graph"):
+            config_cls(cuda_graph="yes")
+        with pytest.raises(ValueError, match="cuda_graph_compile_blocks needs cuda_graph"):
+            config_cls(cuda_graph_compile_blocks=True)
+        with pytest.raises(ValueError, match="cuda_graph or compile_model"):
+            config_cls(cuda_graph=True, compile_model=True)
         assert not config_cls().pruning_enabled
         assert config_cls(pruning_drop_padding=True).pruning_enabled
 

@@ -13,24 +13,29 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi0.configuration_pi0 import PI0Config
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
+from .graph_fields import GraphFields
 from .pruning_fields import PruningFields
 
 
 @PreTrainedConfig.register_subclass("pi05_geoscaffold")
 @dataclass
-class PI05GeoScaffoldConfig(PruningFields, PI05Config):
-    """Every ``PI05Config`` field, then the pruning fields of :class:`PruningFields`."""
+class PI05GeoScaffoldConfig(GraphFields, PruningFields, PI05Config):
+    """Every ``PI05Config`` field, then the pruning fields of :class:`PruningFields` and the whole-call graph
+    fields of :class:`GraphFields`."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self.validate_pruning_fields()
+        self.validate_graph_fields()
 
 
 @PreTrainedConfig.register_subclass("pi0_geoscaffold")
 @dataclass
-class PI0GeoScaffoldConfig(PruningFields, PI0Config):
-    """Every ``PI0Config`` field, then the pruning fields of :class:`PruningFields`."""
+class PI0GeoScaffoldConfig(GraphFields, PruningFields, PI0Config):
+    """Every ``PI0Config`` field, then the pruning fields of :class:`PruningFields` and the whole-call graph
+    fields of :class:`GraphFields`."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self.validate_pruning_fields()
+        self.validate_graph_fields()

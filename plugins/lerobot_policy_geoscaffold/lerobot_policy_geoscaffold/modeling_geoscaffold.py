@@ -15,7 +15,7 @@ from typing import Any
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-from geoscaffold_kernels.integrations.lerobot import PruningHandle, enable_pruning
+from geoscaffold_kernels.integrations.lerobot import PruningHandle, WholeCallGraph, capture_sample_actions, enable_pruning
 
 from .configuration_geoscaffold import PI0GeoScaffoldConfig, PI05GeoScaffoldConfig
 
@@ -28,8 +28,18 @@ def _enable_from_config(policy: Any) -> PruningHandle | None:
     return handle
 
 
+def _graph_from_config(policy: Any) -> WholeCallGraph | None:
+    config = policy.config
+    if not config.cuda_graph:
+        return None
+    graphs = capture_sample_actions(policy, compile_blocks=config.cuda_graph_compile_blocks)
+    logging.getLogger(__name__).info("%s: %s", config.type, graphs)
+    return graphs
+
+
 class PI05GeoScaffoldPolicy(PI05Policy):
-    """lerobot's ``PI05Policy``; ``self.pruning`` is its :class:`PruningHandle` (None when not pruning)."""
+    """lerobot's ``PI05Policy``; ``self.pruning`` is its :class:`PruningHandle` (None when not pruning),
+    ``self.graphs`` its :class:`WholeCallGraph` (None without ``cuda_graph``)."""
 
     config_class = PI05GeoScaffoldConfig
     name = "pi05_geoscaffold"
@@ -37,10 +47,12 @@ class PI05GeoScaffoldPolicy(PI05Policy):
     def __init__(self, config: PI05GeoScaffoldConfig, **kwargs: Any) -> None:
         super().__init__(config, **kwargs)
         self.pruning = _enable_from_config(self)
+        self.graphs = _graph_from_config(self)
 
 
 class PI0GeoScaffoldPolicy(PI0Policy):
-    """lerobot's ``PI0Policy``; ``self.pruning`` is its :class:`PruningHandle` (None when not pruning)."""
+    """lerobot's ``PI0Policy``; ``self.pruning`` is its :class:`PruningHandle` (None when not pruning),
+    ``self.graphs`` its :class:`WholeCallGraph` (None without ``cuda_graph``)."""
 
     config_class = PI0GeoScaffoldConfig
     name = "pi0_geoscaffold"
@@ -48,3 +60,4 @@ class PI0GeoScaffoldPolicy(PI0Policy):
     def __init__(self, config: PI0GeoScaffoldConfig, **kwargs: Any) -> None:
         super().__init__(config, **kwargs)
         self.pruning = _enable_from_config(self)
+        self.graphs = _graph_from_config(self)
