@@ -25,6 +25,7 @@ PRUNING = (
     "pruning_rho",
     "pruning_drop_padding",
 )
+GRAPH = ("cuda_graph", "cuda_graph_compile_blocks")
 
 
 @pytest.fixture(scope="module")
@@ -57,10 +58,11 @@ def test_every_field_kept_and_nothing_copied(stock, tmp_path):
     )
     source, wrapped = _config(stock), _config(dst)
     assert wrapped["type"] == "pi0_geoscaffold"
-    assert {k: v for k, v in wrapped.items() if k != "type" and k not in PRUNING} == {
+    assert {k: v for k, v in wrapped.items() if k != "type" and k not in PRUNING + GRAPH} == {
         k: v for k, v in source.items() if k != "type"
     }
     assert [wrapped[k] for k in PRUNING] == [0.875, None, 2, "fastv", [2, 4], 0.2, True]
+    assert [wrapped[k] for k in GRAPH] == [False, False]
     entries = sorted(os.listdir(dst))
     assert entries == sorted(os.listdir(stock))
     for name in entries:
@@ -98,6 +100,28 @@ def test_rewrap_keeps_unnamed_fields_and_hardlinks(stock, tmp_path):
     # --keep replaces a wrapped SRC's ratio
     assert main(["wrap-checkpoint", str(first), str(second), "--keep", "30", "--force"]) == 0
     assert (_config(second)["pruning_ratio"], _config(second)["pruning_keep"]) == (0.0, 30)
+
+
+def test_the_whole_call_graph_fields_reach_a_served_checkpoint(stock, tmp_path, capsys):
+    first, second = tmp_path / "a", tmp_path / "b"
+    assert main(["wrap-checkpoint", str(stock), str(first), "--ratio", "0.8", "--cuda-graph", "--compile-blocks"]) == 0
+    assert "whole-call CUDA graph with compiled blocks" in capsys.readouterr().out
+    assert [_config(first)[k] for k in GRAPH] == [True, True]
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config = PreTrainedConfig.from_pretrained(str(first), local_files_only=True)
+    assert (config.cuda_graph, config.cuda_graph_compile_blocks) == (True, True)
+    assert main(["wrap-checkpoint", str(first), str(second), "--ratio", "0.9"]) == 0  # a rewrap keeps them
+    assert [_config(second)[k] for k in GRAPH] == [True, True]
+    assert main(["wrap-checkpoint", str(first), str(second), "--no-cuda-graph", "--no-compile-blocks", "--force"]) == 0
+    assert [_config(second)[k] for k in GRAPH] == [False, False]
+    assert main(["wrap-checkpoint", str(stock), str(tmp_path / "x"), "--compile-blocks"]) == 2
+    assert "cuda_graph_compile_blocks needs cuda_graph" in capsys.readouterr().err
+    compiled = tmp_path / "compiled"
+    compiled.mkdir()
+    (compiled / "config.json").write_text(json.dumps({**_config(stock), "compile_model": True}))
+    assert main(["wrap-checkpoint", str(compiled), str(tmp_path / "y"), "--cuda-graph"]) == 2
+    assert "cuda_graph or compile_model" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

@@ -10,7 +10,8 @@ imports the installed lerobot plugins (register_third_party_plugins, as lerobot'
 the two plugin types to that list, and starts the server. The options are the server's own.
 
 The robot client sends only a policy type and a checkpoint path, so the pruning settings of a served
-policy are those in the checkpoint's config.json: wrap one folder per setting.
+policy are those in the checkpoint's config.json: wrap one folder per setting (``geoscaffold
+wrap-checkpoint SRC DST --ratio 0.8 --cuda-graph`` also serves it from the whole-call CUDA graph).
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@
 
 DST gets SRC's config.json with every field kept, "type" changed to pi05_geoscaffold / pi0_geoscaffold and
 the pruning fields (pruning_ratio, pruning_keep, pruning_layer, pruning_method, pruning_regions,
-pruning_rho, pruning_drop_padding) added; every other file of SRC (weights, processors, their stats) is
+pruning_rho, pruning_drop_padding) and the whole-call graph fields (cuda_graph, cuda_graph_compile_blocks)
+added; every other file of SRC (weights, processors, their stats) is
 linked, not copied. Any pruning field can still be overridden on lerobot's command line
 (--policy.pruning_<field>=...). Needs the plugin (pip install -e plugins/lerobot_policy_geoscaffold).
 """
@@ -43,6 +44,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also drop masked camera slots and language padding (lossless; one host read a call)",
     )
     p.add_argument(
+        "--cuda-graph",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="replay the whole action call from CUDA graphs (capture_sample_actions; not with compile_model)",
+    )
+    p.add_argument(
+        "--compile-blocks",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --cuda-graph: record inductor-compiled SigLIP layers, MLPs and norms in the graph",
+    )
+    p.add_argument(
         "--hardlink",
         action="store_true",
         help="hard links instead of absolute symlinks (same filesystem; survives SRC moving)",
@@ -69,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
             args.dst,
             link="hardlink" if args.hardlink else "symlink",
             overwrite=args.force,
+            cuda_graph=args.cuda_graph,
+            cuda_graph_compile_blocks=args.compile_blocks,
             **{k: v for k, v in fields.items() if v is not None},
         )
     except (FileNotFoundError, FileExistsError, ValueError, TypeError, OSError) as error:
@@ -81,7 +96,9 @@ def run(args: argparse.Namespace) -> int:
     )
     print(
         f"wrote {dst}: type {config['type']}, {budget}, method {config['pruning_method']}, "
-        f"layer {config['pruning_layer']} (weights linked from {args.src.resolve()})"
+        f"layer {config['pruning_layer']}{', whole-call CUDA graph' if config['cuda_graph'] else ''}"
+        f"{' with compiled blocks' if config['cuda_graph_compile_blocks'] else ''} "
+        f"(weights linked from {args.src.resolve()})"
     )
     print(
         f"run: lerobot-eval --policy.path={dst} [--policy.pruning_ratio=R] --env.type=libero --env.task=..."

@@ -15,11 +15,13 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any, Literal
 
+from .graph_fields import GraphFields
 from .pruning_fields import BASE_TYPES, PLUGIN_TYPES, PruningFields
 
 CONFIG_NAME = "config.json"
 LinkMode = Literal["symlink", "hardlink"]
 PRUNING_FIELD_NAMES = tuple(f.name for f in fields(PruningFields))
+GRAPH_FIELD_NAMES = tuple(f.name for f in fields(GraphFields))
 
 
 def read_config(folder: str | os.PathLike) -> dict[str, Any]:
@@ -57,6 +59,8 @@ def wrap_checkpoint(
     *,
     link: LinkMode = "symlink",
     overwrite: bool = False,
+    cuda_graph: bool | None = None,
+    cuda_graph_compile_blocks: bool | None = None,
     **pruning: Any,
 ) -> Path:
     """Write DST: SRC's checkpoint as the plugin type, with the given pruning fields.
@@ -67,6 +71,9 @@ def wrap_checkpoint(
         dst: the folder to write; it must not exist, or be empty, or (with ``overwrite``) be a wrapped one.
         link: "symlink" (absolute links to SRC's files; DST may move, SRC may not) or "hardlink"
             (same filesystem; survives SRC being moved or deleted).
+        cuda_graph, cuda_graph_compile_blocks: the whole-call graph fields of :class:`GraphFields` (the robot
+            client of lerobot's policy server sends only a checkpoint path, so this is how a served policy gets
+            them); None keeps SRC's value when SRC is wrapped, else the default (off).
         pruning: pruning fields without their ``pruning_`` prefix (``ratio=0.8``, ``method="fastv"``,
             ``keep=51``, ``layer``, ``regions``, ``rho``, ``drop_padding``); unnamed ones keep SRC's value
             when SRC is wrapped, else the defaults of :class:`PruningFields`.
@@ -97,6 +104,11 @@ def wrap_checkpoint(
     current = {name: source.get(name, getattr(PruningFields, name)) for name in PRUNING_FIELD_NAMES}
     values = PruningFields(**{**current, **{f"pruning_{k}": v for k, v in pruning.items()}})
     values.validate_pruning_fields()
+    named = {"cuda_graph": cuda_graph, "cuda_graph_compile_blocks": cuda_graph_compile_blocks}
+    graph = GraphFields(**{name: named[name] if named[name] is not None else source.get(name, getattr(GraphFields, name))
+                           for name in GRAPH_FIELD_NAMES})
+    graph.compile_model = bool(source.get("compile_model", False))  # the one PI05Config field it checks
+    graph.validate_graph_fields()
 
     if dst == src:
         raise ValueError("DST must differ from SRC")
@@ -114,6 +126,8 @@ def wrap_checkpoint(
     for name in PRUNING_FIELD_NAMES:
         value = getattr(values, name)
         config[name] = list(value) if isinstance(value, tuple) else value
+    for name in GRAPH_FIELD_NAMES:
+        config[name] = getattr(graph, name)
     with open(dst / CONFIG_NAME, "w") as f:
         json.dump(config, f, indent=4)
     return dst

@@ -15,7 +15,12 @@ from typing import Any
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-from geoscaffold_kernels.integrations.lerobot import PruningHandle, WholeCallGraph, capture_sample_actions, enable_pruning
+from geoscaffold_kernels.integrations.lerobot import (
+    PruningHandle,
+    WholeCallGraph,
+    capture_sample_actions,
+    enable_pruning,
+)
 
 from .configuration_geoscaffold import PI0GeoScaffoldConfig, PI05GeoScaffoldConfig
 
