@@ -85,8 +85,8 @@ class CompiledBlocks:
 
         Not under another ``TorchDispatchMode`` (a user's ``FlopCounterMode``, say): dynamo skips compiled
         frames under such a mode and marks their code skipped for the rest of the process, which for
-        ``nn.Module._call_impl`` would turn off ``module.compile()`` everywhere. There it warns and leaves the
-        blocks eager."""
+        ``nn.Module._call_impl`` would turn off ``module.compile()`` everywhere (torch 2.11;
+        pytorch/pytorch#190286). There it warns and leaves the blocks eager."""
         if any_torch_dispatch_mode_on_stack():
             warnings.warn("geoscaffold: a TorchDispatchMode is active around the capture, under which torch.compile "
                           "skips compiled code; this capture records the blocks uncompiled", RuntimeWarning,
