@@ -28,7 +28,7 @@
 # GEOSCAFFOLD_TUNE_S: seconds the tune step may sweep (default 100).
 # GEOSCAFFOLD_FASTPATH_K: pytest -k filter of the fastpath step (default: every test).
 # GEOSCAFFOLD_FASTPATH_S: seconds the fastpath step may take (default 420).
-# GEOSCAFFOLD_E2E_ARGS: extra arguments of the e2e step (e.g. "--batches 1").
+# GEOSCAFFOLD_E2E_ARGS: extra arguments of the e2e and e2e_b1 steps (e.g. "--engines graph").
 # "e2e_b1 e2e" runs the B = 1 rows first and goes on with the rest (both resume from the same file) in one call.
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
@@ -120,7 +120,7 @@ run_step() {
     fastpath) export -f fastpath_tests; export GEOSCAFFOLD_FASTPATH_K="${GEOSCAFFOLD_FASTPATH_K:-}"
               step fastpath "${GEOSCAFFOLD_FASTPATH_S:-420}" bash -c fastpath_tests
               grep -E '^(PASSED|FAILED|ERROR) |^E  ' "$logs/fastpath.log" | head -40 ;;
-    e2e_b1) seed_e2e; step e2e_b1 540 python benchmarks/bench_e2e.py --out "$out" --resume --batches 1; keep_e2e ;;
+    e2e_b1) seed_e2e; step e2e_b1 540 python benchmarks/bench_e2e.py --out "$out" --resume --batches 1 ${GEOSCAFFOLD_E2E_ARGS:-}; keep_e2e ;;
     e2e) seed_e2e; step e2e 540 python benchmarks/bench_e2e.py --out "$out" --resume ${GEOSCAFFOLD_E2E_ARGS:-}; keep_e2e ;;
     e2e_blocks) seed_e2e; step e2e_blocks 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines graph+blocks \
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding
