@@ -19,7 +19,12 @@ pytest.importorskip("lerobot")
 from lerobot_fixtures import NUM_STEPS, batch_for, tiny_policy
 
 from geoscaffold_kernels.integrations.lerobot import WholeCallGraph, capture_sample_actions, enable_pruning
-from geoscaffold_kernels.integrations.lerobot.blocks import BLOCK_CLASSES, CompiledBlocks, find_blocks
+from geoscaffold_kernels.integrations.lerobot.blocks import (
+    BLOCK_CLASSES,
+    FUNCTION_SEAMS,
+    CompiledBlocks,
+    find_blocks,
+)
 from geoscaffold_kernels.integrations.lerobot.graphs import _HostConstants
 
 
@@ -97,6 +102,43 @@ def test_the_capture_runs_compiled_blocks_and_nothing_stays_compiled_outside_it(
         assert graphs.stats.last.startswith("eager: RTC") and counting.runs == runs
     assert all(block._compiled_call_impl is None for block in blocks.blocks)
     assert torch._dynamo.config.recompile_limit == limit
+    assert {name for _, name, _, _ in blocks.functions} == {name for _, name in FUNCTION_SEAMS}
+    assert all(getattr(module, name) is original for module, name, original, _ in blocks.functions)
+
+
+def test_the_functions_are_swapped_only_inside_active_and_a_later_patch_stays():
+    from transformers.models.gemma import modeling_gemma
+
+    policy = tiny_policy("pi05")
+    counting = CountingBackend()
+    blocks = CompiledBlocks(policy, backend=counting)
+    attention = modeling_gemma.eager_attention_forward
+    with blocks.active():
+        assert modeling_gemma.eager_attention_forward is not attention
+        with _HostConstants():
+            policy.model.sample_actions(**_inputs(policy, 7), num_steps=NUM_STEPS)
+    assert modeling_gemma.eager_attention_forward is attention
+    with_functions = counting.compiled
+
+    def users_attention(*args, **kwargs):
+        users_attention.calls += 1
+        return attention(*args, **kwargs)
+
+    users_attention.calls = 0
+    modeling_gemma.eager_attention_forward = users_attention
+    try:
+        with blocks.active():
+            assert modeling_gemma.eager_attention_forward is users_attention
+            with _HostConstants():
+                policy.model.sample_actions(**_inputs(policy, 8), num_steps=NUM_STEPS)
+        assert modeling_gemma.eager_attention_forward is users_attention and users_attention.calls > 0
+    finally:
+        modeling_gemma.eager_attention_forward = attention
+    blocks_only = CountingBackend()
+    inputs = _inputs(policy, 9)
+    with CompiledBlocks(policy, backend=blocks_only, functions=False).active(), _HostConstants():
+        policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+    assert 0 < blocks_only.compiled < with_functions  # the functions are graphs of their own (not per layer)
 
 
 def test_under_a_users_dispatch_mode_the_blocks_stay_eager_and_compile_later():

@@ -6,9 +6,16 @@ kernels). Compiling the whole call costs minutes; compiling the blocks that repe
 graphs shared by every layer. This module does that, narrowly:
 
 - which blocks: every SigLIP encoder layer, and in both Gemma towers (PaliGemma's language model and the action
-  expert) every layer's MLP and every RMSNorm (lerobot's adaptive ones included). Attention, the KV cache and
-  lerobot's mask / position code stay eager: transformers' ``DynamicCache.update`` guards on the layer index,
-  so compiling whole decoder layers recompiles per layer and hits dynamo's recompile limit;
+  expert) every layer's MLP and every RMSNorm (lerobot's adaptive ones included). The KV cache and lerobot's
+  mask / position code stay eager: transformers' ``DynamicCache.update`` guards on the layer index, so
+  compiling whole decoder layers recompiles per layer and hits dynamo's recompile limit;
+- which functions (``functions=True``, the default): the module-level functions every Gemma layer calls around
+  the cache, :data:`FUNCTION_SEAMS` (transformers' eager attention, i.e. scores, mask, float32 softmax and the
+  value product, and its rotary embedding; lerobot's gated residual). In the graph each is a chain of small
+  kernels per layer and per denoise step (the action expert's 10 steps are launch-bound at B = 1), which
+  inductor fuses. They are looked up as module globals at call time, so ``active()`` swaps the module
+  attribute and puts the previous one back: for that while, any other model in the process calling them gets
+  the compiled version too (same arithmetic up to fusion's rounding);
 - when: only inside :meth:`CompiledBlocks.active`, which the whole-call graph enters around its warm-up and
   capture. The warm-up compiles (static shapes, ``dynamic=False``: a graph has one shape anyway), the capture
   records the compiled kernels, and every replay runs them. Calls outside a capture (eager fallbacks, CPU
@@ -26,6 +33,7 @@ exceed 8; past the limit a block would silently run eagerly.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import warnings
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -38,6 +46,13 @@ from .seam import resolve_model
 # Blocks compiled, by class name: lerobot's pi0 / pi0.5 build them from transformers' SigLIP and Gemma classes
 # and its own RMSNorm (``PiGemmaRMSNorm``; ``GemmaRMSNorm`` where a build uses transformers').
 BLOCK_CLASSES = ("SiglipEncoderLayer", "GemmaMLP", "PiGemmaRMSNorm", "GemmaRMSNorm")
+# Functions compiled, as (module, attribute): called as globals of their module by transformers' GemmaAttention
+# and lerobot's PiGemma decoder layer (and lerobot's pi0.5 prefill helpers through ``modeling_gemma.<name>``).
+FUNCTION_SEAMS = (
+    ("transformers.models.gemma.modeling_gemma", "eager_attention_forward"),
+    ("transformers.models.gemma.modeling_gemma", "apply_rotary_pos_emb"),
+    ("lerobot.policies.pi_gemma", "_gated_residual"),
+)
 RECOMPILE_LIMIT = 256  # dynamo entries per code object while blocks compile (see the module docstring)
 
 
@@ -54,13 +69,15 @@ class CompiledBlocks:
         mode: ``torch.compile`` mode for the blocks (``"default"``: the CUDA graph around them already removes
             launch overhead, so ``"reduce-overhead"``'s own graphs would only nest).
         backend: ``torch.compile`` backend (inductor; the tests pass a counting one).
+        functions: also compile the module-level functions of :data:`FUNCTION_SEAMS` (those this install
+            has; see the module docstring). ``False``: the blocks only.
 
     Raises ``ValueError`` when the model has none of :data:`BLOCK_CLASSES` (not a pi0 / pi0.5 model lerobot 0.6
     builds).
     """
 
     def __init__(self, policy: Any, *, mode: str | None = "default",
-                 backend: str | Callable[..., Any] = "inductor") -> None:
+                 backend: str | Callable[..., Any] = "inductor", functions: bool = True) -> None:
         if mode in ("reduce-overhead", "max-autotune"):
             raise ValueError(f"mode must not make CUDA graphs inside the whole-call graph, got {mode!r} "
                              "(use 'default' or 'max-autotune-no-cudagraphs')")
@@ -73,6 +90,10 @@ class CompiledBlocks:
         options = {"mode": mode} if backend == "inductor" else {}  # modes are inductor's
         self._compiled = [torch.compile(block._call_impl, backend=backend, dynamic=False, **options)
                           for block in self.blocks]
+        # (module, attribute, the function found there now, its compiled version)
+        self.functions = [(module, name, original, torch.compile(original, backend=backend, dynamic=False,
+                                                                 **options))
+                          for module, name, original in _function_seams()] if functions else []
 
     def belongs_to(self, model: torch.nn.Module) -> bool:
         """Whether these are ``model``'s blocks."""
@@ -94,6 +115,7 @@ class CompiledBlocks:
             yield
             return
         previous = [block._compiled_call_impl for block in self.blocks]
+        previous_functions = [getattr(module, name) for module, name, _, _ in self.functions]
         limits = torch._dynamo.config.patch(
             recompile_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit),
             accumulated_recompile_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.accumulated_recompile_limit))
@@ -101,15 +123,35 @@ class CompiledBlocks:
             with limits:
                 for block, compiled in zip(self.blocks, self._compiled):
                     block._compiled_call_impl = compiled
+                for (module, name, original, compiled), now in zip(self.functions, previous_functions):
+                    if now is original:  # a function someone patched since stays theirs
+                        setattr(module, name, compiled)
                 yield
         finally:
             for block, before in zip(self.blocks, previous):
                 block._compiled_call_impl = before
+            for (module, name, _, _), before in zip(self.functions, previous_functions):
+                setattr(module, name, before)
 
     def __repr__(self) -> str:
         kinds: dict[str, int] = {}
         for block in self.blocks:
             kinds[type(block).__name__] = kinds.get(type(block).__name__, 0) + 1
         listed = ", ".join(f"{count} {name}" for name, count in kinds.items())
-        return f"CompiledBlocks({listed}; mode={self.mode!r})"
+        functions = "".join(f", {name}" for _, name, _, _ in self.functions)
+        return f"CompiledBlocks({listed}{functions}; mode={self.mode!r})"
+
+
+def _function_seams() -> list[tuple[Any, str, Callable[..., Any]]]:
+    """The :data:`FUNCTION_SEAMS` this install has, as (module, attribute, current function)."""
+    found = []
+    for module_name, name in FUNCTION_SEAMS:
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError:  # another transformers / lerobot layout: that seam is simply not compiled
+            continue
+        function = getattr(module, name, None)
+        if callable(function):
+            found.append((module, name, function))
+    return found
 
