@@ -72,7 +72,7 @@ def test_whole_call_graph_replays_equal_eager(pruning):
 
 @pytest.mark.parametrize("pruning", ["none", "geoscaffold"])
 def test_whole_call_graph_with_compiled_blocks(pruning):
-    """``compile_blocks=True``: the graph records inductor's SigLIP layers, MLPs and norms; replays of new
+    """``compile_blocks=True``: the graph records inductor's SigLIP layers, MLPs, norms and attention functions; replays of new
     observations stay within 1e-4 of the eager call (fused float32 arithmetic, full FP32 matmuls)."""
     from torch._dynamo.utils import counters
 
@@ -92,6 +92,8 @@ def test_whole_call_graph_with_compiled_blocks(pruning):
         assert counters["stats"]["unique_graphs"] >= 3, dict(counters["stats"])  # compiled, not skipped
         assert not counters["graph_break"], dict(counters["graph_break"])
     assert all(block._compiled_call_impl is None for block in graphs.blocks.blocks)
+    assert graphs.blocks.functions and all(getattr(module, name) is original
+                                           for module, name, original, _ in graphs.blocks.functions)
     if handle is not None:
         handle.disable()
 
