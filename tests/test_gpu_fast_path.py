@@ -5,7 +5,8 @@
   through it, pruned (with and without a pinned drop plan) and unpruned;
 - the same with ``compile_blocks=True`` (inductor's blocks recorded in the graph);
 - lerobot's own ``compile_model=True`` in every ``compile_mode``, with pruning enabled after construction:
-  no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call.
+  no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call;
+- ``geoscaffold demo`` on CUDA times every configuration's whole call from the graph (``--cuda-graph``).
 """
 
 from __future__ import annotations
@@ -154,3 +155,22 @@ def test_select_op_under_reduce_overhead_creates_no_pool_tables():
                                           backend="torch")
         assert torch.equal(pick(attn), want)
     torch._dynamo.reset()
+
+
+def test_demo_times_the_whole_call_graph(tmp_path, capsys):
+    import json
+
+    from geoscaffold_kernels.cli import main
+
+    rc = main(["demo", "--size", "tiny", "--device", "cuda", "--repeats", "3", "--warmup", "1", "--ratios", "0.8",
+               "--out", str(tmp_path), "-q"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "graph ms" in out and "ran eagerly" not in out
+    data = json.loads((tmp_path / "demo.json").read_text())
+    assert data["cuda_graph"] is True and len(data["runs"]) == 3
+    for run in data["runs"]:
+        graph = run["whole_call_graph"]
+        assert graph["eager_reason"] is None, run["method"]
+        assert graph["capture_s"] > 0 and len(graph["total_samples_ms"]) == 3
+        assert all(ms > 0 for ms in graph["total_samples_ms"])

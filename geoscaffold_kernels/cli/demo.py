@@ -12,6 +12,10 @@ R = 0.8, 0.875, 0.9), on the same observation and the same denoising noise, and 
 - the action difference to the unpruned policy (relative L2 and max |da| over the action chunk);
 - the coverage radius of the kept tokens (patches; mean over views).
 
+On a GPU it also times every configuration's whole call replayed from one CUDA graph (--cuda-graph, default
+on for CUDA: ``capture_sample_actions``, the engine users run for speed without torch.compile), in the columns
+"graph ms" and "graph x"; the stage columns stay lerobot's eager call, where the GPU mostly waits for the host.
+
 Writes kept_R<ratio>.png (kept tokens over each camera image, the anchor-layer attention on the left) and
 demo.json (every number, with device, dtype, versions and the command) to --out.
 Camera images: --image FILE [FILE ...] (one per camera), else a drawn tabletop scene per camera.
@@ -132,6 +136,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--attn", choices=("eager", "sdpa"), default="eager", help="attention implementation (default eager)"
     )
     p.add_argument(
+        "--cuda-graph",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="also time each configuration's whole call replayed from a CUDA graph (capture_sample_actions); "
+        "auto: on for a CUDA device, off on CPU (default auto)",
+    )
+    p.add_argument(
         "--seed",
         type=bounded_int(0, MAX_SEED),
         default=0,
@@ -187,6 +198,38 @@ def time_configs(
                         samples[i][k].append(float(ms[keys[k]]))
                 bar.update()
     return samples
+
+
+def time_graph_configs(
+    policy, model_inputs: dict, configs: list[tuple[str, float]], *, layer: int, repeats: int, warmup: int, integ
+) -> list[Any]:
+    """Per configuration a ``lerobot_tools.timing.WholeCallTiming``: ``sample_actions`` captured once in a
+    CUDA graph and replayed ``warmup`` + ``repeats`` times. One configuration after the other, not round
+    robin: a replay runs no host code between its kernels, so it does not drift with the host's load."""
+    import contextlib
+
+    from geoscaffold_kernels.cli.progress import track
+    from geoscaffold_kernels.lerobot_tools.timing import time_whole_call_graph
+
+    timings = []
+    for method, ratio in track(configs, "whole-call CUDA graph (capture, replays)"):
+        ctx = (
+            contextlib.nullcontext()
+            if method == "unpruned"
+            else integ.enable_pruning(policy, ratio=ratio, layer=layer, method=method)
+        )
+        with ctx:
+            timings.append(time_whole_call_graph(policy, model_inputs, warmup=warmup, iters=repeats))
+    return timings
+
+
+def resolve_cuda_graph(choice: str, device: str) -> bool:
+    """Whether the demo times the whole-call CUDA graph: ``auto`` on CUDA only; ``on`` without CUDA is an error
+    (a graph cannot replay on a CPU, and timing its eager fallback under that name would mislead)."""
+    gpu = device.startswith("cuda")
+    if choice == "on" and not gpu:
+        raise CLIError(f"--cuda-graph on needs a CUDA --device (got {device}): CUDA graphs replay only on a GPU")
+    return gpu and choice != "off"
 
 
 def latency_statistic(device: str) -> str:
@@ -257,6 +300,7 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     dtype = resolve_dtype(args.dtype, device)
     gpu = device.startswith("cuda")
+    cuda_graph = resolve_cuda_graph(args.cuda_graph, device)
     repeats = args.repeats if args.repeats is not None else (10 if gpu else 3)
     warmup = args.warmup if args.warmup is not None else (3 if gpu else 1)
     check_policy_runs(len(methods) * len(args.ratios), repeats=repeats, warmup=warmup)
@@ -282,6 +326,10 @@ def run(args: argparse.Namespace) -> int:
     samples = time_configs(policy, mi, configs, layer=args.layer, repeats=repeats, warmup=warmup, integ=integ)
     stat = latency_statistic(device)
     _attach_latency(runs, samples, stat)
+    if cuda_graph:
+        graph_timings = time_graph_configs(policy, mi, configs, layer=args.layer, repeats=repeats, warmup=warmup,
+                                           integ=integ)
+        _attach_graph_latency(runs, graph_timings)
 
     _print_table(runs, stat)
     files = _write_pictures(out, pictures, grid, args=args, policy=policy, size=size, cams=cams)
@@ -294,6 +342,7 @@ def run(args: argparse.Namespace) -> int:
         "prompt_tokens": int(text_mask.sum()),
         "layer": args.layer,
         "latency_statistic": stat,
+        "cuda_graph": cuda_graph,
         "repeats": repeats,
         "warmup": warmup,
         "seed": args.seed,
@@ -405,6 +454,20 @@ def _attach_latency(runs: list[dict[str, Any]], samples: list[dict[str, list[flo
         r["speedup"] = {k: base[k] / lat[k] if lat[k] > 0 else None for k in STAGES}
 
 
+def _attach_graph_latency(runs: list[dict[str, Any]], timings: list[Any]) -> None:
+    """Each run's ``whole_call_graph``: median total, samples, capture seconds, the speedup over the unpruned
+    graph, and ``eager_reason`` (``None``: every timed call replayed the graph)."""
+    medians = [statistics.median(t.total_ms) for t in timings]
+    for r, t, ms in zip(runs, timings, medians, strict=True):
+        r["whole_call_graph"] = {
+            "total_ms": ms,
+            "total_samples_ms": t.total_ms,
+            "capture_s": t.capture_s,
+            "speedup": medians[0] / ms if ms > 0 else None,
+            "eager_reason": t.eager_reason,
+        }
+
+
 def _write_pictures(out: Path, pictures: dict[float, dict[str, Any]], grid, *, args, policy, size: str,
                     cams) -> list[str]:
     """kept_R<ratio>.png per ratio (kept tokens over each camera image, the anchor attention on the left)."""
@@ -465,6 +528,7 @@ def _header(args: argparse.Namespace, policy, *, device: str, dtype: str, size: 
 
 
 def _print_table(runs: list[dict[str, Any]], stat: str) -> None:
+    graph = "whole_call_graph" in runs[0]
     cols = [
         "method",
         "R",
@@ -472,6 +536,7 @@ def _print_table(runs: list[dict[str, Any]], stat: str) -> None:
         *(f"{STAGE_LABELS[s]} ms" for s in STAGES),
         "prefill x",
         "total x",
+        *(("graph ms", "graph x") if graph else ()),
         "action rel.diff",
         "max |da|",
         "radius",
@@ -480,6 +545,7 @@ def _print_table(runs: list[dict[str, Any]], stat: str) -> None:
     for r in runs:
         lat, sp = r["latency_ms"], r["speedup"]
         rad = r["coverage_radius"]
+        g = r.get("whole_call_graph")
         rows.append(
             [
                 r["method"],
@@ -488,6 +554,7 @@ def _print_table(runs: list[dict[str, Any]], stat: str) -> None:
                 *(round(lat[s], 2) for s in STAGES),
                 f"{sp['prefill']:.2f}x",
                 f"{sp['total']:.2f}x",
+                *((round(g["total_ms"], 2), f"{g['speedup']:.2f}x") if g else ()),
                 f"{r['action_diff']['rel_l2']:.3g}",
                 f"{r['action_diff']['max_abs']:.3g}",
                 f"{sum(rad) / len(rad):.2f}" if rad else "-",
@@ -504,3 +571,10 @@ def _print_table(runs: list[dict[str, Any]], stat: str) -> None:
         "the unpruned actions (same observation, same noise); the unpruned row's diff is a second unpruned run"
     )
     print("(the noise floor); radius: coverage radius in patches, mean over cameras")
+    if graph:
+        print("graph: the whole sample_actions replayed from a CUDA graph (capture_sample_actions), median of "
+              f"{len(runs[0]['whole_call_graph']['total_samples_ms'])} replays")
+        for r in runs:
+            why = r["whole_call_graph"]["eager_reason"]
+            if why is not None:
+                print(f"note: {r['method']} R = {r['ratio']:g} ran eagerly, not from the graph: {why}")

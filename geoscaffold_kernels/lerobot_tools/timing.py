@@ -10,7 +10,8 @@ them, so an enabled pruning handle is exercised exactly as in a real call:
 - total: ``model.sample_actions`` end to end (measured, not summed).
 
 On CUDA, times come from CUDA events around each stage (median over ``iters`` after ``warmup`` runs);
-on CPU from ``time.perf_counter``.
+on CPU from ``time.perf_counter``. :func:`time_whole_call_graph` times the whole call replayed from the
+whole-call CUDA graph (``integrations.lerobot.capture_sample_actions``) instead.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -87,6 +89,12 @@ class StageRunner:
 
 def measure(fn: Callable[[], Any], *, device: torch.device | str, warmup: int = 2, iters: int = 5) -> float:
     """Median milliseconds of ``fn()`` (CUDA events on CUDA, ``perf_counter`` elsewhere)."""
+    return statistics.median(samples_ms(fn, device=device, warmup=warmup, iters=iters))
+
+
+def samples_ms(fn: Callable[[], Any], *, device: torch.device | str, warmup: int = 2, iters: int = 5) -> list[float]:
+    """Milliseconds of each of ``iters`` timed ``fn()`` runs after ``warmup`` untimed ones (CUDA events on
+    CUDA, ``perf_counter`` elsewhere)."""
     device = torch.device(device)
     for _ in range(warmup):
         fn()
@@ -105,7 +113,7 @@ def measure(fn: Callable[[], Any], *, device: torch.device | str, warmup: int = 
             t0 = time.perf_counter()
             fn()
             times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+    return times
 
 
 @torch.no_grad()
@@ -143,3 +151,54 @@ def time_stages(policy_or_model: Any, model_inputs: dict[str, Any], *, num_steps
     else:
         result["total_ms"] = result["encode_ms"] + result["prefill_ms"] + result["denoise_ms"]
     return result
+
+
+@dataclass
+class WholeCallTiming:
+    """What :func:`time_whole_call_graph` measured.
+
+    Attributes:
+        total_ms: milliseconds of each timed ``sample_actions`` call (``iters`` of them).
+        capture_s: seconds of the first call (eager warm-up + capture), ``None`` if nothing was captured.
+        eager_reason: ``None`` when every timed call replayed the graph; else why they ran eagerly (CPU
+            tensors, a failed capture: ``WholeCallGraph.stats.last``), and ``total_ms`` times the eager call.
+    """
+
+    total_ms: list[float]
+    capture_s: float | None
+    eager_reason: str | None
+
+
+@torch.no_grad()
+def time_whole_call_graph(policy_or_model: Any, model_inputs: dict[str, Any], *, num_steps: int | None = None,
+                          warmup: int = 2, iters: int = 5, compile_blocks: bool = False) -> WholeCallTiming:
+    """``sample_actions`` end to end under ``capture_sample_actions`` (with whatever pruning handle is enabled):
+    one call captures, ``warmup`` replays are discarded, ``iters`` are timed; the capture is undone after.
+
+    Args:
+        policy_or_model: a pi0 / pi0.5 policy or its inner model, not already captured.
+        model_inputs: ``make_batch(...)["model_inputs"]`` (``noise`` given, so every replay sees the same noise).
+        num_steps: denoising steps (default ``config.num_inference_steps``).
+        compile_blocks: passed to ``capture_sample_actions`` (inductor-compiled repeated blocks in the graph).
+    """
+    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions
+
+    model = _model(policy_or_model)
+    steps = num_steps or model.config.num_inference_steps
+    device = model_inputs["noise"].device
+
+    def call() -> torch.Tensor:
+        return model.sample_actions(**model_inputs, num_steps=steps)
+
+    with capture_sample_actions(model, max_graphs=1, compile_blocks=compile_blocks) as graphs:
+        started = time.perf_counter()
+        call()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        captured = bool(graphs.stats.captures)
+        capture_s = time.perf_counter() - started if captured else None
+        replays_before = graphs.stats.replays
+        times = samples_ms(call, device=device, warmup=warmup, iters=iters)
+        replayed_all = graphs.stats.replays - replays_before == warmup + iters
+        reason = None if replayed_all else graphs.stats.last.removeprefix("eager: ")
+    return WholeCallTiming(total_ms=times, capture_s=capture_s, eager_reason=reason)
