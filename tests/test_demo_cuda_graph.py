@@ -95,3 +95,29 @@ def test_table_shows_graph_columns_and_names_rows_that_ran_eagerly(capsys):
 def test_table_without_graph_has_no_graph_columns(capsys):
     _print_table([_run("unpruned", 0.0, 90.0, None)], "min")
     assert "graph" not in capsys.readouterr().out
+
+
+def test_graph_configs_enable_each_method_and_report_the_cpu_fallback():
+    pytest.importorskip("lerobot")
+    from lerobot_fixtures import batch_for, tiny_policy
+
+    from geoscaffold_kernels.cli._policy import integration
+    from geoscaffold_kernels.cli.demo import time_graph_configs
+    from geoscaffold_kernels.integrations.lerobot.seam import pruning_handle
+
+    policy = tiny_policy()
+    inputs = batch_for(policy, batch_size=1, prompts=(7,))["model_inputs"]
+    integ = integration()
+    seen = []
+    enable = integ.enable_pruning
+
+    def spy(*args, **kwargs):  # records what each configuration enables, then enables it
+        seen.append((kwargs["method"], kwargs["ratio"]))
+        return enable(*args, **kwargs)
+
+    integ.enable_pruning = spy
+    configs = [("unpruned", 0.0), ("geoscaffold", 0.8), ("fastv", 0.9)]
+    timings = time_graph_configs(policy, inputs, configs, layer=2, repeats=2, warmup=0, integ=integ)
+    assert seen == [("geoscaffold", 0.8), ("fastv", 0.9)]
+    assert len(timings) == 3 and all(len(t.total_ms) == 2 and "CUDA" in t.eager_reason for t in timings)
+    assert pruning_handle(policy.model) is None  # every handle was disabled
