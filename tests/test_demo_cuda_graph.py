@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from geoscaffold_kernels.cli import main
 from geoscaffold_kernels.cli._common import CLIError
@@ -54,6 +55,8 @@ def test_whole_call_timing_on_cpu_reports_the_eager_fallback_and_undoes_the_capt
     assert timing.capture_s is None
     assert timing.eager_reason is not None and "CUDA" in timing.eager_reason
     assert len(timing.total_ms) == 3 and all(ms > 0 for ms in timing.total_ms)
+    eager = policy.model.sample_actions(**inputs, num_steps=2)
+    assert timing.actions.dtype == torch.float32 and torch.equal(timing.actions, eager.float().cpu())
     assert "sample_actions" not in policy.model.__dict__  # the capture is undone
 
 
@@ -72,22 +75,27 @@ def test_graph_latency_speedups_are_over_the_unpruned_graph():
     from geoscaffold_kernels.lerobot_tools.timing import WholeCallTiming
 
     runs = [_run("unpruned", 0.0, 90.0, None), _run("geoscaffold", 0.8, 80.0, None)]
-    _attach_graph_latency(runs, [WholeCallTiming([40.0, 30.0, 35.0], 2.0, None),
-                                 WholeCallTiming([25.0, 28.0], 2.1, None)])
+    eager = [torch.zeros(1, 4, 2), torch.ones(1, 4, 2)]
+    replayed = [torch.zeros(1, 4, 2), torch.ones(1, 4, 2)]
+    replayed[1][0, 3, 1] = 1.25
+    _attach_graph_latency(runs, [WholeCallTiming([40.0, 30.0, 35.0], 2.0, None, replayed[0]),
+                                 WholeCallTiming([25.0, 28.0], 2.1, None, replayed[1])], eager)
     assert runs[0]["whole_call_graph"]["total_ms"] == 35.0 and runs[0]["whole_call_graph"]["speedup"] == 1.0
     assert runs[1]["whole_call_graph"]["total_ms"] == 26.5
     assert runs[1]["whole_call_graph"]["speedup"] == pytest.approx(35.0 / 26.5)
     assert runs[1]["whole_call_graph"]["capture_s"] == 2.1
+    assert runs[0]["whole_call_graph"]["max_diff_vs_eager"] == 0.0
+    assert runs[1]["whole_call_graph"]["max_diff_vs_eager"] == 0.25
 
 
 def test_table_shows_graph_columns_and_names_rows_that_ran_eagerly(capsys):
     graph = {"total_ms": 35.0, "total_samples_ms": [35.0] * 4, "capture_s": 2.0, "speedup": 1.0,
-             "eager_reason": None}
+             "eager_reason": None, "max_diff_vs_eager": 0.0}
     fell_back = {**graph, "total_ms": 70.0, "speedup": 0.5, "eager_reason": "capture failed: OutOfMemoryError"}
     _print_table([_run("unpruned", 0.0, 90.0, graph), _run("fastv", 0.8, 80.0, fell_back)], "median")
     out = capsys.readouterr().out
     assert "graph ms" in out and "graph x" in out and "0.50x" in out
-    assert "median of 4 replays" in out
+    assert "median of 4 replays" in out and "max |da| 0" in out
     assert "note: fastv R = 0.8 ran eagerly, not from the graph: capture failed: OutOfMemoryError" in out
     assert "note: unpruned" not in out
 

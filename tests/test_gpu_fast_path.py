@@ -174,3 +174,4 @@ def test_demo_times_the_whole_call_graph(tmp_path, capsys):
         assert graph["eager_reason"] is None, run["method"]
         assert graph["capture_s"] > 0 and len(graph["total_samples_ms"]) == 3
         assert all(ms > 0 for ms in graph["total_samples_ms"])
+        assert graph["max_diff_vs_eager"] <= 1e-5, run["method"]  # the replay runs the eager call's kernels

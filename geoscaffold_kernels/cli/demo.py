@@ -321,7 +321,8 @@ def run(args: argparse.Namespace) -> int:
         flush=True,
     )
     configs = [("unpruned", 0.0)] + [(m, r) for r in args.ratios for m in methods]
-    runs, pictures, grid = _accuracy_runs(policy, mi, configs, layer=args.layer, views=len(cams), integ=integ)
+    runs, pictures, grid, actions = _accuracy_runs(policy, mi, configs, layer=args.layer, views=len(cams),
+                                                   integ=integ)
     # latency without record=True: keeping the attention around costs nothing there
     samples = time_configs(policy, mi, configs, layer=args.layer, repeats=repeats, warmup=warmup, integ=integ)
     stat = latency_statistic(device)
@@ -329,7 +330,7 @@ def run(args: argparse.Namespace) -> int:
     if cuda_graph:
         graph_timings = time_graph_configs(policy, mi, configs, layer=args.layer, repeats=repeats, warmup=warmup,
                                            integ=integ)
-        _attach_graph_latency(runs, graph_timings)
+        _attach_graph_latency(runs, graph_timings, actions)
 
     _print_table(runs, stat)
     files = _write_pictures(out, pictures, grid, args=args, policy=policy, size=size, cams=cams)
@@ -403,10 +404,10 @@ def _observation(args: argparse.Namespace, policy, integ, *, size: str, device: 
 
 
 def _accuracy_runs(policy, mi: dict, configs: list[tuple[str, float]], *, layer: int, views: int, integ):
-    """(runs, pictures, grid): per configuration the action difference to the unpruned run, the kept tokens
+    """(runs, pictures, grid, actions): per configuration the action difference to the unpruned run, the kept tokens
     and their coverage radius (the unpruned row's diff is a second unpruned run: the noise floor); per ratio
     what the kept-token picture needs. Only the ``views`` valid camera slots (they come first) are
-    reported."""
+    reported. ``actions``: each configuration's eager actions (``[1, chunk, A]`` float32, CPU)."""
     from geoscaffold_kernels import coverage_radius
     from geoscaffold_kernels.cli.progress import Progress, track
 
@@ -420,9 +421,11 @@ def _accuracy_runs(policy, mi: dict, configs: list[tuple[str, float]], *, layer:
     ]
     pictures: dict[float, dict[str, Any]] = {}
     grid: tuple[int, int] | None = None
+    actions = [ref]
     for method, ratio in track(configs[1:], "pruned runs (actions, kept tokens)"):
         with integ.enable_pruning(policy, ratio=ratio, layer=layer, method=method, record=True) as h:
             acts = _actions(policy, mi)
+            actions.append(acts)
             idx = h.last_indices.detach().cpu()
             att = h.last_attention.detach().float().cpu() if h.last_attention is not None else None
             qmask = (
@@ -440,7 +443,7 @@ def _accuracy_runs(policy, mi: dict, configs: list[tuple[str, float]], *, layer:
         pic["radius"][method] = runs[-1]["coverage_radius"]
         if att is not None and pic["attention"] is None:
             pic["attention"] = _anchor_map(att, qmask, views, T)
-    return runs, pictures, grid
+    return runs, pictures, grid, actions
 
 
 def _attach_latency(runs: list[dict[str, Any]], samples: list[dict[str, list[float]]], stat: str) -> None:
@@ -454,17 +457,20 @@ def _attach_latency(runs: list[dict[str, Any]], samples: list[dict[str, list[flo
         r["speedup"] = {k: base[k] / lat[k] if lat[k] > 0 else None for k in STAGES}
 
 
-def _attach_graph_latency(runs: list[dict[str, Any]], timings: list[Any]) -> None:
+def _attach_graph_latency(runs: list[dict[str, Any]], timings: list[Any], actions: list[Any]) -> None:
     """Each run's ``whole_call_graph``: median total, samples, capture seconds, the speedup over the unpruned
-    graph, and ``eager_reason`` (``None``: every timed call replayed the graph)."""
+    graph, ``eager_reason`` (``None``: every timed call replayed the graph) and ``max_diff_vs_eager``, the
+    largest action difference of the last replay to the same configuration's eager call (``actions``; same
+    observation and noise: the graph replays the eager kernels, so 0 is expected)."""
     medians = [statistics.median(t.total_ms) for t in timings]
-    for r, t, ms in zip(runs, timings, medians, strict=True):
+    for r, t, ms, eager in zip(runs, timings, medians, actions, strict=True):
         r["whole_call_graph"] = {
             "total_ms": ms,
             "total_samples_ms": t.total_ms,
             "capture_s": t.capture_s,
             "speedup": medians[0] / ms if ms > 0 else None,
             "eager_reason": t.eager_reason,
+            "max_diff_vs_eager": float((t.actions - eager).abs().max()),
         }
 
 
@@ -572,8 +578,10 @@ def _print_table(runs: list[dict[str, Any]], stat: str) -> None:
     )
     print("(the noise floor); radius: coverage radius in patches, mean over cameras")
     if graph:
+        diff = max(r["whole_call_graph"]["max_diff_vs_eager"] for r in runs)
         print("graph: the whole sample_actions replayed from a CUDA graph (capture_sample_actions), median of "
-              f"{len(runs[0]['whole_call_graph']['total_samples_ms'])} replays")
+              f"{len(runs[0]['whole_call_graph']['total_samples_ms'])} replays; its actions against the eager "
+              f"call of the same row: max |da| {diff:.3g}")
         for r in runs:
             why = r["whole_call_graph"]["eager_reason"]
             if why is not None:

@@ -162,11 +162,13 @@ class WholeCallTiming:
         capture_s: seconds of the first call (eager warm-up + capture), ``None`` if nothing was captured.
         eager_reason: ``None`` when every timed call replayed the graph; else why they ran eagerly (CPU
             tensors, a failed capture: ``WholeCallGraph.stats.last``), and ``total_ms`` times the eager call.
+        actions: the last timed call's actions, ``[B, chunk, A]`` float32 on the CPU.
     """
 
     total_ms: list[float]
     capture_s: float | None
     eager_reason: str | None
+    actions: torch.Tensor
 
 
 @torch.no_grad()
@@ -187,8 +189,11 @@ def time_whole_call_graph(policy_or_model: Any, model_inputs: dict[str, Any], *,
     steps = num_steps or model.config.num_inference_steps
     device = model_inputs["noise"].device
 
+    last: list[torch.Tensor] = []
+
     def call() -> torch.Tensor:
-        return model.sample_actions(**model_inputs, num_steps=steps)
+        last[:] = [model.sample_actions(**model_inputs, num_steps=steps)]
+        return last[0]
 
     with capture_sample_actions(model, max_graphs=1, compile_blocks=compile_blocks) as graphs:
         started = time.perf_counter()
@@ -201,4 +206,4 @@ def time_whole_call_graph(policy_or_model: Any, model_inputs: dict[str, Any], *,
         times = samples_ms(call, device=device, warmup=warmup, iters=iters)
         replayed_all = graphs.stats.replays - replays_before == warmup + iters
         reason = None if replayed_all else graphs.stats.last.removeprefix("eager: ")
-    return WholeCallTiming(total_ms=times, capture_s=capture_s, eager_reason=reason)
+    return WholeCallTiming(total_ms=times, capture_s=capture_s, eager_reason=reason, actions=last[0].float().cpu())
