@@ -26,7 +26,8 @@
 # machine (tests kernel; tune breakdown; policy) over one long one (benchmarks/NOTES.md).
 # GEOSCAFFOLD_SESSION_BUDGET: seconds the whole script may take (default 570, under the device tool's 600).
 # GEOSCAFFOLD_TUNE_S: seconds the tune step may sweep (default 100).
-# GEOSCAFFOLD_FASTPATH_K: pytest -k filter of the fastpath step (default: every test).
+# GEOSCAFFOLD_FASTPATH_K: pytest -k filter of the fastpath step (default: every test); ';' separates groups run in
+#   that order (e.g. "compiled_blocks or demo; max-autotune").
 # GEOSCAFFOLD_FASTPATH_S: seconds the fastpath step may take (default 420).
 # GEOSCAFFOLD_E2E_ARGS: extra arguments of the e2e and e2e_b1 steps (e.g. "--engines graph").
 # "e2e_b1 e2e" runs the B = 1 rows first and goes on with the rest (both resume from the same file) in one call.
@@ -85,11 +86,16 @@ gpu_tests() {  # the three test runs at once; rc is the first failure
 }
 fastpath_tests() {  # one pytest process per test: a step cut short by its limit (the compile tests take minutes
   # each) still logs the result and traceback of every test that finished; rc is 1 when one failed
-  local rc=0 id
+  # GEOSCAFFOLD_FASTPATH_K's ';'-separated groups run in the order given (each in collection order), so the quick
+  # tests can go before the minutes-long compile tests
+  local rc=0 id group groups
+  IFS=';' read -r -a groups <<< "${GEOSCAFFOLD_FASTPATH_K:-}"
+  ((${#groups[@]})) || groups=("")
   while read -r id; do
     python -m pytest -q -rA --tb=short --durations=0 -p no:cacheprovider "$id" || rc=1
-  done < <(python -m pytest -q --collect-only -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
-             -k "$GEOSCAFFOLD_FASTPATH_K" | grep '::')
+  done < <(for group in "${groups[@]}"; do
+             python -m pytest -q --collect-only -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
+               -k "$group" | grep '::'; done | awk '!seen[$0]++')
   return $rc
 }
 e2e_targets() {  # the target summary and every missed target of the e2e rows so far (benchmarks/e2e_table.py)
