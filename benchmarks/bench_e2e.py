@@ -18,8 +18,9 @@ language tokens (60 valid), and 2 cameras + 48 tokens (40 valid); B = 1 and 8. `
 action difference to the same engine's unpruned call (same noise); ``diff_vs_eager`` the difference to the
 eager call of the same method (the graph replays it exactly: 0 expected; ``graph+blocks``: inductor's rounding). ``cache_clone_ms`` (graph engine) is
 what lerobot's per-step copy of the whole prefix KV cache (``clone_past_key_values``, 10 copies) costs on that
-row's cache: part of ``denoise_ms`` for unpruned rows; pruned rows read the prefix in place and skip it
-(``integrations/lerobot/denoise.py``), so there it is the saving on top of the shorter prefix.
+row's cache. Every graph row skips it: pruned rows read the prefix in place (``integrations/lerobot/denoise.py``),
+and since session 42 unpruned graph rows too (``capture_sample_actions(prefix_in_place=True)``, the default), so
+a pruned row's speedup is the shorter prefix alone. Graph rows measured before (sessions 28-41) paid it unpruned.
 
     python benchmarks/bench_e2e.py --out benchmarks/results                      # GPU, eager + graph
     python benchmarks/bench_e2e.py --out OUT --engines compile --compile-modes reduce-overhead --batches 1 \\
@@ -74,6 +75,10 @@ METHODS = ["unpruned", "fastv@0.8", "fastv@0.875", "fastv@0.9", "geoscaffold@0.8
 # files written before bench_e2e recorded it: eager and graph at torch's default, compile at lerobot's 'high'
 PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "compile": "high"}
 GRAPH_ENGINES = ("graph", "graph+blocks")  # the whole-call graph, without and with compile_blocks
+# how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
+# engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
+PREFIX_CACHE = {"eager": "lerobot's copy", "graph": "in place", "graph+blocks": "in place", "compile": "lerobot's copy"}
+PREFIX_CACHE_BEFORE_IT_WAS_RECORDED = dict.fromkeys(PREFIX_CACHE, "lerobot's copy")
 COLUMNS = ["shape", "batch", "engine", "method", "ratio", "encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms",
            "total_ms", "total_speedup", "prefill_speedup", "capture_s", "compile_s", "max_diff", "diff_vs_eager"]
 
@@ -125,21 +130,24 @@ def _since(before: dict[str, float]) -> dict[str, float]:
 
 
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
-                  iters: int, blocks: Any = None) -> dict[str, float]:
+                  iters: int, blocks: Any = None, in_place: bool = False) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise), recorded
-    with ``blocks`` (a ``CompiledBlocks``) active when given."""
+    with ``blocks`` (a ``CompiledBlocks``) active when given, and an unpruned denoise reading the prefix cache in
+    place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``)."""
     from lerobot.policies.common.vla_utils import clone_past_key_values
 
     from geoscaffold_kernels.integrations.lerobot.graphs import record_graph
+    from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
     from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
     runner = StageRunner(model, inputs, num_steps)
     with blocks.active() if blocks is not None else contextlib.nullcontext():
         encode, prefix, _, keep_a = record_graph(runner.encode, device)
         prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
-        denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device)
-    # lerobot clones the whole prefix cache in every denoise step (clone_past_key_values): its share of an
-    # unpruned denoise; a pruned denoise step skips it
+        with prefix_read_in_place(model) if in_place else contextlib.nullcontext():
+            denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device)
+    # lerobot clones the whole prefix cache in every denoise step (clone_past_key_values): what that copy costs
+    # on this row's cache, which a pruned denoise step (and an unpruned graph's, with prefix_in_place) skips
     clone, _, _, keep_d = record_graph(lambda: clone_past_key_values(cache), device)
     out = {"encode_ms": _median_ms(encode.replay, device, iters), "prefill_ms": _median_ms(prefill.replay, device,
                                                                                             max(iters, 20)),
@@ -193,7 +201,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                     actions = replayed
                 finally:
                     graphs.disable()
-                row.update(_stage_graphs(model, inputs, num_steps, device, iters, graphs.blocks))
+                row.update(_stage_graphs(model, inputs, num_steps, device, iters, graphs.blocks,
+                                         in_place=handle is None and graphs.prefix_in_place))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 before = _dynamo_snapshot()
                 t0 = time.perf_counter()
@@ -441,6 +450,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="interleaved rounds of the eager engine's methods (each round times a stage --iters / rounds "
                              "times)")
     parser.add_argument("--resume", action="store_true", help="skip rows already in the results file")
+    parser.add_argument("--redo", default="",
+                        help="with --resume: comma list of methods (as in --methods) measured again in the engines, "
+                             "shapes and batch sizes of this run although the file has them")
     parser.add_argument("--float32-matmul-precision", default="high", choices=["highest", "high", "medium"],
                         help="torch.set_float32_matmul_precision for the eager and graph engines (compile engines "
                              "run at 'high': lerobot's compile_model=True sets it)")
@@ -475,6 +487,7 @@ def main(argv: list[str] | None = None) -> int:
                  "graph+blocks": args.float32_matmul_precision, "compile": "high"}
     if device.type != "cuda":
         precision = dict.fromkeys(precision, "n/a (cpu)")
+    prefix_cache = dict(PREFIX_CACHE)
 
     engines = []
     for engine in args.engines.split(","):
@@ -502,7 +515,20 @@ def main(argv: list[str] | None = None) -> int:
         if stale:
             print(f"resume: rerunning the {', '.join(stale)} rows (measured at float32 matmul precision "
                   f"{measured_at}, now {precision})", flush=True)
-            rows = [r for r in rows if r["engine"].partition(":")[0] not in stale]
+        # likewise for how the unpruned denoise steps read the prefix cache (a graph engine's unpruned rows changed)
+        read_as = previous.get("unpruned_prefix_cache", PREFIX_CACHE_BEFORE_IT_WAS_RECORDED)
+        prefix_cache = {e: v if e in running else read_as.get(e, v) for e, v in prefix_cache.items()}
+        changed = sorted(e for e in running if read_as.get(e) != prefix_cache[e] and e not in stale)
+        if changed:
+            print(f"resume: rerunning the {', '.join(changed)} rows (unpruned prefix cache read as {read_as}, "
+                  f"now {prefix_cache})", flush=True)
+        stale = sorted({*stale, *changed})
+        rows = [r for r in rows if r["engine"].partition(":")[0] not in stale]
+        redo = {_row_key(m) for m in args.redo.split(",") if m}
+        measured = (set(args.shapes.split(",")), set(args.batches.split(",")))
+        rows = [r for r in rows if not (r["engine"] in engines and r["shape"] in measured[0]
+                                        and str(r["batch"]) in measured[1]
+                                        and (r["method"], str(r["ratio"])) in redo)]
         # (files of session 28 keyed a group's unpruned actions "engine|shape|batch")
         reference = {k if k.count("|") == 4 else f"{k}|unpruned|-": v
                      for k, v in previous.get("reference_actions", {}).items()
@@ -532,7 +558,7 @@ def main(argv: list[str] | None = None) -> int:
     def save() -> None:
         meta = {"title": "pi0.5 whole action call per stage (ms): engines x pruning methods, "
                          f"{args.steps} denoise steps, random weights, {dtype}", **header, "card": card,
-                "float32_matmul_precision": precision,
+                "float32_matmul_precision": precision, "unpruned_prefix_cache": prefix_cache,
                 "launch_config": launch_config, **({"notes": notes} if notes else {}), "columns": COLUMNS,
                 "rows": [[r.get(c) for c in COLUMNS] for r in rows], "reference_actions": reference,
                 "compile_checks": checks}

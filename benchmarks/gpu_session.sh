@@ -32,6 +32,7 @@
 # GEOSCAFFOLD_E2E_ARGS: extra arguments of the e2e and e2e_b1 steps (e.g. "--engines graph").
 # "e2e_b1 e2e" runs the B = 1 rows first and goes on with the rest (both resume from the same file) in one call.
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
+# GEOSCAFFOLD_COMPILE_REDO: methods the e2e_compile step compiles again although the file has them (--redo).
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
 # GEOSCAFFOLD_SESSION_BUDGET=592 with the device tool's 600 s) and logs dynamo's graph breaks and recompiles
 # (TORCH_LOGS, default graph_breaks,recompiles). GEOSCAFFOLD_COMPILE_PARALLEL: rows compiled side by side, one
@@ -136,6 +137,7 @@ run_step() {
                    step e2e_compile 590 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
                    --parallel-compiles "${GEOSCAFFOLD_COMPILE_PARALLEL:-2}" --time-budget-s $((budget - 10)) \
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
+                   --redo "${GEOSCAFFOLD_COMPILE_REDO:-}" \
                    --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding; keep_e2e ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
                     tests=\$?; python benchmarks/bench_transformers.py --out '$out' --profile-decode && exit \$tests" ;;

@@ -350,19 +350,28 @@ def test_compile_rows_without_stored_unpruned_actions_run_the_pruned_rows_first(
     assert order == [] and {r["method"] for r in rows} == {"unpruned", "geoscaffold"}
 
 
-def test_a_compile_only_run_keeps_the_other_engines_rows_their_precision_and_the_notes(tmp_path, monkeypatch,
-                                                                                      counted_bench):
-    # session 29's first compile call dropped every eager and graph row of the file: their recorded precision
-    # differed from the one the (compile-only) run would have measured them at
-    bench, _ = counted_bench
+def _record_measurements(bench, monkeypatch) -> list[tuple[str, str]]:
+    """Replace bench_e2e's row measurement by a stand-in (unpruned 40 ms, pruned 32 ms); returns the list of
+    (engine, method) it appends each measured row to."""
     measured = []
 
     def fake_measure(policy, inputs, shape, batch, engine, methods, device, args, new_inputs=None):
         for method in methods:
             measured.append((engine, method))
-            yield method, {"method": "unpruned", "ratio": "-", "total_ms": 40.0, "compile_s": 100.0}, torch.zeros(1)
+            name, ratio, _ = bench._parse_method(method)
+            yield method, {"method": name, "ratio": ratio or "-", "total_ms": 40.0 if ratio is None else 32.0,
+                           "compile_s": 100.0}, torch.zeros(1)
 
     monkeypatch.setattr(bench, "_measure", fake_measure)
+    return measured
+
+
+def test_a_compile_only_run_keeps_the_other_engines_rows_their_precision_and_the_notes(tmp_path, monkeypatch,
+                                                                                      counted_bench):
+    # session 29's first compile call dropped every eager and graph row of the file: their recorded precision
+    # differed from the one the (compile-only) run would have measured them at
+    bench, _ = counted_bench
+    measured = _record_measurements(bench, monkeypatch)
     eager_row = {"shape": "slots3_text200", "batch": 1, "engine": "eager", "method": "unpruned", "ratio": "-",
                  "total_ms": 300.0}
     path = tmp_path / "e2e_cpu.json"
@@ -377,6 +386,50 @@ def test_a_compile_only_run_keeps_the_other_engines_rows_their_precision_and_the
     assert measured == [("compile:default", "unpruned")]
     assert {r["engine"] for r in rows_of(data)} == {"eager", "compile:default"}
     assert data["float32_matmul_precision"]["eager"] == "highest" and data["notes"] == ["merged by hand"]
+
+
+def test_graph_rows_from_before_prefix_in_place_are_measured_again_and_redo_reruns_named_rows(tmp_path, monkeypatch,
+                                                                                              counted_bench):
+    # session 42: unpruned graphs stopped paying lerobot's per-step cache copy, so a graph engine's rows recorded
+    # before (no "unpruned_prefix_cache" in the file) are stale; --redo reruns named rows of a measured engine
+    bench, _ = counted_bench
+    measured = _record_measurements(bench, monkeypatch)
+
+    def row(engine, method, ratio, total_ms):
+        values = {"shape": "slots3_text200", "batch": 1, "engine": engine, "method": method, "ratio": ratio,
+                  "total_ms": total_ms}
+        return [values.get(c) for c in bench.COLUMNS]
+
+    path = tmp_path / "e2e_cpu.json"
+    path.write_text(json.dumps({"command": "earlier", "columns": bench.COLUMNS,
+                                "float32_matmul_precision": dict.fromkeys(bench.PRECISION_BEFORE_IT_WAS_RECORDED
+                                                                          | {"graph+blocks": 0}, "n/a (cpu)"),
+                                "rows": [row("eager", "unpruned", "-", 300.0), row("graph", "unpruned", "-", 57.0),
+                                         row("graph", "fastv", 0.8, 49.0),
+                                         row("compile:default", "unpruned", "-", 36.0),
+                                         row("compile:default", "geoscaffold", 0.8, 31.0)],
+                                # the compile unpruned row's actions are stored (else it would be measured again)
+                                "reference_actions": {"compile:default|slots3_text200|1|unpruned|-":
+                                                      bench._encode_actions(torch.zeros(1))}}))
+    common = ["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--shapes", "slots3_text200",
+              "--batches", "1", "--resume"]
+    assert bench.main(common + ["--engines", "graph", "--methods", "unpruned,fastv@0.8"]) == 0
+    data = json.loads(path.read_text())
+    assert measured == [("graph", "unpruned"), ("graph", "fastv@0.8")]
+    assert data["unpruned_prefix_cache"]["graph"] == "in place"
+    assert data["unpruned_prefix_cache"]["eager"] == "lerobot's copy"
+    assert {(r["engine"], r["total_ms"]) for r in rows_of(data) if r["method"] == "unpruned"} == {
+        ("eager", 300.0), ("graph", 40.0), ("compile:default", 36.0)}
+    measured.clear()
+    assert bench.main(common + ["--engines", "graph", "--methods", "unpruned,fastv@0.8"]) == 0
+    assert measured == []  # recorded in place now: nothing stale
+    # a compile row named in --redo is compiled again alone; its group's other rows stay
+    assert bench.main(common + ["--engines", "compile", "--compile-modes", "default", "--methods",
+                                "unpruned,geoscaffold@0.8", "--redo", "geoscaffold@0.8"]) == 0
+    assert measured == [("compile:default", "geoscaffold@0.8")]
+    compile_rows = {r["method"]: r["total_ms"] for r in rows_of(json.loads(path.read_text()))
+                    if r["engine"] == "compile:default"}
+    assert compile_rows == {"unpruned": 36.0, "geoscaffold": 32.0}
 
 
 def test_compile_checks_give_the_recompile_and_graph_break_targets():

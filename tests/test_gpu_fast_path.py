@@ -6,7 +6,8 @@
 - the same with ``compile_blocks=True`` (inductor's blocks recorded in the graph);
 - lerobot's own ``compile_model=True`` in every ``compile_mode``, with pruning enabled after construction:
   no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call;
-- ``geoscaffold demo`` on CUDA times every configuration's whole call from the graph (``--cuda-graph``).
+- ``geoscaffold demo`` on CUDA times every configuration's whole call from the graph (``--cuda-graph``);
+- the inductor fix of a split scan that coordinate descent tuning overflows (``inductor_fixes``).
 """
 
 from __future__ import annotations
@@ -102,12 +103,16 @@ def test_whole_call_graph_with_compiled_blocks(pruning):
 @pytest.mark.parametrize("mode", ["reduce-overhead", "default", "max-autotune-no-cudagraphs", "max-autotune"])
 def test_lerobot_compile_model_with_pruning(mode):
     from torch._dynamo.utils import counters
+    from torch._inductor import config as inductor_config
 
+    from geoscaffold_kernels.integrations.inductor_fixes import tunes_block_sizes
     from geoscaffold_kernels.integrations.lerobot import DropPlan, enable_pruning
 
     torch._dynamo.reset()
     compiled = _policy(compile_model=True, compile_mode=mode)
     eager = _policy()
+    # the split-scan fix is in before lerobot's first compiled call in the block-tuning modes (session 42's crash)
+    assert inductor_config.triton.min_split_scan_rblock == 1 or not tunes_block_sizes(mode)
     # lerobot's constructor set TF32 ('high') process-wide; at TF32 max-autotune's Triton GEMMs and cuBLAS round
     # differently, and a near-tie at the anchor layer can then keep another token: a different action, not a
     # bug. This test is about the compiled program, so both run at full FP32 (the e2e benchmark runs TF32).
@@ -175,3 +180,29 @@ def test_demo_times_the_whole_call_graph(tmp_path, capsys):
         assert graph["capture_s"] > 0 and len(graph["total_samples_ms"]) == 3
         assert all(ms > 0 for ms in graph["total_samples_ms"])
         assert graph["max_diff_vs_eager"] <= 1e-5, run["method"]  # the replay runs the eager call's kernels
+
+
+def _split_scan_check(*flags: str) -> dict:
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run([sys.executable, str(root / "benchmarks" / "split_scan_check.py"), *flags],
+                          check=False, capture_output=True, text=True, env=env, timeout=300)
+    lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+    assert lines, f"split_scan_check.py {' '.join(flags)} printed no result (rc {done.returncode}): {done.stderr[-2000:]}"
+    return json.loads(lines[-1])
+
+
+def test_split_scan_fix_keeps_a_tuned_scan_in_bounds():
+    """inductor_fixes: with coordinate descent tuning driven to R0_BLOCK = 16 on lerobot's position-id scan,
+    the widened scratch buffer gives exact sums. The unfixed run is printed, not asserted: it documents the
+    torch bug (a CUDA error or wrong sums), and a torch that fixed it would pass there too."""
+    fixed = _split_scan_check("--fixed")
+    assert fixed["forced_from"], f"no split scan was tuned, the check proves nothing: {fixed}"
+    assert fixed.get("error") is None and fixed.get("equal"), fixed
+    print("unfixed:", _split_scan_check())

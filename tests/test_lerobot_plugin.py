@@ -169,6 +169,17 @@ def test_compile_model_compiles_the_pruned_path(checkpoints):
     torch._dynamo.reset()
 
 
+def test_block_tuning_compile_gets_the_inductor_fix_pruned_or_not(checkpoints):
+    """The stock side of a comparison (pruning off) compiles with the same inductor fix as the pruned side."""
+    from torch._inductor import config as inductor_config
+
+    _, wrapped = checkpoints
+    with inductor_config.patch({"triton.min_split_scan_rblock": 256}):
+        policy = load(wrapped, pruning_ratio=0.0, compile_model=True, compile_mode="max-autotune")
+        assert policy.pruning is None
+        assert inductor_config.triton.min_split_scan_rblock == 1
+
+
 def test_cuda_graph_fields_capture_the_whole_call(checkpoints, tmp_path):
     from geoscaffold_kernels.integrations.lerobot import WholeCallGraph
 

@@ -196,21 +196,21 @@ def test_a_changed_matmul_precision_is_a_new_graph_not_a_stale_replay(restore_fp
 
 def test_the_full_fp32_hint_names_the_setting_only_for_mixed_precision_models(restore_fp32_precision):
     from geoscaffold_kernels.integrations.lerobot.graphs import _full_fp32_hint
+    from geoscaffold_kernels.lerobot_tools.build import build_pi05
 
-    model = tiny_policy("pi05").model
+    # its own model, not the shared fixture: a bfloat16 round trip rounds the weights for good (and non-persistent
+    # buffers such as rotary frequencies then differ from a saved-and-reloaded copy: session 42)
+    model = build_pi05("tiny").model
     torch.backends.cuda.matmul.fp32_precision = "ieee"
     assert _full_fp32_hint(model) is None  # all float32: the user asked for float32
-    try:
-        model.to(torch.bfloat16)
-        assert _full_fp32_hint(model) is None  # nothing kept in float32
-        vision = model.paligemma_with_expert.paligemma.model.vision_tower
-        vision.to(torch.float32)  # what lerobot's to_bfloat16_for_selected_params does
-        hint = _full_fp32_hint(model)
-        assert hint is not None and "set_float32_matmul_precision('high')" in hint
-        torch.backends.cuda.matmul.fp32_precision = "tf32"
-        assert _full_fp32_hint(model) is None
-        torch.backends.cuda.matmul.fp32_precision = "none"  # defers to the global setting
-        torch.backends.fp32_precision = "tf32"
-        assert _full_fp32_hint(model) is None
-    finally:
-        model.to(torch.float32)  # the cached fixture is shared with later tests
+    model.to(torch.bfloat16)
+    assert _full_fp32_hint(model) is None  # nothing kept in float32
+    vision = model.paligemma_with_expert.paligemma.model.vision_tower
+    vision.to(torch.float32)  # what lerobot's to_bfloat16_for_selected_params does
+    hint = _full_fp32_hint(model)
+    assert hint is not None and "set_float32_matmul_precision('high')" in hint
+    torch.backends.cuda.matmul.fp32_precision = "tf32"
+    assert _full_fp32_hint(model) is None
+    torch.backends.cuda.matmul.fp32_precision = "none"  # defers to the global setting
+    torch.backends.fp32_precision = "tf32"
+    assert _full_fp32_hint(model) is None

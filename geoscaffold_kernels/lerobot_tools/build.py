@@ -22,6 +22,8 @@ from typing import Any, Literal
 
 import torch
 
+from geoscaffold_kernels.integrations.inductor_fixes import fix_for_compile_mode
+
 Size = Literal["tiny", "small", "full"]
 
 
@@ -160,6 +162,8 @@ def _build(kind: str, size: Size, *, dtype: str, device: str, seed: int, attn_im
     config = _make_config(kind, size, dtype=dtype, device=device, num_cameras=num_cameras,
                           action_dim=action_dim, compile_model=compile_model, compile_mode=compile_mode,
                           **config_overrides)
+    # the unpruned baselines compile exactly like the pruned policies (enable_pruning applies the same fix)
+    fix_for_compile_mode(config)
     torch.manual_seed(seed)
     # Allocate (and randomly initialise) the weights directly on the target device: building the full
     # 3B-parameter model on the CPU first and moving it would take minutes.

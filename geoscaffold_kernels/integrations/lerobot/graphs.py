@@ -35,7 +35,11 @@ fusion a graph of eager kernels lacks; replays then equal the compiled warm-up r
 
 Replayed actions equal the eager call on the same inputs and noise: the graph replays the eager call's own
 kernels (bit-identical in all 32 graph rows of ``benchmarks/results/e2e_h200.json``, H200; the GPU tests
-allow ``1e-5`` for kernels whose algorithm choice could change between processes).
+allow ``1e-5`` for kernels whose algorithm choice could change between processes). One difference, lossless:
+an unpruned graph's denoise steps read the prefix cache in place instead of lerobot's per-step copy of it
+(``prefix_in_place=True``, :mod:`.prefix_in_place`), as pruned calls always do; the expert then runs the same
+layers on the same keys and values (bit for bit against lerobot's step on the CPU; the 32 rows above were
+recorded before this, session 42).
 """
 
 from __future__ import annotations
@@ -54,6 +58,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from .blocks import CompiledBlocks
 from .padding import DropPlan, plan_for_batch
+from .prefix_in_place import prefix_read_in_place
 from .seam import pruning_handle, resolve_model
 
 _MISSING = object()
@@ -203,6 +208,9 @@ class WholeCallGraph:
             inductor's on-disk cache makes later processes faster), and replays no longer equal the eager call
             bit for bit (inductor's fused arithmetic: 5e-7 on the tiny float32 test model), they equal the
             compiled warm-up. Calls that run eagerly run the blocks uncompiled.
+        prefix_in_place: unpruned graphs record denoise steps that read the prefix cache in place instead of
+            lerobot's per-step copy of it (:mod:`.prefix_in_place`: the same keys and values bit for bit, the
+            copy pruned graphs always skip). False records lerobot's step as shipped, copy included.
 
     Attributes:
         stats: a :class:`GraphStats`.
@@ -210,11 +218,13 @@ class WholeCallGraph:
     """
 
     def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
-                 compile_blocks: bool | CompiledBlocks = False) -> None:
+                 compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
         if not isinstance(compile_blocks, (bool, CompiledBlocks)):
             raise TypeError(f"compile_blocks must be a bool or a CompiledBlocks, got {type(compile_blocks).__name__}")
+        if not isinstance(prefix_in_place, bool):
+            raise TypeError(f"prefix_in_place must be a bool, got {type(prefix_in_place).__name__}")
         self.model = model = resolve_model(policy)
         if isinstance(compile_blocks, CompiledBlocks) and not compile_blocks.belongs_to(model):
             raise ValueError("compile_blocks is a CompiledBlocks of another model")
@@ -222,6 +232,7 @@ class WholeCallGraph:
             raise RuntimeError("sample_actions is already captured by another WholeCallGraph; disable() it first")
         self.max_graphs = max_graphs
         self.check_plan = check_plan
+        self.prefix_in_place = prefix_in_place
         self.blocks = (compile_blocks if isinstance(compile_blocks, CompiledBlocks)
                        else CompiledBlocks(model) if compile_blocks else None)
         self.stats = GraphStats()
@@ -336,7 +347,10 @@ class WholeCallGraph:
         try:
             if handle is not None and isinstance(plan, DropPlan):
                 handle._pinned_plan = plan  # the graph bakes this plan in (restored below)
-            with self.blocks.active() if self.blocks is not None else contextlib.nullcontext():
+            # a pruned handle reads its prefix in place itself; an unpruned graph does so only while recording
+            in_place = handle is None and self.prefix_in_place
+            with (self.blocks.active() if self.blocks is not None else contextlib.nullcontext(),
+                  prefix_read_in_place(self.model) if in_place else contextlib.nullcontext()):
                 graph, output, warm, constants = self._record(static_args, static_kwargs, inputs[0].device)
         except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager for this key
             if inputs[0].device.type == "cuda":
@@ -430,7 +444,9 @@ def _summary(key: Any) -> str:
 
 
 def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
-                           compile_blocks: bool | CompiledBlocks = False) -> WholeCallGraph:
+                           compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True
+                           ) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
     shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
-    return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks)
+    return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks,
+                          prefix_in_place=prefix_in_place)

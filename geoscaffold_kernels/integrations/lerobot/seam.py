@@ -24,15 +24,16 @@ traces straight through our code.
 from __future__ import annotations
 
 import importlib.metadata
-import inspect
 from collections.abc import Sequence
 from typing import Any, Self
 
 import torch
 from torch import Tensor
 
+from geoscaffold_kernels.integrations.inductor_fixes import fix_for_compile_mode
 from geoscaffold_kernels.validation import sync_checks_allowed
 
+from .calls import argument_index, argument_of, replace_argument
 from .config import LENGTH_MULTIPLE, PruningConfig, check_drop_plan, resolve_config
 from .denoise import PrefixKV, empty_stand_in, is_stand_in_clone, pruned_denoise
 from .padding import DropPlan, plan_for_batch
@@ -72,11 +73,6 @@ def _check_lerobot_version() -> str:
         raise RuntimeError(f"enable_pruning supports lerobot {', '.join(v + 'x' for v in SUPPORTED_LEROBOT)}; "
                            f"found {version}: its sample_actions / denoise_step seam may differ")
     return version
-
-
-def _argument_index(function: Any, name: str) -> int:
-    """Position of parameter ``name`` in a bound method's signature (lerobot passes it by keyword today)."""
-    return list(inspect.signature(function).parameters).index(name)
 
 
 def pruning_handle(model: Any) -> PruningHandle | None:
@@ -152,7 +148,7 @@ class PruningHandle:
         original_embed_prefix = model.embed_prefix
         original_forward = pwe.forward
         original_denoise_step = model.denoise_step
-        cache_index = _argument_index(original_denoise_step, "past_key_values")
+        cache_index = argument_index(original_denoise_step, "past_key_values")
 
         def embed_prefix(images: Sequence[Tensor], img_masks: Sequence[Tensor], *args: Any, **kwargs: Any):
             tokens = args[0] if args else kwargs.get("tokens", kwargs.get("lang_tokens"))
@@ -189,15 +185,11 @@ class PruningHandle:
                                     use_cache=use_cache, adarms_cond=adarms_cond)
 
         def denoise_step(*args: Any, **kwargs: Any):
-            by_keyword = "past_key_values" in kwargs
-            cache = kwargs["past_key_values"] if by_keyword else args[cache_index]
+            cache = argument_of(args, kwargs, cache_index, "past_key_values")
             pruned = getattr(cache, PRUNED_CACHE_ATTRIBUTE, None)
             if pruned is None:
                 return original_denoise_step(*args, **kwargs)
-            if by_keyword:
-                kwargs = {**kwargs, "past_key_values": empty_stand_in(cache)}
-            else:
-                args = (*args[:cache_index], empty_stand_in(cache), *args[cache_index + 1:])
+            args, kwargs = replace_argument(args, kwargs, cache_index, "past_key_values", empty_stand_in(cache))
             outer, self._active = self._active, (pruned, PrefixKV(cache))
             try:
                 return original_denoise_step(*args, **kwargs)
@@ -302,6 +294,9 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
     and the action expert's attention at those layers run on the kept prefix only (shorter hidden states,
     masks and KV cache; original position ids). Language tokens are never pruned. Works eagerly, under
     lerobot's ``compile_model=True`` (every ``compile_mode``) and in CUDA graphs (``capture_sample_actions``).
+    In the compile modes that tune block sizes (``"max-autotune"``, ``"max-autotune-no-cudagraphs"``) it also
+    applies a process-wide inductor fix that lerobot's compiled call needs on torch 2.11, pruned or not
+    (:mod:`geoscaffold_kernels.integrations.inductor_fixes`; not undone by ``disable()``).
 
     Args:
         policy: a ``PI05Policy`` / ``PI0Policy`` or their inner ``PI05Pytorch`` / ``PI0Pytorch``. A pi0-FAST
@@ -359,4 +354,8 @@ def enable_pruning(policy: Any, *, ratio: float | None = None, keep: int | None 
     config = resolve_config(model, ratio=ratio, keep=keep, layer=layer, method=method, regions=regions, rho=rho,
                             drop_padding=drop_padding, record=record, attn_implementation=attn_implementation,
                             generator=generator, length_multiple=length_multiple)
-    return PruningHandle(model, config, drop_plan)
+    handle = PruningHandle(model, config, drop_plan)
+    # lerobot compiles sample_actions at its first call, after this: the one process-wide inductor fix it needs
+    # in the block-tuning compile modes goes in first (kept after disable(): see inductor_fixes)
+    fix_for_compile_mode(getattr(model, "config", None))
+    return handle

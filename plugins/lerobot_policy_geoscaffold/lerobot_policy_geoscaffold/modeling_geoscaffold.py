@@ -4,7 +4,8 @@ lerobot's ``from_pretrained`` builds the policy with ``cls(config)`` and then lo
 pruning (two instance attributes of the inner model, see ``enable_pruning``) is in place before the first
 call whichever way the policy is made, and the state dict is lerobot's (checkpoints stay interchangeable).
 With ``compile_model=True`` lerobot compiles the bound ``sample_actions`` in the model's constructor; the
-compiled function is traced at its first call, after pruning was enabled, so it traces the pruned path.
+compiled function is traced at its first call, after pruning was enabled, so it traces the pruned path. In
+the compile modes that tune block sizes the policy applies ``inductor_fixes`` first, pruning on or off.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Any
 from lerobot.policies.pi0.modeling_pi0 import PI0Policy
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
+from geoscaffold_kernels.integrations.inductor_fixes import fix_for_compile_mode
 from geoscaffold_kernels.integrations.lerobot import (
     PruningHandle,
     WholeCallGraph,
@@ -27,6 +29,9 @@ from .configuration_geoscaffold import PI0GeoScaffoldConfig, PI05GeoScaffoldConf
 
 def _enable_from_config(policy: Any) -> PruningHandle | None:
     config = policy.config
+    # pruned or not (the stock baseline of a comparison too), a block-tuning compile mode needs inductor's
+    # split-scan fix before lerobot's first compiled call; both sides of a comparison then compile alike
+    fix_for_compile_mode(config)
     handle = enable_pruning(policy, **config.pruning_kwargs()) if config.pruning_enabled else None
     # lerobot-eval & co. log at INFO: this line says what an evaluation ran
     logging.getLogger(__name__).info("%s: %s", config.type, handle or "pruning off (stock policy)")
