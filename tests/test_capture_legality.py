@@ -86,12 +86,17 @@ def _capture_on_fake_cuda(policy: Any, inputs: dict[str, Any]) -> tuple[_HostCon
     return constants, forbidden.seen, warm, captured
 
 
-@pytest.mark.parametrize("pruning", ["unpruned", "geoscaffold", "fastv", "geoscaffold+drop_padding"])
+@pytest.mark.parametrize("pruning", ["unpruned", "unpruned+prefix_in_place", "geoscaffold", "fastv",
+                                     "geoscaffold+drop_padding"])
 def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning: str) -> None:
+    from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
+
     policy = copy.deepcopy(tiny_policy())
     batch = batch_for(policy)
     handle = None
-    if pruning != "unpruned":
+    # what WholeCallGraph records an unpruned call under (its default prefix_in_place=True)
+    reading = prefix_read_in_place(policy.model) if pruning == "unpruned+prefix_in_place" else contextlib.nullcontext()
+    if not pruning.startswith("unpruned"):
         method, _, drop = pruning.partition("+")
         plan: DropPlan | None = None
         if drop:
@@ -99,7 +104,8 @@ def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning:
             vision = policy.model.paligemma_with_expert.paligemma.config.vision_config
             plan = plan_for_batch(inputs["img_masks"], inputs["masks"], (vision.image_size // vision.patch_size) ** 2)
         handle = enable_pruning(policy, ratio=0.8, method=method, drop_padding=bool(drop), drop_plan=plan)
-    constants, forbidden, warm, captured = _capture_on_fake_cuda(policy, batch["model_inputs"])
+    with reading:
+        constants, forbidden, warm, captured = _capture_on_fake_cuda(policy, batch["model_inputs"])
 
     assert forbidden == []
     assert constants.constants, "lerobot builds its masks and time steps with torch.tensor(device=...)"
