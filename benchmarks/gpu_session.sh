@@ -62,7 +62,9 @@ step() {
   ((limit < 10)) && { echo "== $name: skipped, no time left"; return 0; }
   echo "== $name: $* (limit ${limit}s)"
   local t0=$SECONDS
-  timeout "$limit" "$@" >"$logs/$name.log" 2>&1
+  # -k: a step whose SIGTERM unwinds slowly (bench_e2e joins its compile workers) is killed 10 s later, so the
+  # script ends inside its budget and re-packs the logs (session 43: a call killed at 600 s returned none)
+  timeout -k 10 "$limit" "$@" >"$logs/$name.log" 2>&1
   echo "   rc=$? after $((SECONDS - t0))s"
   tail -25 "$logs/$name.log"
 }
@@ -93,7 +95,7 @@ fastpath_tests() {  # one pytest process per test: a step cut short by its limit
   IFS=';' read -r -a groups <<< "${GEOSCAFFOLD_FASTPATH_K:-}"
   ((${#groups[@]})) || groups=("")
   while read -r id; do
-    python -m pytest -q -rA --tb=short --durations=0 -p no:cacheprovider "$id" || rc=1
+    python -m pytest -q -rA --tb=short --durations=0 --capture=tee-sys -p no:cacheprovider "$id" || rc=1
   done < <(for group in "${groups[@]}"; do
              python -m pytest -q --collect-only -p no:cacheprovider tests/test_gpu_fast_path.py tests/test_gpu_graphs.py \
                -k "$group" | grep '::'; done | awk '!seen[$0]++')

@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 import torch
 
@@ -100,14 +102,34 @@ def test_whole_call_graph_with_compiled_blocks(pruning):
         handle.disable()
 
 
-@pytest.mark.parametrize("mode", ["reduce-overhead", "default", "max-autotune-no-cudagraphs", "max-autotune"])
-def test_lerobot_compile_model_with_pruning(mode):
+# (mode, part). "both": the pruned calls, then disable() and lerobot's own program, in one process (two compiles).
+# The block-tuning modes autotune every GEMM: one compile of the tiny model took about four minutes on an H200
+# (session 42) and the two parts did not fit one 570 s step on an H100 (session 43). There each part is its own
+# test, so its own pytest process in gpu_session.sh, and a step cut short still reports the part that finished.
+_COMPILE_CASES = [("reduce-overhead", "both"), ("default", "both"),
+                  ("max-autotune-no-cudagraphs", "pruned"), ("max-autotune-no-cudagraphs", "disabled"),
+                  ("max-autotune", "pruned"), ("max-autotune", "disabled")]
+
+
+def _progress(mode: str, part: str, start: float, what: str) -> None:
+    """A line in the step log as it happens (gpu_session.sh runs pytest with --capture=tee-sys), so a test killed
+    by the step's limit still shows how far its compile got."""
+    print(f"[{mode} / {part}] {what} at {time.perf_counter() - start:.0f} s", flush=True)
+
+
+@pytest.mark.parametrize(("mode", "part"), _COMPILE_CASES, ids=[f"{m}-{p}" for m, p in _COMPILE_CASES])
+def test_lerobot_compile_model_with_pruning(mode, part):
+    """pruned: one compiled graph across new observations, no graph break, nothing of a call left on the handle,
+    actions equal the eager pruned call. disabled: after ``disable()`` the compiled policy runs lerobot's own
+    program (in "both" after the pruned calls, so dynamo compiles it again; in "disabled" before any compiled
+    call) and its actions equal the eager unpruned call."""
     from torch._dynamo.utils import counters
     from torch._inductor import config as inductor_config
 
     from geoscaffold_kernels.integrations.inductor_fixes import tunes_block_sizes
     from geoscaffold_kernels.integrations.lerobot import DropPlan, enable_pruning
 
+    start = time.perf_counter()
     torch._dynamo.reset()
     compiled = _policy(compile_model=True, compile_mode=mode)
     eager = _policy()
@@ -118,25 +140,30 @@ def test_lerobot_compile_model_with_pruning(mode):
     # bug. This test is about the compiled program, so both run at full FP32 (the e2e benchmark runs TF32).
     precision = torch.get_float32_matmul_precision()
     torch.set_float32_matmul_precision("highest")
+    plan = DropPlan((0, 2), 24)
     try:
-        with (enable_pruning(compiled, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24)) as a,
-              enable_pruning(eager, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))):
-            counters.clear()
-            pairs = []
-            for seed in (11, 12, 13):
-                inputs = _inputs(compiled, seed)
-                pairs.append((compiled.model.sample_actions(**inputs, num_steps=3).clone(),
-                              eager.model.sample_actions(**inputs, num_steps=3)))
-            # the program first (one graph across observations, no break), then its numbers
-            assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
-            assert not counters["graph_break"], dict(counters["graph_break"])
-            assert a.last_indices is None  # nothing of a compiled call left on the handle
-            for seed, (got, want) in zip((11, 12, 13), pairs, strict=True):
-                torch.testing.assert_close(got, want, atol=2e-3, rtol=0,
-                                           msg=lambda m, seed=seed: f"{mode}, observation seed {seed}: {m}")
-        inputs = _inputs(compiled, 14)  # disabled: lerobot's compiled call as before
-        torch.testing.assert_close(compiled.model.sample_actions(**inputs, num_steps=3).clone(),
-                                   eager.model.sample_actions(**inputs, num_steps=3), atol=2e-3, rtol=0)
+        with (enable_pruning(compiled, ratio=0.8, drop_padding=True, drop_plan=plan) as a,
+              enable_pruning(eager, ratio=0.8, drop_padding=True, drop_plan=plan)):
+            if part != "disabled":
+                counters.clear()
+                pairs = []
+                for seed in (11, 12, 13):
+                    inputs = _inputs(compiled, seed)
+                    pairs.append((compiled.model.sample_actions(**inputs, num_steps=3).clone(),
+                                  eager.model.sample_actions(**inputs, num_steps=3)))
+                    _progress(mode, part, start, f"pruned call, observation seed {seed}")
+                # the program first (one graph across observations, no break), then its numbers
+                assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
+                assert not counters["graph_break"], dict(counters["graph_break"])
+                assert a.last_indices is None  # nothing of a compiled call left on the handle
+                for seed, (got, want) in zip((11, 12, 13), pairs, strict=True):
+                    torch.testing.assert_close(got, want, atol=2e-3, rtol=0,
+                                               msg=lambda m, seed=seed: f"{mode}, observation seed {seed}: {m}")
+        if part != "pruned":  # disabled: lerobot's compiled call as before
+            inputs = _inputs(compiled, 14)
+            got = compiled.model.sample_actions(**inputs, num_steps=3).clone()
+            _progress(mode, part, start, "unpruned call after disable()")
+            torch.testing.assert_close(got, eager.model.sample_actions(**inputs, num_steps=3), atol=2e-3, rtol=0)
     finally:
         torch.set_float32_matmul_precision(precision)
         torch._dynamo.reset()
