@@ -8,6 +8,8 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
   each replayed from their own graph;
 - ``graph+blocks``: the same with ``compile_blocks=True`` (inductor's SigLIP layers, Gemma MLPs and RMSNorms
   recorded in the graph; ``capture_s`` includes their compile, which inductor's on-disk cache may shorten);
+- ``graph+blocks+images``: the same with ``encode_images_together=True`` too (the camera slots in one vision-tower
+  pass instead of one per slot; ``integrations/lerobot/images_together.py``);
 - ``compile:<mode>``: lerobot's ``compile_model=True`` with ``compile_mode=<mode>`` (``--compile-modes``),
   its first call's time in ``compile_s`` (cold: inductor's caches are off for this engine); total only (stages
   inside one compiled graph are not separable).
@@ -74,10 +76,11 @@ METHODS = ["unpruned", "fastv@0.8", "fastv@0.875", "fastv@0.9", "geoscaffold@0.8
            "geoscaffold@0.9", "geoscaffold@0.8+drop_padding"]
 # files written before bench_e2e recorded it: eager and graph at torch's default, compile at lerobot's 'high'
 PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "compile": "high"}
-GRAPH_ENGINES = ("graph", "graph+blocks")  # the whole-call graph, without and with compile_blocks
+# the whole-call graph: plain, with compile_blocks, and with compile_blocks and encode_images_together
+GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images")
 # how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
 # engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
-PREFIX_CACHE = {"eager": "lerobot's copy", "graph": "in place", "graph+blocks": "in place", "compile": "lerobot's copy"}
+PREFIX_CACHE = {"eager": "lerobot's copy", **dict.fromkeys(GRAPH_ENGINES, "in place"), "compile": "lerobot's copy"}
 PREFIX_CACHE_BEFORE_IT_WAS_RECORDED = dict.fromkeys(PREFIX_CACHE, "lerobot's copy")
 COLUMNS = ["shape", "batch", "engine", "method", "ratio", "encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms",
            "total_ms", "total_speedup", "prefill_speedup", "capture_s", "compile_s", "max_diff", "diff_vs_eager"]
@@ -130,19 +133,26 @@ def _since(before: dict[str, float]) -> dict[str, float]:
 
 
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
-                  iters: int, blocks: Any = None, in_place: bool = False) -> dict[str, float]:
+                  iters: int, blocks: Any = None, in_place: bool = False, images_together: bool = False
+                  ) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise), recorded
-    with ``blocks`` (a ``CompiledBlocks``) active when given, and an unpruned denoise reading the prefix cache in
-    place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``)."""
+    with ``blocks`` (a ``CompiledBlocks``) active when given, an unpruned denoise reading the prefix cache in
+    place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``), and the encode as
+    one vision-tower pass with ``images_together`` (``encode_images_together``)."""
     from lerobot.policies.common.vla_utils import clone_past_key_values
 
-    from geoscaffold_kernels.integrations.lerobot.graphs import record_graph
+    from geoscaffold_kernels.integrations.lerobot.graphs import encoded_views, record_graph
+    from geoscaffold_kernels.integrations.lerobot.images_together import images_encoded_together
     from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
+    from geoscaffold_kernels.integrations.lerobot.seam import pruning_handle
     from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
     runner = StageRunner(model, inputs, num_steps)
+    handle = pruning_handle(model)
+    views = encoded_views(handle, handle.pinned_drop_plan) if handle is not None else None
     with blocks.active() if blocks is not None else contextlib.nullcontext():
-        encode, prefix, _, keep_a = record_graph(runner.encode, device)
+        with images_encoded_together(model, views) if images_together else contextlib.nullcontext():
+            encode, prefix, _, keep_a = record_graph(runner.encode, device)
         prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
         with prefix_read_in_place(model) if in_place else contextlib.nullcontext():
             denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device)
@@ -185,7 +195,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                 row.update(time_stages(policy, inputs, num_steps=num_steps, warmup=warmup, iters=iters))
                 actions = model.sample_actions(**inputs, num_steps=num_steps)
             elif engine in GRAPH_ENGINES:
-                graphs = capture_sample_actions(policy, compile_blocks=engine == "graph+blocks")
+                graphs = capture_sample_actions(policy, compile_blocks="+blocks" in engine,
+                                                encode_images_together="+images" in engine)
                 try:
                     t0 = time.perf_counter()
                     actions = model.sample_actions(**inputs, num_steps=num_steps)
@@ -202,7 +213,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                 finally:
                     graphs.disable()
                 row.update(_stage_graphs(model, inputs, num_steps, device, iters, graphs.blocks,
-                                         in_place=handle is None and graphs.prefix_in_place))
+                                         in_place=handle is None and graphs.prefix_in_place,
+                                         images_together=graphs.encode_images_together))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 before = _dynamo_snapshot()
                 t0 = time.perf_counter()
@@ -439,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, graph, graph+blocks, compile")
+    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, graph, graph+blocks, graph+blocks+images, compile")
     parser.add_argument("--compile-modes", default="reduce-overhead", help="comma list of lerobot compile_mode")
     parser.add_argument("--shapes", default=",".join(SHAPES))
     parser.add_argument("--batches", default="1,8")
@@ -483,8 +495,8 @@ def main(argv: list[str] | None = None) -> int:
     path = out_dir / f"e2e_{_slug(card)}.json"
     # lerobot keeps SigLIP's tower in float32, and its compile_model=True sets 'high' (TF32) process-wide: every
     # group runs at one stated precision, or the graph / eager encode would be full FP32 against the compiled TF32
-    precision = {"eager": args.float32_matmul_precision, "graph": args.float32_matmul_precision,
-                 "graph+blocks": args.float32_matmul_precision, "compile": "high"}
+    precision = {"eager": args.float32_matmul_precision,
+                 **dict.fromkeys(GRAPH_ENGINES, args.float32_matmul_precision), "compile": "high"}
     if device.type != "cuda":
         precision = dict.fromkeys(precision, "n/a (cpu)")
     prefix_cache = dict(PREFIX_CACHE)

@@ -127,3 +127,19 @@ def assert_same_inputs(a: dict[str, Any], b: dict[str, Any]) -> None:
                 assert torch.equal(u, v), f"{key} was modified"
         elif isinstance(x, torch.Tensor):
             assert torch.equal(x, y), f"{key} was modified"
+
+
+@contextlib.contextmanager
+def vision_tower_batches(model: Any) -> Iterator[list[int]]:
+    """Inside the block, the batch size of each vision-tower forward of ``model`` (a hook, removed on exit)."""
+    sizes: list[int] = []
+    tower = model.paligemma_with_expert.paligemma.model.vision_tower
+
+    def count(module: Any, args: tuple, kwargs: dict) -> None:
+        sizes.append((args[0] if args else kwargs["pixel_values"]).shape[0])
+
+    hook = tower.register_forward_pre_hook(count, with_kwargs=True)
+    try:
+        yield sizes
+    finally:
+        hook.remove()

@@ -87,24 +87,30 @@ def _capture_on_fake_cuda(policy: Any, inputs: dict[str, Any]) -> tuple[_HostCon
 
 
 @pytest.mark.parametrize("pruning", ["unpruned", "unpruned+prefix_in_place", "geoscaffold", "fastv",
-                                     "geoscaffold+drop_padding"])
+                                     "geoscaffold+drop_padding", "unpruned+prefix_in_place+images_together",
+                                     "geoscaffold+drop_padding+images_together"])
 def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning: str) -> None:
+    from geoscaffold_kernels.integrations.lerobot.images_together import images_encoded_together
     from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
 
     policy = copy.deepcopy(tiny_policy())
     batch = batch_for(policy)
     handle = None
+    pruning, together = pruning.removesuffix("+images_together"), pruning.endswith("+images_together")
     # what WholeCallGraph records an unpruned call under (its default prefix_in_place=True)
     reading = prefix_read_in_place(policy.model) if pruning == "unpruned+prefix_in_place" else contextlib.nullcontext()
+    plan: DropPlan | None = None
     if not pruning.startswith("unpruned"):
         method, _, drop = pruning.partition("+")
-        plan: DropPlan | None = None
         if drop:
             inputs = batch["model_inputs"]
             vision = policy.model.paligemma_with_expert.paligemma.config.vision_config
             plan = plan_for_batch(inputs["img_masks"], inputs["masks"], (vision.image_size // vision.patch_size) ** 2)
         handle = enable_pruning(policy, ratio=0.8, method=method, drop_padding=bool(drop), drop_plan=plan)
-    with reading:
+    # encode_images_together=True: installed after the pruning seam, as WholeCallGraph does while recording
+    encoding = (images_encoded_together(policy.model, plan.views if plan is not None else None) if together
+                else contextlib.nullcontext())
+    with reading, encoding:
         constants, forbidden, warm, captured = _capture_on_fake_cuda(policy, batch["model_inputs"])
 
     assert forbidden == []

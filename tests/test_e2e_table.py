@@ -485,3 +485,12 @@ def test_a_single_note_string_is_one_bullet():
 
     text = render_table({"title": "t", "columns": ["a"], "rows": [[1]], "notes": "one note"})
     assert "- one note" in text and "- o\n" not in text
+
+
+def test_both_files_name_the_same_graph_engines():
+    """e2e_table.py keeps its own copy of bench_e2e.py's layout (rendering needs no torch): the two must agree."""
+    from benchmarks import e2e_table
+
+    bench = _bench_e2e()
+    assert e2e_table.GRAPH_ENGINES == bench.GRAPH_ENGINES
+    assert set(bench.PREFIX_CACHE) == {"eager", "compile", *bench.GRAPH_ENGINES}

@@ -3,7 +3,8 @@
 - the whole-call CUDA graph (``capture_sample_actions``): replays of new observations equal the eager call
   on the same inputs and noise, ``noise=None`` draws fresh noise on every replay, ``select_action`` goes
   through it, pruned (with and without a pinned drop plan) and unpruned;
-- the same with ``compile_blocks=True`` (inductor's blocks recorded in the graph);
+- the same with ``compile_blocks=True`` (inductor's blocks recorded in the graph), and with
+  ``encode_images_together=True`` (one vision-tower pass);
 - lerobot's own ``compile_model=True`` in every ``compile_mode``, with pruning enabled after construction:
   no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call;
 - ``geoscaffold demo`` on CUDA times every configuration's whole call from the graph (``--cuda-graph``);
@@ -100,6 +101,34 @@ def test_whole_call_graph_with_compiled_blocks(pruning):
                                            for module, name, original, _ in graphs.blocks.functions)
     if handle is not None:
         handle.disable()
+
+
+@pytest.mark.parametrize("pruning", ["none", "drop_padding"])
+def test_whole_call_graph_encodes_images_together(pruning):
+    """``encode_images_together=True``: the recorded call runs one vision-tower pass over the slots it encodes (2 of
+    3 under the pinned plan), and replays of new observations equal the eager call to float32 rounding of the
+    image features (full FP32 matmuls, as in the other tests here)."""
+    from lerobot_fixtures import vision_tower_batches
+
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+
+    policy = _policy()
+    model = policy.model
+    handle = (enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
+              if pruning == "drop_padding" else None)
+    try:
+        with vision_tower_batches(model) as sizes, capture_sample_actions(policy, encode_images_together=True) as graphs:
+            for seed in (1, 2, 3):
+                inputs = _inputs(policy, seed)
+                got = model.sample_actions(**inputs, num_steps=3)
+                if seed == 1:  # the warm-up and the capture, each one pass over every encoded slot
+                    assert sizes == [2 * (2 if handle is not None else 3)] * 2, sizes
+                torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=3), atol=1e-4, rtol=0)
+            assert not graphs.failures, graphs.failures
+            assert len(graphs.stats.captures) == 1 and graphs.stats.replays == 2
+    finally:
+        if handle is not None:
+            handle.disable()
 
 
 # (mode, part). "both": the pruned calls, then disable() and lerobot's own program, in one process (two compiles).

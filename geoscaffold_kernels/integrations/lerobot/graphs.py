@@ -39,7 +39,9 @@ allow ``1e-5`` for kernels whose algorithm choice could change between processes
 an unpruned graph's denoise steps read the prefix cache in place instead of lerobot's per-step copy of it
 (``prefix_in_place=True``, :mod:`.prefix_in_place`), as pruned calls always do; the expert then runs the same
 layers on the same keys and values (bit for bit against lerobot's step on the CPU; the 32 rows above were
-recorded before this, session 42).
+recorded before this, session 42). ``encode_images_together=True`` records the camera slots' image encodes as
+one batched vision-tower pass (:mod:`.images_together`): the same per-image computation in a larger GEMM, so
+equal to float32 rounding rather than bit for bit.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ from torch import Tensor
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from .blocks import CompiledBlocks
+from .images_together import images_encoded_together
 from .padding import DropPlan, plan_for_batch
 from .prefix_in_place import prefix_read_in_place
 from .seam import pruning_handle, resolve_model
@@ -211,6 +214,10 @@ class WholeCallGraph:
         prefix_in_place: unpruned graphs record denoise steps that read the prefix cache in place instead of
             lerobot's per-step copy of it (:mod:`.prefix_in_place`: the same keys and values bit for bit, the
             copy pruned graphs always skip). False records lerobot's step as shipped, copy included.
+        encode_images_together: record one vision-tower pass over every camera slot the call encodes (those of
+            a pinned ``drop_padding`` plan) instead of lerobot's pass per slot (:mod:`.images_together`). The
+            tower treats each image on its own, but a larger batch may get another GEMM kernel, so replays
+            equal the eager call only to float32 rounding of the image features; off by default for that.
 
     Attributes:
         stats: a :class:`GraphStats`.
@@ -218,13 +225,16 @@ class WholeCallGraph:
     """
 
     def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
-                 compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True) -> None:
+                 compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True,
+                 encode_images_together: bool = False) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
         if not isinstance(compile_blocks, (bool, CompiledBlocks)):
             raise TypeError(f"compile_blocks must be a bool or a CompiledBlocks, got {type(compile_blocks).__name__}")
         if not isinstance(prefix_in_place, bool):
             raise TypeError(f"prefix_in_place must be a bool, got {type(prefix_in_place).__name__}")
+        if not isinstance(encode_images_together, bool):
+            raise TypeError(f"encode_images_together must be a bool, got {type(encode_images_together).__name__}")
         self.model = model = resolve_model(policy)
         if isinstance(compile_blocks, CompiledBlocks) and not compile_blocks.belongs_to(model):
             raise ValueError("compile_blocks is a CompiledBlocks of another model")
@@ -233,6 +243,7 @@ class WholeCallGraph:
         self.max_graphs = max_graphs
         self.check_plan = check_plan
         self.prefix_in_place = prefix_in_place
+        self.encode_images_together = encode_images_together
         self.blocks = (compile_blocks if isinstance(compile_blocks, CompiledBlocks)
                        else CompiledBlocks(model) if compile_blocks else None)
         self.stats = GraphStats()
@@ -350,7 +361,9 @@ class WholeCallGraph:
             # a pruned handle reads its prefix in place itself; an unpruned graph does so only while recording
             in_place = handle is None and self.prefix_in_place
             with (self.blocks.active() if self.blocks is not None else contextlib.nullcontext(),
-                  prefix_read_in_place(self.model) if in_place else contextlib.nullcontext()):
+                  prefix_read_in_place(self.model) if in_place else contextlib.nullcontext(),
+                  images_encoded_together(self.model, encoded_views(handle, plan))
+                  if self.encode_images_together else contextlib.nullcontext()):
                 graph, output, warm, constants = self._record(static_args, static_kwargs, inputs[0].device)
         except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager for this key
             if inputs[0].device.type == "cuda":
@@ -383,6 +396,14 @@ class WholeCallGraph:
         blocks = ", compiled blocks" if self.blocks is not None else ""
         return (f"WholeCallGraph({'enabled' if self.enabled else 'disabled'}, {len(self._graphs)} graphs, "
                 f"{s.replays} replays, {s.eager_calls} eager calls{blocks})")
+
+
+def encoded_views(handle: Any, plan: Any) -> tuple[int, ...] | None:
+    """The camera slots a recorded call encodes: a ``drop_padding`` plan's ``views`` (the slots the pruning seam
+    keeps), else None (every slot)."""
+    if handle is not None and handle.config.drop_padding and isinstance(plan, DropPlan):
+        return plan.views
+    return None
 
 
 def _arithmetic_key() -> tuple[str, str, str, bool]:
@@ -444,9 +465,9 @@ def _summary(key: Any) -> str:
 
 
 def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
-                           compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True
-                           ) -> WholeCallGraph:
+                           compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True,
+                           encode_images_together: bool = False) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
     shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
     return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks,
-                          prefix_in_place=prefix_in_place)
+                          prefix_in_place=prefix_in_place, encode_images_together=encode_images_together)

@@ -22,8 +22,7 @@ from torch import Tensor
 
 from .calls import argument_index, argument_of, replace_argument
 from .denoise import PrefixKV, empty_stand_in, is_stand_in_clone, pruned_denoise
-
-_MISSING = object()
+from .shadows import shadowed
 
 
 @contextlib.contextmanager
@@ -68,19 +67,5 @@ def prefix_read_in_place(model: Any) -> Iterator[None]:
                                 past_key_values=past_key_values, inputs_embeds=inputs_embeds,
                                 use_cache=use_cache, adarms_cond=adarms_cond)
 
-    shadows = [(model, "denoise_step", denoise_step), (pwe, "forward", forward)]
-    saved = [(obj, name, obj.__dict__.get(name, _MISSING)) for obj, name, _ in shadows]
-    for obj, name, ours in shadows:
-        setattr(obj, name, ours)
-    try:
+    with shadowed([(model, "denoise_step", denoise_step), (pwe, "forward", forward)], "the prefix was read in place"):
         yield
-    finally:
-        replaced = [name for obj, name, ours in shadows if obj.__dict__.get(name) is not ours]
-        for obj, name, previous in saved:
-            if previous is _MISSING:
-                obj.__dict__.pop(name, None)
-            else:
-                setattr(obj, name, previous)
-        if replaced:
-            raise RuntimeError(f"{', '.join(replaced)} was replaced while the prefix was read in place; "
-                               "the replacement was undone with it")
