@@ -14,6 +14,8 @@
 #   fastpath  GPU tests of the whole-call graph and lerobot's compile_model with pruning (tests/test_gpu_fast_path.py)
 #   e2e     whole action call per engine (eager, our whole-call graph) x method (e2e_<card>.json)
 #   e2e_compile  the same rows for lerobot's compile_model=True, reduce-overhead, B=1 (appends to e2e_<card>.json)
+#   e2e_images  graph+blocks against graph+blocks+images (one vision-tower pass for all slots), 3 slots, B = 1,
+#           unpruned / GeoScaffold R = 0.8 / + drop_padding, in a fresh file OUT/images/ (both timed in one process)
 #   e2e_blocks  the whole-call graph with compile_blocks=True (engine graph+blocks), 3 slots, B=1, the four R = 0.8
 #           check methods (appends to e2e_<card>.json; on the card that holds the compile rows, for graph_vs_compile)
 #   transformers  the transformers integration's CUDA-graph test, then the OpenVLA-OFT-shaped Llama-2-7B
@@ -134,6 +136,9 @@ run_step() {
     e2e_blocks) seed_e2e; step e2e_blocks 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines graph+blocks \
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding
                 keep_e2e ;;
+    e2e_images) step e2e_images 240 python benchmarks/bench_e2e.py --out "$out/images" --engines graph+blocks,graph+blocks+images \
+                  --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
+                for file in "$out"/images/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \
                    step e2e_compile 590 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \

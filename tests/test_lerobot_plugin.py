@@ -195,6 +195,9 @@ def test_cuda_graph_fields_capture_the_whole_call(checkpoints, tmp_path):
     assert policy.pruning.last_lengths == plain.pruning.last_lengths
     with_blocks = load(wrapped, cuda_graph=True, cuda_graph_compile_blocks=True)
     assert with_blocks.graphs.blocks is not None and with_blocks.graphs.blocks.belongs_to(with_blocks.model)
+    assert not policy.graphs.encode_images_together and not with_blocks.graphs.encode_images_together
+    together = load(wrapped, cuda_graph=True, cuda_graph_images_together=True)
+    assert together.graphs.encode_images_together and together.graphs.blocks is None
     policy.save_pretrained(tmp_path)
     assert json.loads((tmp_path / "config.json").read_text())["cuda_graph"] is True
 
@@ -223,6 +226,10 @@ def test_config_errors_name_the_field():
             config_cls(cuda_graph="yes")
         with pytest.raises(ValueError, match="cuda_graph_compile_blocks needs cuda_graph"):
             config_cls(cuda_graph_compile_blocks=True)
+        with pytest.raises(ValueError, match="cuda_graph_images_together needs cuda_graph"):
+            config_cls(cuda_graph_images_together=True)
+        with pytest.raises(TypeError, match="cuda_graph_images_together"):
+            config_cls(cuda_graph=True, cuda_graph_images_together=1)
         with pytest.raises(ValueError, match="cuda_graph or compile_model"):
             config_cls(cuda_graph=True, compile_model=True)
         assert not config_cls().pruning_enabled

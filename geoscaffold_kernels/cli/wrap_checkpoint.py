@@ -5,8 +5,8 @@
 
 DST gets SRC's config.json with every field kept, "type" changed to pi05_geoscaffold / pi0_geoscaffold and
 the pruning fields (pruning_ratio, pruning_keep, pruning_layer, pruning_method, pruning_regions,
-pruning_rho, pruning_drop_padding) and the whole-call graph fields (cuda_graph, cuda_graph_compile_blocks)
-added; every other file of SRC (weights, processors, their stats) is
+pruning_rho, pruning_drop_padding) and the whole-call graph fields (cuda_graph, cuda_graph_compile_blocks,
+cuda_graph_images_together) added; every other file of SRC (weights, processors, their stats) is
 linked, not copied. Any pruning field can still be overridden on lerobot's command line
 (--policy.pruning_<field>=...). Needs the plugin (pip install -e plugins/lerobot_policy_geoscaffold).
 """
@@ -56,6 +56,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="with --cuda-graph: record inductor-compiled SigLIP layers, MLPs and norms in the graph",
     )
     p.add_argument(
+        "--images-together",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --cuda-graph: record one vision-tower pass over every encoded camera slot, not one per slot",
+    )
+    p.add_argument(
         "--hardlink",
         action="store_true",
         help="hard links instead of absolute symlinks (same filesystem; survives SRC moving)",
@@ -84,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
             overwrite=args.force,
             cuda_graph=args.cuda_graph,
             cuda_graph_compile_blocks=args.compile_blocks,
+            cuda_graph_images_together=args.images_together,
             **{k: v for k, v in fields.items() if v is not None},
         )
     except (FileNotFoundError, FileExistsError, ValueError, TypeError, OSError) as error:
@@ -97,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"wrote {dst}: type {config['type']}, {budget}, method {config['pruning_method']}, "
         f"layer {config['pruning_layer']}{', whole-call CUDA graph' if config['cuda_graph'] else ''}"
-        f"{' with compiled blocks' if config['cuda_graph_compile_blocks'] else ''} "
+        f"{' with compiled blocks' if config['cuda_graph_compile_blocks'] else ''}"
+        f"{', images encoded together' if config.get('cuda_graph_images_together') else ''} "
         f"(weights linked from {args.src.resolve()})"
     )
     print(

@@ -217,7 +217,8 @@ class WholeCallGraph:
         encode_images_together: record one vision-tower pass over every camera slot the call encodes (those of
             a pinned ``drop_padding`` plan) instead of lerobot's pass per slot (:mod:`.images_together`). The
             tower treats each image on its own, but a larger batch may get another GEMM kernel, so replays
-            equal the eager call only to float32 rounding of the image features; off by default for that.
+            equal the eager call only to float32 rounding of the image features; off by default for that
+            (on an H200 it made the 3-slot B = 1 call 1.18x faster, README "The whole action call").
 
     Attributes:
         stats: a :class:`GraphStats`.

@@ -11,7 +11,10 @@ each image's features are the same computation either way; what can differ is th
 picks for the larger batch, and with it the last bits of the float32 sums. On the CPU test model the actions
 come out bit for bit the same (the test allows 1e-5, ``tests/test_images_together.py``); on a GPU that is not
 promised, which is why :func:`~.graphs.capture_sample_actions` takes it only when asked
-(``encode_images_together=True``). Not yet measured on a GPU.
+(``encode_images_together=True``; the plugin's ``cuda_graph_images_together``). Measured on an H200 (session 44,
+``graph+blocks+images`` rows of ``benchmarks/results/e2e_h200.json``): the 3-slot B = 1 encode from 10.3 to
+5.1 ms, the whole unpruned call from 35.9 to 30.3 ms in one process, with the actions' difference to the eager
+call unchanged (1.7e-3 against 1.8e-3 for ``graph+blocks`` alone, bfloat16 full-size model).
 
 Used by :class:`~.graphs.WholeCallGraph` around its warm-up and capture: the recorded graph then holds one
 vision-tower pass. ``views`` are the slots the call encodes (a pinned ``drop_padding`` plan's ``views``; None:
