@@ -16,6 +16,8 @@
 #   e2e_compile  the same rows for lerobot's compile_model=True, reduce-overhead, B=1 (appends to e2e_<card>.json)
 #   e2e_images  graph+blocks against graph+blocks+images (one vision-tower pass for all slots), 3 slots, B = 1,
 #           unpruned / GeoScaffold R = 0.8 / + drop_padding, in a fresh file OUT/images/ (both timed in one process)
+#   profile the captured whole call's kernels by class (GEMM, inductor, copies, ...) per call, unpruned and R = 0.8
+#           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop)
 #   e2e_blocks  the whole-call graph with compile_blocks=True (engine graph+blocks), 3 slots, B=1, the four R = 0.8
 #           check methods (appends to e2e_<card>.json; on the card that holds the compile rows, for graph_vs_compile)
 #   transformers  the transformers integration's CUDA-graph test, then the OpenVLA-OFT-shaped Llama-2-7B
@@ -33,6 +35,7 @@
 # GEOSCAFFOLD_FASTPATH_S: seconds the fastpath step may take (default 420).
 # GEOSCAFFOLD_E2E_ARGS: extra arguments of the e2e and e2e_b1 steps (e.g. "--engines graph").
 # "e2e_b1 e2e" runs the B = 1 rows first and goes on with the rest (both resume from the same file) in one call.
+# GEOSCAFFOLD_PROFILE_ARGS: extra arguments of the profile step (e.g. "--engine graph --batch 8").
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 # GEOSCAFFOLD_COMPILE_REDO: methods the e2e_compile step compiles again although the file has them (--redo).
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
@@ -139,6 +142,7 @@ run_step() {
     e2e_images) step e2e_images 240 python benchmarks/bench_e2e.py --out "$out/images" --engines graph+blocks,graph+blocks+images \
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/images/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
+    profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \
                    step e2e_compile 590 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \

@@ -1,0 +1,62 @@
+"""``benchmarks/profile_call.py`` on the CPU: the kernel classes by name, the per-call arithmetic of its summary on
+hand-made events, and one run on tiny pi0.5 (eager aten ops; on a GPU it profiles the captured call's kernels)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from benchmarks.profile_call import kernel_class, main, summarize
+
+
+@pytest.mark.parametrize(("name", "expected"), [
+    ("sm90_xmma_gemm_bf16bf16_bf16f32_f32_tn_n_tilesize64x64x64_warpgroupsize1x1x1", "gemm"),
+    ("ampere_bf16_s16816gemm_bf16_128x64_ldg8_f2f_stages_64x4_tn", "gemm"),
+    ("void cutlass::Kernel2<cutlass_80_wmma_tensorop_bf16_s161616gemm_bf16_16x16_128x2_tn_align8>", "gemm"),
+    ("triton_per_fused__to_copy_add_mean_mul_pow_rsqrt_0", "inductor"),  # inductor's, though it names a copy
+    ("geoscaffold_select_kernel", "selection"),
+    ("void flash_fwd_kernel<Flash_fwd_kernel_traits<256, 64, 64, 4>>", "attention"),
+    ("void at::native::(anonymous namespace)::CatArrayBatchedCopy<at::native::(anonymous namespace)::OpaqueType<2>>",
+     "copy"),
+    ("void at::native::vectorized_elementwise_kernel<4, at::native::CUDAFunctor_add<c10::BFloat16>>", "other"),
+    ("aten::addmm", "gemm"),
+    ("aten::cat", "copy"),
+    ("aten::mul", "other"),
+])
+def test_kernel_class_sorts_names(name, expected):
+    assert kernel_class(name) == expected
+
+
+def test_summarize_counts_per_call():
+    # two calls' worth: 2 GEMMs of 10 us and 1 Triton kernel of 4 us a call, and one copy in the first call only
+    events = [("ampere_bf16_s16816gemm", 40.0, 4), ("triton_poi_fused_add_0", 8.0, 2), ("aten::copy_", 2.0, 1)]
+    summary = summarize(events, replays=2, wall_ms=0.05, top=2)
+    assert summary["kernels"] == 3.5
+    assert summary["classes"]["gemm"] == {"count": 2.0, "ms": 0.02}
+    assert summary["classes"]["inductor"] == {"count": 1.0, "ms": 0.004}
+    assert summary["classes"]["copy"] == {"count": 0.5, "ms": 0.001}
+    assert list(summary["classes"]) == ["gemm", "inductor", "copy"]  # longest first
+    assert summary["busy_ms"] == 0.025 and summary["busy_share"] == 0.5
+    assert [entry["name"] for entry in summary["top"]] == ["ampere_bf16_s16816gemm", "triton_poi_fused_add_0"]
+    assert summary["top"][0] == {"name": "ampere_bf16_s16816gemm", "count": 2.0, "us": 20.0, "mean_us": 10.0}
+
+
+def test_profile_call_runs_on_the_cpu(tmp_path, capsys):
+    assert main(["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--steps", "2", "--replays", "1",
+                 "--methods", "unpruned,geoscaffold@0.8"]) == 0
+    data = json.loads((tmp_path / "profile_cpu.json").read_text())
+    assert data["engine"] == "eager" and data["card"].startswith("CPU") and "profile_call.py" in data["command"]
+    assert [r["method"] for r in data["results"]] == ["unpruned", "geoscaffold@0.8"]
+    for result in data["results"]:
+        assert result["classes"]["gemm"]["count"] > 0 and result["wall_ms"] > 0
+        assert sum(entry["count"] for entry in result["classes"].values()) == pytest.approx(result["kernels"], abs=1)
+        assert 0 < result["busy_share"]
+    # pruning adds the anchor-layer scoring and the selection to the eager call's ops
+    assert data["results"][1]["kernels"] > data["results"][0]["kernels"]
+    assert "== geoscaffold@0.8:" in capsys.readouterr().out
+
+
+def test_profile_call_rejects_no_replays(tmp_path):
+    with pytest.raises(SystemExit):
+        main(["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--replays", "0"])
