@@ -10,6 +10,10 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
   recorded in the graph; ``capture_s`` includes their compile, which inductor's on-disk cache may shorten);
 - ``graph+blocks+images``: the same with ``encode_images_together=True`` too (the camera slots in one vision-tower
   pass instead of one per slot; ``integrations/lerobot/images_together.py``);
+- ``+time`` (``graph+time``, ``graph+blocks+images+time``): with ``precompute_time_conditioning=True``, the
+  default of ``capture_sample_actions`` since session 45 (pi0.5's step-constant time conditioning read from the
+  warm-up's recording, ``integrations/lerobot/time_conditioning.py``); the engines without ``+time`` record it
+  in the graph, as every graph row before session 45 did;
 - ``compile:<mode>``: lerobot's ``compile_model=True`` with ``compile_mode=<mode>`` (``--compile-modes``),
   its first call's time in ``compile_s`` (cold: inductor's caches are off for this engine); total only (stages
   inside one compiled graph are not separable).
@@ -76,8 +80,10 @@ METHODS = ["unpruned", "fastv@0.8", "fastv@0.875", "fastv@0.9", "geoscaffold@0.8
            "geoscaffold@0.9", "geoscaffold@0.8+drop_padding"]
 # files written before bench_e2e recorded it: eager and graph at torch's default, compile at lerobot's 'high'
 PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "compile": "high"}
-# the whole-call graph: plain, with compile_blocks, and with compile_blocks and encode_images_together
-GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images")
+# the whole-call graph: plain, with compile_blocks, and with compile_blocks and encode_images_together; "+time":
+# with precompute_time_conditioning=True (capture_sample_actions' default since session 45; the engines without it
+# pass False, so that their rows mean what they meant when recorded)
+GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time", "graph+blocks+images+time")
 # how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
 # engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
 PREFIX_CACHE = {"eager": "lerobot's copy", **dict.fromkeys(GRAPH_ENGINES, "in place"), "compile": "lerobot's copy"}
@@ -92,6 +98,12 @@ def _parse_method(name: str) -> tuple[str, float | None, bool]:
     body, _, extra = name.partition("+")
     method, _, ratio = body.partition("@")
     return method, float(ratio), extra == "drop_padding"
+
+
+def graph_options(engine: str) -> dict[str, bool]:
+    """``capture_sample_actions`` keyword arguments of one of :data:`GRAPH_ENGINES`."""
+    return {"compile_blocks": "+blocks" in engine, "encode_images_together": "+images" in engine,
+            "precompute_time_conditioning": "+time" in engine}
 
 
 def _row_key(method: str) -> tuple[str, str]:
@@ -133,18 +145,20 @@ def _since(before: dict[str, float]) -> dict[str, float]:
 
 
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
-                  iters: int, blocks: Any = None, in_place: bool = False, images_together: bool = False
-                  ) -> dict[str, float]:
+                  iters: int, blocks: Any = None, in_place: bool = False, images_together: bool = False,
+                  time_table: bool = False) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise), recorded
     with ``blocks`` (a ``CompiledBlocks``) active when given, an unpruned denoise reading the prefix cache in
-    place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``), and the encode as
-    one vision-tower pass with ``images_together`` (``encode_images_together``)."""
+    place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``), the encode as
+    one vision-tower pass with ``images_together`` (``encode_images_together``), and the denoise stage reading
+    the recorded time conditioning with ``time_table`` (``precompute_time_conditioning``)."""
     from lerobot.policies.common.vla_utils import clone_past_key_values
 
     from geoscaffold_kernels.integrations.lerobot.graphs import encoded_views, record_graph
     from geoscaffold_kernels.integrations.lerobot.images_together import images_encoded_together
     from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
     from geoscaffold_kernels.integrations.lerobot.seam import pruning_handle
+    from geoscaffold_kernels.integrations.lerobot.time_conditioning import TimeConditioningTable
     from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
     runner = StageRunner(model, inputs, num_steps)
@@ -155,7 +169,9 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
             encode, prefix, _, keep_a = record_graph(runner.encode, device)
         prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
         with prefix_read_in_place(model) if in_place else contextlib.nullcontext():
-            denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device)
+            table = TimeConditioningTable(model) if time_table else None
+            denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device,
+                                                 time_table=table if table is not None and table.linears else None)
     # lerobot clones the whole prefix cache in every denoise step (clone_past_key_values): what that copy costs
     # on this row's cache, which a pruned denoise step (and an unpruned graph's, with prefix_in_place) skips
     clone, _, _, keep_d = record_graph(lambda: clone_past_key_values(cache), device)
@@ -195,8 +211,7 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                 row.update(time_stages(policy, inputs, num_steps=num_steps, warmup=warmup, iters=iters))
                 actions = model.sample_actions(**inputs, num_steps=num_steps)
             elif engine in GRAPH_ENGINES:
-                graphs = capture_sample_actions(policy, compile_blocks="+blocks" in engine,
-                                                encode_images_together="+images" in engine)
+                graphs = capture_sample_actions(policy, **graph_options(engine))
                 try:
                     t0 = time.perf_counter()
                     actions = model.sample_actions(**inputs, num_steps=num_steps)
@@ -214,7 +229,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                     graphs.disable()
                 row.update(_stage_graphs(model, inputs, num_steps, device, iters, graphs.blocks,
                                          in_place=handle is None and graphs.prefix_in_place,
-                                         images_together=graphs.encode_images_together))
+                                         images_together=graphs.encode_images_together,
+                                         time_table=graphs.precompute_time_conditioning))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 before = _dynamo_snapshot()
                 t0 = time.perf_counter()

@@ -29,17 +29,18 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_e2e import GRAPH_ENGINES, SHAPES, _build, _inputs, _parse_method
+from bench_e2e import GRAPH_ENGINES, SHAPES, _build, _inputs, _parse_method, graph_options
 from bench_policy import _slug
 
 # (class, name fragments), first match wins: cuBLAS / CUTLASS kernel names and the aten ops that call them,
 # inductor's generated kernels, attention, and data movement (the KV cache's concatenations, copies, gathers)
+# (cuBLAS 13's own GEMM kernels are named ``nvjet_*``; attention's CUTLASS kernels are attention, not GEMMs)
 KERNEL_CLASSES = (
-    ("gemm", ("gemm", "cutlass", "xmma", "cublas", "gemv", "splitk", "aten::mm", "aten::addmm", "aten::bmm",
-              "aten::linear", "aten::matmul")),
+    ("attention", ("flash", "fmha", "attention", "softmax")),
+    ("gemm", ("gemm", "nvjet", "cutlass", "xmma", "cublas", "gemv", "splitk", "aten::mm", "aten::addmm",
+              "aten::bmm", "aten::linear", "aten::matmul")),
     ("inductor", ("triton_", "compiledfunction", "torch-compiled region")),
     ("selection", ("geoscaffold", "select_kernel")),
-    ("attention", ("flash", "fmha", "attention", "softmax")),
     ("copy", ("cat", "copy", "memcpy", "memset", "index", "gather", "scatter", "clone")),
 )
 
@@ -111,8 +112,7 @@ def profile_method(policy: Any, inputs: dict[str, Any], method: str, engine: str
                 model.sample_actions(**inputs, num_steps=num_steps)
                 handle.pin_drop_plan(handle.last_drop_plan)
             if cuda:
-                graphs = capture_sample_actions(policy, compile_blocks="+blocks" in engine,
-                                                encode_images_together="+images" in engine)
+                graphs = capture_sample_actions(policy, **graph_options(engine))
             call = lambda: model.sample_actions(**inputs, num_steps=num_steps)
             for _ in range(3):  # capture (CUDA), then warm replays
                 call()

@@ -71,31 +71,38 @@ def _to(value: Any, device: str) -> Any:
     return value
 
 
-def _capture_on_fake_cuda(policy: Any, inputs: dict[str, Any]) -> tuple[_HostConstants, list[str], Any, Any]:
-    """``record_graph``'s sequence (warm-up recording constants, then the "capture" serving them) with
-    fake CUDA tensors; returns the constants, what the capture did that a real one could not, and both outputs."""
+def _capture_on_fake_cuda(policy: Any, inputs: dict[str, Any], time_table: Any = None
+                          ) -> tuple[_HostConstants, list[str], Any, Any]:
+    """``record_graph``'s sequence (warm-up recording constants and ``time_table``, then the "capture" serving
+    them) with fake CUDA tensors; returns the constants, what the capture did that a real one could not, and both
+    outputs."""
     constants = _HostConstants()
     forbidden = _ForbiddenInCapture()
+    recording, serving = ((time_table.recording(), time_table.serving()) if time_table is not None
+                          else (contextlib.nullcontext(), contextlib.nullcontext()))
     with _fake_cuda():
         policy.model.to("cuda")
         inputs = {name: _to(value, "cuda") for name, value in inputs.items()}
-        with constants:
+        with constants, recording:
             warm = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
-        with constants.serve(), forbidden:
+        with constants.serve(), serving, forbidden:
             captured = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
     return constants, forbidden.seen, warm, captured
 
 
 @pytest.mark.parametrize("pruning", ["unpruned", "unpruned+prefix_in_place", "geoscaffold", "fastv",
                                      "geoscaffold+drop_padding", "unpruned+prefix_in_place+images_together",
-                                     "geoscaffold+drop_padding+images_together"])
+                                     "geoscaffold+drop_padding+images_together", "unpruned+prefix_in_place+time",
+                                     "geoscaffold+drop_padding+images_together+time"])
 def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning: str) -> None:
     from geoscaffold_kernels.integrations.lerobot.images_together import images_encoded_together
     from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
+    from geoscaffold_kernels.integrations.lerobot.time_conditioning import TimeConditioningTable
 
     policy = copy.deepcopy(tiny_policy())
     batch = batch_for(policy)
     handle = None
+    pruning, timed = pruning.removesuffix("+time"), pruning.endswith("+time")
     pruning, together = pruning.removesuffix("+images_together"), pruning.endswith("+images_together")
     # what WholeCallGraph records an unpruned call under (its default prefix_in_place=True)
     reading = prefix_read_in_place(policy.model) if pruning == "unpruned+prefix_in_place" else contextlib.nullcontext()
@@ -111,12 +118,15 @@ def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning:
     encoding = (images_encoded_together(policy.model, plan.views if plan is not None else None) if together
                 else contextlib.nullcontext())
     with reading, encoding:
-        constants, forbidden, warm, captured = _capture_on_fake_cuda(policy, batch["model_inputs"])
+        table = TimeConditioningTable(policy.model) if timed else None  # precompute_time_conditioning=True
+        constants, forbidden, warm, captured = _capture_on_fake_cuda(policy, batch["model_inputs"], table)
 
     assert forbidden == []
     assert constants.constants, "lerobot builds its masks and time steps with torch.tensor(device=...)"
     assert constants._next == len(constants.constants)  # the capture made every copy the warm-up made
     assert captured.device.type == "cuda" and captured.shape == warm.shape
+    if timed:  # every step-constant Linear recorded once per step (and served as often, else serving() raised)
+        assert table.linears and len(table) == len(table.linears) * NUM_STEPS
     if handle is not None:  # the pruned path ran: the prefix the action expert reads is shorter
         assert handle.last_lengths[-1] < handle.last_lengths[0]
 

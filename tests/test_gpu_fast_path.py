@@ -4,7 +4,8 @@
   on the same inputs and noise, ``noise=None`` draws fresh noise on every replay, ``select_action`` goes
   through it, pruned (with and without a pinned drop plan) and unpruned;
 - the same with ``compile_blocks=True`` (inductor's blocks recorded in the graph), and with
-  ``encode_images_together=True`` (one vision-tower pass);
+  ``encode_images_together=True`` (one vision-tower pass); the recorded time conditioning (the default
+  ``precompute_time_conditioning=True``) bit for bit against a graph that computes it, and recaptured on new weights;
 - lerobot's own ``compile_model=True`` in every ``compile_mode``, with pruning enabled after construction:
   no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call;
 - ``geoscaffold demo`` on CUDA times every configuration's whole call from the graph (``--cuda-graph``);
@@ -72,6 +73,41 @@ def test_whole_call_graph_replays_equal_eager(pruning):
         assert graphs.stats.last == "replay"
     if handle is not None:
         assert handle.last_lengths[-1] < handle.last_lengths[0]
+        handle.disable()
+
+
+@pytest.mark.parametrize("pruning", ["none", "drop_padding"])
+def test_whole_call_graph_serves_the_time_conditioning_bit_for_bit(pruning):
+    """precompute_time_conditioning (the default) against a graph that computes it: the same actions bit for bit,
+    and new weights make a new capture, not a replay of the old modulation."""
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+    from geoscaffold_kernels.integrations.lerobot.time_conditioning import step_constant_linears
+
+    policy = _policy()
+    model = policy.model
+    handle = (enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
+              if pruning == "drop_padding" else None)
+    first, second = _inputs(policy, 11), _inputs(policy, 12)
+    with capture_sample_actions(policy, precompute_time_conditioning=False) as graphs:
+        model.sample_actions(**first, num_steps=3)
+        computed = model.sample_actions(**second, num_steps=3)
+    with capture_sample_actions(policy) as graphs:
+        model.sample_actions(**first, num_steps=3)
+        (captured,) = graphs._graphs.values()
+        assert captured.time_table is not None and len(captured.time_table) == 3 * len(captured.time_table.linears)
+        served = model.sample_actions(**second, num_steps=3)
+        assert graphs.stats.last == "replay" and not graphs.failures, graphs.failures
+        assert torch.equal(served, computed)
+        torch.testing.assert_close(served, graphs._eager(**second, num_steps=3), atol=1e-5, rtol=0)
+        with torch.no_grad():
+            step_constant_linears(model)[0].bias.add_(0.5)
+        changed = model.sample_actions(**second, num_steps=3)
+        assert graphs.stats.recaptures == 1 and graphs.stats.last == "capture"
+        again = model.sample_actions(**second, num_steps=3)
+        assert graphs.stats.last == "replay" and torch.equal(again, changed)
+        torch.testing.assert_close(again, graphs._eager(**second, num_steps=3), atol=1e-5, rtol=0)
+        assert not torch.equal(again, served)
+    if handle is not None:
         handle.disable()
 
 

@@ -8,6 +8,8 @@ bookkeeping around the graph is what is tested.
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 import torch
 
@@ -29,15 +31,22 @@ class _Recorded:
 
 
 class CpuReplay(WholeCallGraph):
-    """Capture = remember the call on the static inputs; replay = run it again into the static output."""
+    """Capture = remember the call on the static inputs; replay = run it again into the static output (as
+    ``record_graph`` does: the warm-up records the time conditioning, what replays run is served it)."""
 
     def _capturable(self, tensor):
         return True
 
-    def _record(self, args, kwargs, device):
-        output = self._eager(*args, **kwargs)
+    def _record(self, args, kwargs, device, time_table):
+        with time_table.recording() if time_table is not None else contextlib.nullcontext():
+            output = self._eager(*args, **kwargs)
         warm = output.clone()
-        return _Recorded(lambda: output.copy_(self._eager(*args, **kwargs))), output, warm, None
+
+        def replay():
+            with time_table.serving() if time_table is not None else contextlib.nullcontext():
+                output.copy_(self._eager(*args, **kwargs))
+
+        return _Recorded(replay), output, warm, None
 
 
 def _inputs(policy, seed, **kwargs):

@@ -10,6 +10,8 @@ The real capture and replay: ``tests/test_gpu_fast_path.py`` (run by ``benchmark
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -57,19 +59,27 @@ class ModeReplay(WholeCallGraph):
     def _capturable(self, tensor):
         return True
 
-    def _record(self, args, kwargs, device):
+    def _record(self, args, kwargs, device, time_table):
         self.active_while_recording = [block._compiled_call_impl is not None for block in self.blocks.blocks]
         constants = _HostConstants()
-        with constants:
+        with constants, _recording(time_table):
             warm = self._eager(*args, **kwargs)
-        with constants.serve():
+        with constants.serve(), _serving(time_table):
             output = self._eager(*args, **kwargs)
 
         def replay():
-            with self.blocks.active():
+            with self.blocks.active(), _serving(time_table):
                 output.copy_(self._eager(*args, **kwargs))
 
         return _Kept(replay), output, warm, constants
+
+
+def _recording(time_table):
+    return time_table.recording() if time_table is not None else contextlib.nullcontext()
+
+
+def _serving(time_table):
+    return time_table.serving() if time_table is not None else contextlib.nullcontext()
 
 
 def _inputs(policy, seed, **kwargs):
@@ -188,7 +198,7 @@ def test_inductor_blocks_equal_eager_on_cpu():
 
     policy = tiny_policy("pi05")
     model = policy.model
-    breaks = sum(counters["graph_break"].values())
+    breaks = dict(counters["graph_break"])
     with ModeReplay(policy, compile_blocks=True) as graphs:
         assert graphs.blocks.mode == "default" and "compiled blocks" in repr(graphs)
         for seed in (5, 6):
@@ -197,7 +207,10 @@ def test_inductor_blocks_equal_eager_on_cpu():
             torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=NUM_STEPS), atol=1e-5, rtol=1e-5)
         assert not graphs.failures, graphs.failures
         assert graphs.stats.replays == 1
-    assert sum(counters["graph_break"].values()) == breaks  # the blocks compile whole
+    # the blocks compile whole, but for the one split the time conditioning asks for: the adaptive norms'
+    # modulation is served outside the compiled code (precompute_time_conditioning=True, time_conditioning.py)
+    added = {reason for reason, n in counters["graph_break"].items() if n > breaks.get(reason, 0)}
+    assert all("torch.compiler.disable" in reason and "_routed_class" in reason for reason in added), added
 
 
 def test_compile_blocks_arguments_are_checked():

@@ -41,7 +41,9 @@ an unpruned graph's denoise steps read the prefix cache in place instead of lero
 layers on the same keys and values (bit for bit against lerobot's step on the CPU; the 32 rows above were
 recorded before this, session 42). ``encode_images_together=True`` records the camera slots' image encodes as
 one batched vision-tower pass (:mod:`.images_together`): the same per-image computation in a larger GEMM, so
-equal to float32 rounding rather than bit for bit.
+equal to float32 rounding rather than bit for bit. ``precompute_time_conditioning=True`` (the default) records
+pi0.5's step-constant time conditioning once, in the warm-up, and the graph reads it instead of computing it
+(:mod:`.time_conditioning`): the same values bit for bit, 370 fewer kernels in a 10-step call.
 """
 
 from __future__ import annotations
@@ -63,6 +65,7 @@ from .images_together import images_encoded_together
 from .padding import DropPlan, plan_for_batch
 from .prefix_in_place import prefix_read_in_place
 from .seam import pruning_handle, resolve_model
+from .time_conditioning import TimeConditioningTable
 
 _MISSING = object()
 _RTC_ARGUMENTS = ("inference_delay", "prev_chunk_left_over", "execution_horizon")
@@ -120,22 +123,27 @@ class _HostConstants(TorchDispatchMode):
         return func(*args, **kwargs)
 
 
-def record_graph(fn: Callable[[], Any], device: torch.device | str, *, pool: Any = None
+def record_graph(fn: Callable[[], Any], device: torch.device | str, *, pool: Any = None,
+                 time_table: TimeConditioningTable | None = None
                  ) -> tuple[torch.cuda.CUDAGraph, Any, Any, _HostConstants]:
     """Warm ``fn()`` up once on a side stream, then capture it in one CUDA graph.
 
     The warm-up creates every lazily made table and workspace outside the graph and records the call's
-    host-to-device constants, which the capture then reuses (:class:`_HostConstants`). Returns
-    ``(graph, output of the captured call (static), output of the warm-up, the constants to keep alive)``.
+    host-to-device constants, which the capture then reuses (:class:`_HostConstants`); with ``time_table`` it
+    also records the step-constant time conditioning, which the capture then reads instead of computing it
+    (:mod:`.time_conditioning`). Returns ``(graph, output of the captured call (static), output of the warm-up,
+    the constants to keep alive)``.
     """
     constants = _HostConstants()
+    recording, serving = ((time_table.recording(), time_table.serving()) if time_table is not None
+                          else (contextlib.nullcontext(), contextlib.nullcontext()))
     stream = torch.cuda.Stream(device=device)
     stream.wait_stream(torch.cuda.current_stream(device))
     with torch.cuda.stream(stream):
-        with constants:
+        with constants, recording:
             warm = fn()
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph, pool=pool, stream=stream), constants.serve():
+        with torch.cuda.graph(graph, pool=pool, stream=stream), constants.serve(), serving:
             output = fn()
     torch.cuda.current_stream(device).wait_stream(stream)
     return graph, output, warm, constants
@@ -163,6 +171,7 @@ class _Captured:
     constants: _HostConstants
     seconds: float
     replays: int = 0
+    time_table: TimeConditioningTable | None = None  # what the graph reads instead of computing (None: nothing)
 
 
 @dataclass
@@ -172,6 +181,7 @@ class GraphStats:
     captures: list[tuple[str, float]] = field(default_factory=list)  # (key summary, seconds to capture)
     replays: int = 0
     eager_calls: int = 0
+    recaptures: int = 0  # captures made again because weights the graph had precomputed from changed
     last: str = ""  # "capture", "replay" or "eager: <why>"
 
 
@@ -219,6 +229,11 @@ class WholeCallGraph:
             tower treats each image on its own, but a larger batch may get another GEMM kernel, so replays
             equal the eager call only to float32 rounding of the image features; off by default for that
             (on an H200 it made the 3-slot B = 1 call 1.18x faster, README "The whole action call").
+        precompute_time_conditioning: the graph reads pi0.5's time conditioning (the adaptive norms'
+            modulation and the time MLP, functions of the denoise step alone) as recorded in the warm-up instead
+            of computing it in every replay (:mod:`.time_conditioning`): bit for bit the same values, no kernel
+            for them. Each replay first checks on the host that those Linears' weights did not change since the
+            capture (else it captures again). No effect on pi0. False records them like every other kernel.
 
     Attributes:
         stats: a :class:`GraphStats`.
@@ -227,7 +242,7 @@ class WholeCallGraph:
 
     def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
                  compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True,
-                 encode_images_together: bool = False) -> None:
+                 encode_images_together: bool = False, precompute_time_conditioning: bool = True) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
         if not isinstance(compile_blocks, (bool, CompiledBlocks)):
@@ -236,6 +251,9 @@ class WholeCallGraph:
             raise TypeError(f"prefix_in_place must be a bool, got {type(prefix_in_place).__name__}")
         if not isinstance(encode_images_together, bool):
             raise TypeError(f"encode_images_together must be a bool, got {type(encode_images_together).__name__}")
+        if not isinstance(precompute_time_conditioning, bool):
+            raise TypeError("precompute_time_conditioning must be a bool, got "
+                            f"{type(precompute_time_conditioning).__name__}")
         self.model = model = resolve_model(policy)
         if isinstance(compile_blocks, CompiledBlocks) and not compile_blocks.belongs_to(model):
             raise ValueError("compile_blocks is a CompiledBlocks of another model")
@@ -245,6 +263,7 @@ class WholeCallGraph:
         self.check_plan = check_plan
         self.prefix_in_place = prefix_in_place
         self.encode_images_together = encode_images_together
+        self.precompute_time_conditioning = precompute_time_conditioning
         self.blocks = (compile_blocks if isinstance(compile_blocks, CompiledBlocks)
                        else CompiledBlocks(model) if compile_blocks else None)
         self.stats = GraphStats()
@@ -303,6 +322,10 @@ class WholeCallGraph:
         captured = self._graphs.get(key)
         if captured is None:
             return self._capture(key, args, kwargs, tensors)
+        if captured.time_table is not None and captured.time_table.stale():  # weights changed since the capture
+            del self._graphs[key]
+            self.stats.recaptures += 1
+            return self._capture(key, args, kwargs, tensors)
         self._graphs.move_to_end(key)
         for static, value in zip(captured.inputs, tensors):
             static.copy_(value)
@@ -356,6 +379,8 @@ class WholeCallGraph:
         handle = pruning_handle(self.model)
         plan = key[-1] if handle is not None else None
         pinned_before = handle.pinned_drop_plan if handle is not None else None
+        table = TimeConditioningTable(self.model) if self.precompute_time_conditioning else None
+        table = table if table is not None and table.linears else None
         try:
             if handle is not None and isinstance(plan, DropPlan):
                 handle._pinned_plan = plan  # the graph bakes this plan in (restored below)
@@ -365,7 +390,7 @@ class WholeCallGraph:
                   prefix_read_in_place(self.model) if in_place else contextlib.nullcontext(),
                   images_encoded_together(self.model, encoded_views(handle, plan))
                   if self.encode_images_together else contextlib.nullcontext()):
-                graph, output, warm, constants = self._record(static_args, static_kwargs, inputs[0].device)
+                graph, output, warm, constants = self._record(static_args, static_kwargs, inputs[0].device, table)
         except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager for this key
             if inputs[0].device.type == "cuda":
                 torch.cuda.synchronize()
@@ -377,17 +402,18 @@ class WholeCallGraph:
             if handle is not None:
                 handle._pinned_plan = pinned_before
         seconds = time.perf_counter() - started
-        self._graphs[key] = _Captured(graph, inputs, output, constants, seconds)
+        self._graphs[key] = _Captured(graph, inputs, output, constants, seconds, time_table=table)
         while len(self._graphs) > self.max_graphs:
             self._graphs.popitem(last=False)
         self.stats.captures.append((_summary(key), seconds))
         self.stats.last = "capture"
         return warm  # the warm-up ran on these very inputs: it is this call's answer
 
-    def _record(self, args: tuple, kwargs: dict, device: torch.device) -> tuple[Any, Tensor, Tensor, Any]:
+    def _record(self, args: tuple, kwargs: dict, device: torch.device, time_table: TimeConditioningTable | None
+                ) -> tuple[Any, Tensor, Tensor, Any]:
         if self._pool is None:
             self._pool = torch.cuda.graph_pool_handle()
-        return record_graph(lambda: self._eager(*args, **kwargs), device, pool=self._pool)
+        return record_graph(lambda: self._eager(*args, **kwargs), device, pool=self._pool, time_table=time_table)
 
     def _capturable(self, tensor: Tensor) -> bool:
         return tensor.device.type == "cuda"
@@ -467,8 +493,10 @@ def _summary(key: Any) -> str:
 
 def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
                            compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True,
-                           encode_images_together: bool = False) -> WholeCallGraph:
+                           encode_images_together: bool = False, precompute_time_conditioning: bool = True
+                           ) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
     shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
     return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks,
-                          prefix_in_place=prefix_in_place, encode_images_together=encode_images_together)
+                          prefix_in_place=prefix_in_place, encode_images_together=encode_images_together,
+                          precompute_time_conditioning=precompute_time_conditioning)
