@@ -14,6 +14,8 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
   default of ``capture_sample_actions`` since session 45 (pi0.5's step-constant time conditioning read from the
   warm-up's recording, ``integrations/lerobot/time_conditioning.py``); the engines without ``+time`` record it
   in the graph, as every graph row before session 45 did;
+- ``+merged`` (``graph+blocks+images+time+merged``): with ``merge_projections=True`` too (the action expert's
+  q / k / v and gate / up as one GEMM each; ``integrations/lerobot/merged_projections.py``);
 - ``compile:<mode>``: lerobot's ``compile_model=True`` with ``compile_mode=<mode>`` (``--compile-modes``),
   its first call's time in ``compile_s`` (cold: inductor's caches are off for this engine); total only (stages
   inside one compiled graph are not separable).
@@ -83,7 +85,8 @@ PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "com
 # the whole-call graph: plain, with compile_blocks, and with compile_blocks and encode_images_together; "+time":
 # with precompute_time_conditioning=True (capture_sample_actions' default since session 45; the engines without it
 # pass False, so that their rows mean what they meant when recorded)
-GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time", "graph+blocks+images+time")
+GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time", "graph+blocks+images+time",
+                 "graph+blocks+images+time+merged")
 # how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
 # engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
 PREFIX_CACHE = {"eager": "lerobot's copy", **dict.fromkeys(GRAPH_ENGINES, "in place"), "compile": "lerobot's copy"}
@@ -103,7 +106,7 @@ def _parse_method(name: str) -> tuple[str, float | None, bool]:
 def graph_options(engine: str) -> dict[str, bool]:
     """``capture_sample_actions`` keyword arguments of one of :data:`GRAPH_ENGINES`."""
     return {"compile_blocks": "+blocks" in engine, "encode_images_together": "+images" in engine,
-            "precompute_time_conditioning": "+time" in engine}
+            "precompute_time_conditioning": "+time" in engine, "merge_projections": "+merged" in engine}
 
 
 def _row_key(method: str) -> tuple[str, str]:

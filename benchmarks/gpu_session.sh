@@ -17,7 +17,8 @@
 #   e2e_images  graph+blocks against graph+blocks+images (one vision-tower pass for all slots), 3 slots, B = 1,
 #           unpruned / GeoScaffold R = 0.8 / + drop_padding, in a fresh file OUT/images/ (both timed in one process)
 #   e2e_time  graph+blocks+images against graph+blocks+images+time (the time conditioning read from the capture's
-#           recording), 3 slots, B = 1, the same three methods, in a fresh file OUT/time/ (both timed in one process)
+#           recording) and +time+merged (merge_projections), 3 slots, B = 1, the same three methods, in a fresh file
+#           OUT/time/ (all timed in one process)
 #   profile the captured whole call's kernels by class (GEMM, inductor, copies, ...) per call, unpruned and R = 0.8
 #           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop)
 #   e2e_blocks  the whole-call graph with compile_blocks=True (engine graph+blocks), 3 slots, B=1, the four R = 0.8
@@ -144,7 +145,8 @@ run_step() {
     e2e_images) step e2e_images 240 python benchmarks/bench_e2e.py --out "$out/images" --engines graph+blocks,graph+blocks+images \
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/images/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
-    e2e_time) step e2e_time 240 python benchmarks/bench_e2e.py --out "$out/time" --engines graph+blocks+images,graph+blocks+images+time \
+    e2e_time) step e2e_time 330 python benchmarks/bench_e2e.py --out "$out/time" \
+                  --engines graph+blocks+images,graph+blocks+images+time,graph+blocks+images+time+merged \
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/time/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;

@@ -6,6 +6,7 @@
 - the same with ``compile_blocks=True`` (inductor's blocks recorded in the graph), and with
   ``encode_images_together=True`` (one vision-tower pass); the recorded time conditioning (the default
   ``precompute_time_conditioning=True``) bit for bit against a graph that computes it, and recaptured on new weights;
+  ``merge_projections=True`` (stacked q / k / v and gate / up) to rounding;
 - lerobot's own ``compile_model=True`` in every ``compile_mode``, with pruning enabled after construction:
   no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call;
 - ``geoscaffold demo`` on CUDA times every configuration's whole call from the graph (``--cuda-graph``);
@@ -107,6 +108,28 @@ def test_whole_call_graph_serves_the_time_conditioning_bit_for_bit(pruning):
         assert graphs.stats.last == "replay" and torch.equal(again, changed)
         torch.testing.assert_close(again, graphs._eager(**second, num_steps=3), atol=1e-5, rtol=0)
         assert not torch.equal(again, served)
+    if handle is not None:
+        handle.disable()
+
+
+@pytest.mark.parametrize("pruning", ["none", "geoscaffold"])
+def test_whole_call_graph_merges_projections(pruning):
+    """merge_projections=True with compiled blocks: replays of new observations equal the eager call to rounding,
+    and disable() gives the projections their own storage back."""
+    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
+
+    policy = _policy()
+    model = policy.model
+    handle = enable_pruning(policy, ratio=0.8) if pruning != "none" else None
+    with capture_sample_actions(policy, compile_blocks=True, merge_projections=True) as graphs:
+        stacks = {g.weight.untyped_storage().data_ptr() for g in graphs.projections.groups}
+        for seed in (1, 2):
+            inputs = _inputs(policy, seed)
+            got = model.sample_actions(**inputs, num_steps=3)
+            torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=3), atol=1e-4, rtol=0)
+        assert not graphs.failures, graphs.failures
+        assert graphs.stats.replays == 1
+    assert all(p.untyped_storage().data_ptr() not in stacks for p in model.parameters())
     if handle is not None:
         handle.disable()
 

@@ -67,8 +67,9 @@ class ModeReplay(WholeCallGraph):
         with constants.serve(), _serving(time_table):
             output = self._eager(*args, **kwargs)
 
-        def replay():
-            with self.blocks.active(), _serving(time_table):
+        def replay():  # what the capture recorded: compiled blocks, served time table, merged projections
+            merged = self.projections.active() if self.projections is not None else contextlib.nullcontext()
+            with self.blocks.active(), _serving(time_table), merged:
                 output.copy_(self._eager(*args, **kwargs))
 
         return _Kept(replay), output, warm, constants
@@ -227,3 +228,26 @@ def test_compile_blocks_arguments_are_checked():
         CompiledBlocks(torch.nn.Linear(2, 2))
     blocks = CompiledBlocks(policy, backend="eager")
     assert blocks.belongs_to(policy.model) and "GemmaMLP" in repr(blocks)
+
+
+def test_merged_projections_compile_into_the_blocks_once():
+    """merge_projections=True under compile_blocks: dynamo traces the routed gate / up into the MLP's one graph
+    (no graph break of its own, one entry for every layer: no recompile per layer or per new observation)."""
+    import copy
+
+    from torch._dynamo.utils import counters
+
+    policy = copy.deepcopy(tiny_policy("pi05"))
+    model = policy.model
+    counting = CountingBackend()
+    breaks = dict(counters["graph_break"])
+    with ModeReplay(policy, compile_blocks=CompiledBlocks(policy, backend=counting), merge_projections=True) as graphs:
+        a, b = _inputs(policy, 31), _inputs(policy, 32)
+        torch.testing.assert_close(model.sample_actions(**a, num_steps=NUM_STEPS),
+                                   graphs._eager(**a, num_steps=NUM_STEPS), atol=1e-5, rtol=1e-5)
+        compiled = counting.compiled
+        got = model.sample_actions(**b, num_steps=NUM_STEPS)
+        assert graphs.stats.last == "replay" and counting.compiled == compiled
+        torch.testing.assert_close(got, graphs._eager(**b, num_steps=NUM_STEPS), atol=1e-5, rtol=1e-5)
+    added = {reason for reason, n in counters["graph_break"].items() if n > breaks.get(reason, 0)}
+    assert all("_routed_class" in reason for reason in added), added  # only the time table's split

@@ -44,6 +44,8 @@ one batched vision-tower pass (:mod:`.images_together`): the same per-image comp
 equal to float32 rounding rather than bit for bit. ``precompute_time_conditioning=True`` (the default) records
 pi0.5's step-constant time conditioning once, in the warm-up, and the graph reads it instead of computing it
 (:mod:`.time_conditioning`): the same values bit for bit, 370 fewer kernels in a 10-step call.
+``merge_projections=True`` records the action expert's projections that share an input as one GEMM each
+(:mod:`.merged_projections`; equal to rounding).
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from .blocks import CompiledBlocks
 from .images_together import images_encoded_together
+from .merged_projections import MergedProjections
 from .padding import DropPlan, plan_for_batch
 from .prefix_in_place import prefix_read_in_place
 from .seam import pruning_handle, resolve_model
@@ -234,6 +237,11 @@ class WholeCallGraph:
             of computing it in every replay (:mod:`.time_conditioning`): bit for bit the same values, no kernel
             for them. Each replay first checks on the host that those Linears' weights did not change since the
             capture (else it captures again). No effect on pi0. False records them like every other kernel.
+        merge_projections: record the action expert's ``q`` / ``k`` / ``v`` and ``gate`` / ``up`` projections as
+            one GEMM each (:mod:`.merged_projections`: their weights stacked once, the Linears' parameters made
+            views of the stack, so no memory is held twice; ``disable()`` separates them again). Fewer, wider
+            GEMMs in the launch-bound denoise loop; equal to the eager call only to rounding (another GEMM kernel
+            may sum in another order), so off by default.
 
     Attributes:
         stats: a :class:`GraphStats`.
@@ -242,7 +250,8 @@ class WholeCallGraph:
 
     def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
                  compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True,
-                 encode_images_together: bool = False, precompute_time_conditioning: bool = True) -> None:
+                 encode_images_together: bool = False, precompute_time_conditioning: bool = True,
+                 merge_projections: bool = False) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
         if not isinstance(compile_blocks, (bool, CompiledBlocks)):
@@ -251,6 +260,8 @@ class WholeCallGraph:
             raise TypeError(f"prefix_in_place must be a bool, got {type(prefix_in_place).__name__}")
         if not isinstance(encode_images_together, bool):
             raise TypeError(f"encode_images_together must be a bool, got {type(encode_images_together).__name__}")
+        if not isinstance(merge_projections, bool):
+            raise TypeError(f"merge_projections must be a bool, got {type(merge_projections).__name__}")
         if not isinstance(precompute_time_conditioning, bool):
             raise TypeError("precompute_time_conditioning must be a bool, got "
                             f"{type(precompute_time_conditioning).__name__}")
@@ -274,6 +285,7 @@ class WholeCallGraph:
         # The uncompiled method, also under lerobot's compile_model=True (whose torch.compile'd attribute is
         # shadowed, and restored by disable()).
         self._eager: Callable[..., Tensor] = type(model).sample_actions.__get__(model)
+        self.projections = MergedProjections(model) if merge_projections else None
         self._previous = model.__dict__.get("sample_actions", _MISSING)
         model.sample_actions = self
 
@@ -296,6 +308,8 @@ class WholeCallGraph:
         self._previous = None
         self._graphs.clear()
         self._pool = None
+        if self.projections is not None:
+            self.projections.undo()
 
     def __enter__(self) -> Self:
         return self
@@ -324,6 +338,10 @@ class WholeCallGraph:
             return self._capture(key, args, kwargs, tensors)
         if captured.time_table is not None and captured.time_table.stale():  # weights changed since the capture
             del self._graphs[key]
+            self.stats.recaptures += 1
+            return self._capture(key, args, kwargs, tensors)
+        if self.projections is not None and not self.projections.intact():  # parameters replaced: a stale stack
+            self._graphs.clear()
             self.stats.recaptures += 1
             return self._capture(key, args, kwargs, tensors)
         self._graphs.move_to_end(key)
@@ -381,6 +399,8 @@ class WholeCallGraph:
         pinned_before = handle.pinned_drop_plan if handle is not None else None
         table = TimeConditioningTable(self.model) if self.precompute_time_conditioning else None
         table = table if table is not None and table.linears else None
+        if self.projections is not None and not self.projections.intact():
+            self.projections = MergedProjections(self.model)  # stack the parameters the model holds now
         try:
             if handle is not None and isinstance(plan, DropPlan):
                 handle._pinned_plan = plan  # the graph bakes this plan in (restored below)
@@ -389,7 +409,8 @@ class WholeCallGraph:
             with (self.blocks.active() if self.blocks is not None else contextlib.nullcontext(),
                   prefix_read_in_place(self.model) if in_place else contextlib.nullcontext(),
                   images_encoded_together(self.model, encoded_views(handle, plan))
-                  if self.encode_images_together else contextlib.nullcontext()):
+                  if self.encode_images_together else contextlib.nullcontext(),
+                  self.projections.active() if self.projections is not None else contextlib.nullcontext()):
                 graph, output, warm, constants = self._record(static_args, static_kwargs, inputs[0].device, table)
         except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager for this key
             if inputs[0].device.type == "cuda":
@@ -493,10 +514,11 @@ def _summary(key: Any) -> str:
 
 def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
                            compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True,
-                           encode_images_together: bool = False, precompute_time_conditioning: bool = True
-                           ) -> WholeCallGraph:
+                           encode_images_together: bool = False, precompute_time_conditioning: bool = True,
+                           merge_projections: bool = False) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
     shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
     return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks,
                           prefix_in_place=prefix_in_place, encode_images_together=encode_images_together,
-                          precompute_time_conditioning=precompute_time_conditioning)
+                          precompute_time_conditioning=precompute_time_conditioning,
+                          merge_projections=merge_projections)

@@ -1,0 +1,192 @@
+"""The action expert's projections that share an input, run as one GEMM while a whole-call graph records.
+
+In the denoise loop of a B = 1 call the action expert multiplies 51 tokens by 1024-wide weights: every GEMM is
+small, and each costs about the same few microseconds whatever its width (an H200 profile of the replayed call,
+``benchmarks/results/profile_h200.json``: k / v 4.0 us each, q 7.0, gate / up 4.9 each, of 17 ms of denoise).
+Per expert layer and step, ``q_proj`` / ``k_proj`` / ``v_proj`` read the same normed hidden states, and so do
+``gate_proj`` / ``up_proj``: one GEMM against the weights stacked along their output features does the work of
+three (two), and the outputs are column slices of it.
+
+:class:`MergedProjections` stacks each such group's weights once, into one ``[sum of out_features, in_features]``
+tensor, and makes the Linears' own parameters row views of it (contiguous: eager code, ``state_dict`` and
+``load_state_dict`` see the same tensors with the same values, and in-place loads update the stack).
+:meth:`MergedProjections.active` routes the calls: the group's first Linear computes the stacked GEMM, returns
+its slice and keeps the others' for the same input tensor (identity), which the next Linears of the group return
+instead of computing; a Linear called with any other input computes its own GEMM, so the result never depends on
+the caller's order, only the speed does.
+
+Not bit for bit: the stacked GEMM gives each output the same dot product, but cuBLAS (or inductor) may choose
+another kernel, and with it another order of the float32 sums, for the wider problem. So it is opt-in
+(``capture_sample_actions(merge_projections=True)``), like ``encode_images_together``.
+
+Only the action expert (``gemma_expert``): PaliGemma's prefill GEMMs are large enough to run well apart (and
+pruning shortens them), and SigLIP's run once per call. Under ``compile_blocks=True`` the MLPs are compiled
+blocks; dynamo traces the routing (one graph, the stacked weight an input, no graph break).
+
+:meth:`MergedProjections.intact` says whether every Linear's parameters are still views of their stack (a
+``model.to(...)`` or an assigned ``nn.Parameter`` replaces them; then the stack is stale), which the whole-call
+graph checks before every replay. :meth:`MergedProjections.undo` gives each parameter its own storage back.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .seam import resolve_model
+
+# (module class name, the Linears of one group in call order), in lerobot 0.6's action expert
+GROUPS = (("GemmaAttention", ("q_proj", "k_proj", "v_proj")), ("GemmaMLP", ("gate_proj", "up_proj")))
+_GROUP = "_geoscaffold_projection_group"  # instance attribute of a routed Linear: its ProjectionGroup
+
+
+class ProjectionGroup:
+    """Linears that read one input, with their weights stacked (and the slices of one call kept).
+
+    Attributes:
+        members: the Linears, in the order their module calls them.
+        weight: ``[sum of out_features, in_features]`` (each member's weight is a row view of it).
+        bias: ``[sum of out_features]`` or None (all members with a bias, or none).
+        splits: each member's ``out_features``.
+    """
+
+    def __init__(self, members: list[nn.Linear]) -> None:
+        self.members = members
+        self.splits = [m.out_features for m in members]
+        first = members[0]
+        self.weight = torch.cat([m.weight.detach() for m in members])
+        self.bias = torch.cat([m.bias.detach() for m in members]) if first.bias is not None else None
+        rows = 0
+        for m, n in zip(members, self.splits):
+            m.weight.data = self.weight[rows:rows + n]
+            if self.bias is not None:
+                m.bias.data = self.bias[rows:rows + n]
+            rows += n
+        self._input: Tensor | None = None
+        self._parts: tuple[Tensor, ...] = ()
+        self._next = 0
+
+    def intact(self) -> bool:
+        """Whether every member's parameters are still views of the stack."""
+        stack = self.weight.untyped_storage().data_ptr()
+        return all(m.weight.untyped_storage().data_ptr() == stack for m in self.members) and (
+            self.bias is None or all(m.bias.untyped_storage().data_ptr() == self.bias.untyped_storage().data_ptr()
+                                     for m in self.members))
+
+    def undo(self) -> None:
+        """Each member's parameters in their own storage again (same values)."""
+        if not self.intact():
+            return  # replaced since: nothing of ours left to undo
+        for m in self.members:
+            m.weight.data = m.weight.detach().clone()
+            if m.bias is not None:
+                m.bias.data = m.bias.detach().clone()
+
+    def call(self, index: int, linear: nn.Linear, x: Tensor) -> Tensor:
+        """``linear(x)`` for member ``index``: the first member runs the stacked GEMM and keeps the other slices
+        for this ``x``; a later member takes its slice when called on the same ``x`` next, else runs its own."""
+        if index == 0:
+            parts = torch.nn.functional.linear(x, self.weight, self.bias).split(self.splits, dim=-1)
+            self._input, self._parts, self._next = x, parts, 1
+            return parts[0]
+        if self._input is x and self._next == index:
+            part = self._parts[index]
+            self._next += 1
+            if self._next == len(self.members):
+                self._input, self._parts = None, ()
+            return part
+        return torch.nn.functional.linear(x, linear.weight, linear.bias)
+
+
+def _groups(expert: nn.Module) -> list[list[nn.Linear]]:
+    found = []
+    for module in expert.modules():
+        for class_name, names in GROUPS:
+            if type(module).__name__ != class_name:
+                continue
+            members = [getattr(module, name, None) for name in names]
+            if not all(type(m) is nn.Linear for m in members):
+                continue
+            if len({(m.in_features, m.weight.dtype, m.weight.device, m.bias is None) for m in members}) == 1:
+                found.append(members)
+    return found
+
+
+_ROUTED: dict[int, type] = {}
+
+
+def _routed_linear(index: int) -> type:
+    """``nn.Linear`` whose call goes to its :class:`ProjectionGroup` as member ``index`` (one class per position,
+    so that dynamo's guards on the module type hold for every layer and capture)."""
+    routed = _ROUTED.get(index)
+    if routed is None:
+        def forward(self: nn.Linear, x: Tensor) -> Tensor:
+            return self.__dict__[_GROUP].call(index, self, x)
+
+        routed = _ROUTED[index] = type(f"MergedLinear{index}", (nn.Linear,), {"forward": forward})
+    return routed
+
+
+class MergedProjections:
+    """The action expert's projection groups of a pi0.5 / pi0 model, stacked (see the module docstring).
+
+    Args:
+        policy: a ``PI05Policy`` / ``PI0Policy`` or the inner model.
+
+    Raises ``ValueError`` when the expert has no group to merge.
+    """
+
+    def __init__(self, policy: Any) -> None:
+        model = resolve_model(policy)
+        expert = model.paligemma_with_expert.gemma_expert
+        members = _groups(expert)
+        if not members:
+            raise ValueError(f"the action expert of {type(model).__name__} has none of the projection groups {GROUPS}")
+        self.groups = [ProjectionGroup(m) for m in members]
+
+    def intact(self) -> bool:
+        """Whether every group's Linears still hold views of its stack (host-side, no device sync)."""
+        return all(group.intact() for group in self.groups)
+
+    @contextlib.contextmanager
+    def active(self) -> Iterator[None]:
+        """Inside the block, the groups run as stacked GEMMs; the Linears are plain again on exit."""
+        if not self.intact():
+            raise RuntimeError("the action expert's projections were replaced since they were merged "
+                               "(model.to(...) or new nn.Parameter objects): merge them again")
+        swapped = []
+        try:
+            for group in self.groups:
+                for index, linear in enumerate(group.members):
+                    linear.__dict__[_GROUP] = group
+                    linear.__class__ = _routed_linear(index)
+                    swapped.append(linear)
+            yield
+        finally:
+            for linear in swapped:
+                linear.__class__ = nn.Linear
+                linear.__dict__.pop(_GROUP, None)
+            for group in self.groups:
+                group._input, group._parts = None, ()
+
+    def undo(self) -> None:
+        """Every Linear's parameters in their own storage again."""
+        for group in self.groups:
+            group.undo()
+
+    @property
+    def nbytes(self) -> int:
+        """Device memory of the stacks (the Linears' parameters are views of it: nothing is held twice)."""
+        return sum(g.weight.numel() * g.weight.element_size()
+                   + (g.bias.numel() * g.bias.element_size() if g.bias is not None else 0) for g in self.groups)
+
+    def __repr__(self) -> str:
+        sizes: dict[int, int] = {}
+        for group in self.groups:
+            sizes[len(group.members)] = sizes.get(len(group.members), 0) + 1
+        listed = ", ".join(f"{count} of {size}" for size, count in sorted(sizes.items(), reverse=True))
+        return f"MergedProjections({listed} Linears)"

@@ -1,0 +1,142 @@
+"""``MergedProjections``: the action expert's q / k / v and gate / up as one GEMM each, while a graph records (CPU).
+
+What ``capture_sample_actions(merge_projections=True)`` relies on: the stacked weights share the Linears' storage
+(nothing held twice; eager calls, ``state_dict`` and in-place loads unchanged), the routed call runs fewer GEMMs
+and equals lerobot's call to rounding (pruned or not, compiled blocks or not), a replaced parameter is seen, and
+``disable()`` leaves every parameter in its own storage again.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+pytest.importorskip("lerobot")
+pytest.importorskip("transformers")
+
+from lerobot_fixtures import NUM_STEPS, batch_for, tiny_policy
+from test_whole_call_graph import CpuReplay
+
+from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
+from geoscaffold_kernels.integrations.lerobot.merged_projections import MergedProjections
+
+pytestmark = pytest.mark.lerobot
+
+
+class _Gemms(TorchDispatchMode):
+    """Counts the matrix products run (``linear`` decomposes to ``mm`` / ``addmm`` on the CPU)."""
+
+    OPS = frozenset({torch.ops.aten.mm.default, torch.ops.aten.addmm.default, torch.ops.aten.bmm.default})
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.count += func in self.OPS
+        return func(*args, **(kwargs or {}))
+
+
+def _inputs(policy, seed, **kwargs):
+    return batch_for(policy, seed=seed, **kwargs)["model_inputs"]
+
+
+def _expert_layers(policy):
+    return policy.model.paligemma_with_expert.gemma_expert.model.layers
+
+
+@pytest.mark.parametrize("kind", ["pi05", "pi0"])
+def test_the_stacks_are_the_parameters_and_eager_calls_do_not_change(kind):
+    policy = copy.deepcopy(tiny_policy(kind))
+    inputs = _inputs(policy, 21)
+    layers = _expert_layers(policy)
+    before = {name: p.detach().clone() for name, p in policy.model.named_parameters()}
+    with torch.no_grad():
+        want = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        merged = MergedProjections(policy)
+        assert len(merged.groups) == 2 * len(layers) and "of 3" in repr(merged) and "of 2" in repr(merged)
+        attention = layers[0].self_attn
+        stack = merged.groups[0].weight
+        assert stack.shape[0] == sum(m.out_features for m in (attention.q_proj, attention.k_proj, attention.v_proj))
+        assert attention.k_proj.weight.untyped_storage().data_ptr() == stack.untyped_storage().data_ptr()
+        assert merged.nbytes == sum(m.weight.numel() * m.weight.element_size()
+                                    for g in merged.groups for m in g.members)
+        assert all(torch.equal(p, before[name]) for name, p in policy.model.named_parameters())
+        assert torch.equal(policy.model.sample_actions(**inputs, num_steps=NUM_STEPS), want)  # outside active()
+        merged.undo()
+    assert all(torch.equal(p, before[name]) for name, p in policy.model.named_parameters())
+    assert attention.k_proj.weight.untyped_storage().data_ptr() != stack.untyped_storage().data_ptr()
+
+
+@pytest.mark.parametrize(("kind", "pruning"), [("pi05", "unpruned"), ("pi05", "geoscaffold"), ("pi0", "unpruned")])
+def test_inside_active_the_groups_run_as_one_gemm_and_the_actions_equal_lerobots(kind, pruning):
+    policy = copy.deepcopy(tiny_policy(kind))
+    model = policy.model
+    inputs = _inputs(policy, 22)
+    handle = enable_pruning(policy, ratio=0.8) if pruning != "unpruned" else None
+    try:
+        with torch.no_grad():
+            plain, merged_gemms = _Gemms(), _Gemms()
+            with plain:
+                want = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+            merged = MergedProjections(policy)
+            with merged.active(), merged_gemms:
+                got = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+            assert all(type(m) is torch.nn.Linear for g in merged.groups for m in g.members)  # plain again
+    finally:
+        if handle is not None:
+            handle.disable()
+    # per expert layer and denoise step: 3 GEMMs (q, k, v) become 1 and 2 (gate, up) become 1
+    assert plain.count - merged_gemms.count == 3 * len(_expert_layers(policy)) * NUM_STEPS
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_a_member_called_out_of_turn_computes_its_own():
+    policy = copy.deepcopy(tiny_policy("pi05"))
+    merged = MergedProjections(policy)
+    attention = _expert_layers(policy)[0].self_attn
+    x, other = torch.randn(2, 5, attention.q_proj.in_features), torch.randn(2, 5, attention.q_proj.in_features)
+    with torch.no_grad():
+        want = [torch.nn.functional.linear(x, m.weight) for m in (attention.q_proj, attention.k_proj, attention.v_proj)]
+        with merged.active():
+            attention.q_proj(x)
+            wrong_input = attention.k_proj(other)  # another tensor: its own GEMM, not x's slice
+            v_first = attention.v_proj(x)  # v before k: out of turn, its own GEMM
+            k = attention.k_proj(x)  # k's turn on x: the slice
+    torch.testing.assert_close(wrong_input, torch.nn.functional.linear(other, attention.k_proj.weight))
+    torch.testing.assert_close(v_first, want[2])
+    torch.testing.assert_close(k, want[1])
+
+
+def test_loads_update_the_stack_and_replaced_parameters_are_seen():
+    policy = copy.deepcopy(tiny_policy("pi05"))
+    model = policy.model
+    inputs = _inputs(policy, 23)
+    # (without the time table, whose own check would capture again after any load: here the stack alone is tested)
+    with torch.no_grad(), CpuReplay(policy, merge_projections=True, precompute_time_conditioning=False) as graphs:
+        first = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        torch.testing.assert_close(first, graphs._eager(**inputs, num_steps=NUM_STEPS), atol=1e-5, rtol=1e-5)
+        state = {k: v * 1.5 if "gemma_expert" in k and "up_proj" in k else v for k, v in model.state_dict().items()}
+        model.load_state_dict(state)  # in place: the stack holds the new values
+        loaded = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        assert graphs.stats.last == "replay"
+        torch.testing.assert_close(loaded, graphs._eager(**inputs, num_steps=NUM_STEPS), atol=1e-5, rtol=1e-5)
+        assert not torch.allclose(loaded, first)
+        mlp = _expert_layers(policy)[1].mlp
+        mlp.gate_proj.weight = torch.nn.Parameter(mlp.gate_proj.weight.detach() * 2)  # replaced: the stack is stale
+        assert not graphs.projections.intact()
+        replaced = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        assert graphs.stats.recaptures == 1 and graphs.stats.last == "capture" and graphs.projections.intact()
+        torch.testing.assert_close(replaced, graphs._eager(**inputs, num_steps=NUM_STEPS), atol=1e-5, rtol=1e-5)
+        stacks = [g.weight for g in graphs.projections.groups]
+    assert all(m.weight.untyped_storage().data_ptr() not in {s.untyped_storage().data_ptr() for s in stacks}
+               for m in mlp.modules() if isinstance(m, torch.nn.Linear))  # disable() separated them
+    with pytest.raises(TypeError, match="merge_projections"):
+        capture_sample_actions(policy, merge_projections="yes")
+    merged = MergedProjections(policy)
+    _expert_layers(policy)[0].self_attn.v_proj.weight = torch.nn.Parameter(torch.zeros(1))
+    with pytest.raises(RuntimeError, match="replaced since they were merged"), merged.active():
+        pass
