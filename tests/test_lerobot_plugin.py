@@ -198,6 +198,9 @@ def test_cuda_graph_fields_capture_the_whole_call(checkpoints, tmp_path):
     assert not policy.graphs.encode_images_together and not with_blocks.graphs.encode_images_together
     together = load(wrapped, cuda_graph=True, cuda_graph_images_together=True)
     assert together.graphs.encode_images_together and together.graphs.blocks is None
+    assert policy.graphs.projections is None and together.graphs.projections is None
+    merged = load(wrapped, cuda_graph=True, cuda_graph_merge_projections=True)
+    assert merged.graphs.projections is not None and merged.graphs.projections.intact()
     policy.save_pretrained(tmp_path)
     assert json.loads((tmp_path / "config.json").read_text())["cuda_graph"] is True
 
@@ -230,6 +233,10 @@ def test_config_errors_name_the_field():
             config_cls(cuda_graph_images_together=True)
         with pytest.raises(TypeError, match="cuda_graph_images_together"):
             config_cls(cuda_graph=True, cuda_graph_images_together=1)
+        with pytest.raises(ValueError, match="cuda_graph_merge_projections needs cuda_graph"):
+            config_cls(cuda_graph_merge_projections=True)
+        with pytest.raises(TypeError, match="cuda_graph_merge_projections"):
+            config_cls(cuda_graph=True, cuda_graph_merge_projections="yes")
         with pytest.raises(ValueError, match="cuda_graph or compile_model"):
             config_cls(cuda_graph=True, compile_model=True)
         assert not config_cls().pruning_enabled

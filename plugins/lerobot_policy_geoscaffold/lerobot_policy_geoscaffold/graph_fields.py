@@ -15,23 +15,29 @@ class GraphFields:
     ``cuda_graph_compile_blocks`` also records inductor-compiled SigLIP layers, MLPs and norms (``compile_blocks``
     of ``capture_sample_actions``). ``cuda_graph_images_together`` records one vision-tower pass over every camera
     slot the call encodes instead of one per slot (``encode_images_together``): the same features to float rounding
-    (another GEMM shape may pick another kernel), a 1.18x faster B = 1 call on an H200 (README). It is an alternative to lerobot's ``compile_model``, not an addition: the
-    graph would shadow the compiled call, so giving both is an error.
+    (another GEMM shape may pick another kernel), a 1.18x faster B = 1 call on an H200 (README).
+    ``cuda_graph_merge_projections`` records the action expert's q / k / v and gate / up projections as one GEMM
+    each (``merge_projections``; equal to rounding, fewer kernels in the denoise loop). It is an alternative to
+    lerobot's ``compile_model``, not an addition: the graph would shadow the compiled call, so giving both is an
+    error.
     """
 
     cuda_graph: bool = False
     cuda_graph_compile_blocks: bool = False
     cuda_graph_images_together: bool = False
+    cuda_graph_merge_projections: bool = False
 
     def validate_graph_fields(self) -> None:
         """Raise TypeError / ValueError naming the field."""
-        for name in ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together"):
+        for name in ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together",
+                     "cuda_graph_merge_projections"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if self.cuda_graph_compile_blocks and not self.cuda_graph:
             raise ValueError("cuda_graph_compile_blocks needs cuda_graph=true")
-        if self.cuda_graph_images_together and not self.cuda_graph:
-            raise ValueError("cuda_graph_images_together needs cuda_graph=true")
+        for name in ("cuda_graph_images_together", "cuda_graph_merge_projections"):
+            if getattr(self, name) and not self.cuda_graph:
+                raise ValueError(f"{name} needs cuda_graph=true")
         if self.cuda_graph and getattr(self, "compile_model", False):
             raise ValueError("give cuda_graph or compile_model, not both: the whole-call graph replays the "
                              "uncompiled sample_actions and would shadow lerobot's compiled one")
