@@ -139,6 +139,21 @@ def profile_method(policy: Any, inputs: dict[str, Any], method: str, engine: str
     return result
 
 
+def report_tables(results: list[dict[str, Any]], top: int = 12) -> list[dict[str, Any]]:
+    """The results as ``benchmarks/report.py`` tables: per method, its kernel classes, then its ``top`` kernels."""
+    tables = []
+    for result in results:
+        head = (f"{result['method']}: {result['wall_ms']} ms a call (profiled), {result['kernels']} kernels, "
+                f"busy {result['busy_ms']} ms")
+        tables.append({"title": f"Kernels by class, {head}", "columns": ["class", "kernels a call", "ms a call"],
+                       "rows": [[label, e["count"], e["ms"]] for label, e in result["classes"].items()]})
+        tables.append({"title": f"Longest kernels, {result['method']}",
+                       "columns": ["kernel", "class", "a call", "us a call", "us each"],
+                       "rows": [[e["name"][:80], kernel_class(e["name"]), e["count"], e["us"], e["mean_us"]]
+                                for e in result["top"][:top]]})
+    return tables
+
+
 def print_summary(result: dict[str, Any]) -> None:
     print(f"\n== {result['method']}: {result['wall_ms']} ms a call (profiled), {result['kernels']} kernels a call, "
           f"busy {result['busy_ms']} ms ({result['busy_share']} of the wall time)")
@@ -186,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
     path.write_text(json.dumps({
         "title": "one whole action call, profiled: device kernels by class (CPU: the eager call's aten ops)",
         **header, "engine": args.engine if device.type == "cuda" else "eager", "shape": args.shape, "batch": args.batch,
-        "size": args.size, "steps": args.steps, "replays": args.replays, "results": results}, indent=1))
+        "size": args.size, "steps": args.steps, "replays": args.replays, "results": results,
+        "tables": report_tables(results)}, indent=1))
     print(f"\nwrote {path}")
     return 0
 
