@@ -149,16 +149,18 @@ def _since(before: dict[str, float]) -> dict[str, float]:
 
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
                   iters: int, blocks: Any = None, in_place: bool = False, images_together: bool = False,
-                  time_table: bool = False) -> dict[str, float]:
+                  time_table: bool = False, merged: bool = False) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise), recorded
     with ``blocks`` (a ``CompiledBlocks``) active when given, an unpruned denoise reading the prefix cache in
     place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``), the encode as
     one vision-tower pass with ``images_together`` (``encode_images_together``), and the denoise stage reading
-    the recorded time conditioning with ``time_table`` (``precompute_time_conditioning``)."""
+    the recorded time conditioning with ``time_table`` (``precompute_time_conditioning``) and the action expert's
+    projections stacked with ``merged`` (``merge_projections``; stacked for these graphs, separated after)."""
     from lerobot.policies.common.vla_utils import clone_past_key_values
 
     from geoscaffold_kernels.integrations.lerobot.graphs import encoded_views, record_graph
     from geoscaffold_kernels.integrations.lerobot.images_together import images_encoded_together
+    from geoscaffold_kernels.integrations.lerobot.merged_projections import MergedProjections
     from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
     from geoscaffold_kernels.integrations.lerobot.seam import pruning_handle
     from geoscaffold_kernels.integrations.lerobot.time_conditioning import TimeConditioningTable
@@ -167,7 +169,9 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
     runner = StageRunner(model, inputs, num_steps)
     handle = pruning_handle(model)
     views = encoded_views(handle, handle.pinned_drop_plan) if handle is not None else None
-    with blocks.active() if blocks is not None else contextlib.nullcontext():
+    projections = MergedProjections(model) if merged else None
+    with (blocks.active() if blocks is not None else contextlib.nullcontext(),
+          projections.active() if projections is not None else contextlib.nullcontext()):
         with images_encoded_together(model, views) if images_together else contextlib.nullcontext():
             encode, prefix, _, keep_a = record_graph(runner.encode, device)
         prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
@@ -183,6 +187,8 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
            "denoise_ms": _median_ms(denoise.replay, device, iters),
            "cache_clone_ms": _median_ms(clone.replay, device, max(iters, 20)) * num_steps}
     del keep_a, keep_b, keep_c, keep_d
+    if projections is not None:
+        projections.undo()
     return out
 
 
@@ -233,7 +239,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                 row.update(_stage_graphs(model, inputs, num_steps, device, iters, graphs.blocks,
                                          in_place=handle is None and graphs.prefix_in_place,
                                          images_together=graphs.encode_images_together,
-                                         time_table=graphs.precompute_time_conditioning))
+                                         time_table=graphs.precompute_time_conditioning,
+                                         merged=graphs.projections is not None))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 before = _dynamo_snapshot()
                 t0 = time.perf_counter()
