@@ -240,7 +240,7 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                                          in_place=handle is None and graphs.prefix_in_place,
                                          images_together=graphs.encode_images_together,
                                          time_table=graphs.precompute_time_conditioning,
-                                         merged=graphs.projections is not None))
+                                         merged=graphs.merge_projections))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 before = _dynamo_snapshot()
                 t0 = time.perf_counter()

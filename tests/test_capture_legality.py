@@ -71,11 +71,14 @@ def _to(value: Any, device: str) -> Any:
     return value
 
 
-def _capture_on_fake_cuda(policy: Any, inputs: dict[str, Any], time_table: Any = None
+def _capture_on_fake_cuda(policy: Any, inputs: dict[str, Any], time_table: Any = None, merge: bool = False
                           ) -> tuple[_HostConstants, list[str], Any, Any]:
     """``record_graph``'s sequence (warm-up recording constants and ``time_table``, then the "capture" serving
-    them) with fake CUDA tensors; returns the constants, what the capture did that a real one could not, and both
-    outputs."""
+    them) with fake CUDA tensors, the action expert's projections stacked with ``merge`` (once the model is on
+    the device, as the whole-call graph stacks what the model holds at capture); returns the constants, what the
+    capture did that a real one could not, and both outputs."""
+    from geoscaffold_kernels.integrations.lerobot.merged_projections import MergedProjections
+
     constants = _HostConstants()
     forbidden = _ForbiddenInCapture()
     recording, serving = ((time_table.recording(), time_table.serving()) if time_table is not None
@@ -83,17 +86,20 @@ def _capture_on_fake_cuda(policy: Any, inputs: dict[str, Any], time_table: Any =
     with _fake_cuda():
         policy.model.to("cuda")
         inputs = {name: _to(value, "cuda") for name, value in inputs.items()}
-        with constants, recording:
-            warm = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
-        with constants.serve(), serving, forbidden:
-            captured = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        merged = MergedProjections(policy).active() if merge else contextlib.nullcontext()
+        with merged:
+            with constants, recording:
+                warm = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+            with constants.serve(), serving, forbidden:
+                captured = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
     return constants, forbidden.seen, warm, captured
 
 
 @pytest.mark.parametrize("pruning", ["unpruned", "unpruned+prefix_in_place", "geoscaffold", "fastv",
                                      "geoscaffold+drop_padding", "unpruned+prefix_in_place+images_together",
                                      "geoscaffold+drop_padding+images_together", "unpruned+prefix_in_place+time",
-                                     "geoscaffold+drop_padding+images_together+time"])
+                                     "geoscaffold+drop_padding+images_together+time", "unpruned+prefix_in_place+time+merged",
+                                     "geoscaffold+time+merged"])
 def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning: str) -> None:
     from geoscaffold_kernels.integrations.lerobot.images_together import images_encoded_together
     from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
@@ -102,6 +108,7 @@ def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning:
     policy = copy.deepcopy(tiny_policy())
     batch = batch_for(policy)
     handle = None
+    pruning, merge = pruning.removesuffix("+merged"), pruning.endswith("+merged")
     pruning, timed = pruning.removesuffix("+time"), pruning.endswith("+time")
     pruning, together = pruning.removesuffix("+images_together"), pruning.endswith("+images_together")
     # what WholeCallGraph records an unpruned call under (its default prefix_in_place=True)
@@ -119,7 +126,7 @@ def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning:
                 else contextlib.nullcontext())
     with reading, encoding:
         table = TimeConditioningTable(policy.model) if timed else None  # precompute_time_conditioning=True
-        constants, forbidden, warm, captured = _capture_on_fake_cuda(policy, batch["model_inputs"], table)
+        constants, forbidden, warm, captured = _capture_on_fake_cuda(policy, batch["model_inputs"], table, merge)
 
     assert forbidden == []
     assert constants.constants, "lerobot builds its masks and time steps with torch.tensor(device=...)"

@@ -122,11 +122,11 @@ def test_whole_call_graph_merges_projections(pruning):
     model = policy.model
     handle = enable_pruning(policy, ratio=0.8) if pruning != "none" else None
     with capture_sample_actions(policy, compile_blocks=True, merge_projections=True) as graphs:
-        stacks = {g.weight.untyped_storage().data_ptr() for g in graphs.projections.groups}
         for seed in (1, 2):
             inputs = _inputs(policy, seed)
             got = model.sample_actions(**inputs, num_steps=3)
             torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=3), atol=1e-4, rtol=0)
+        stacks = {g.weight.untyped_storage().data_ptr() for g in graphs.projections.groups}  # made by the capture
         assert not graphs.failures, graphs.failures
         assert graphs.stats.replays == 1
     assert all(p.untyped_storage().data_ptr() not in stacks for p in model.parameters())

@@ -198,9 +198,9 @@ def test_cuda_graph_fields_capture_the_whole_call(checkpoints, tmp_path):
     assert not policy.graphs.encode_images_together and not with_blocks.graphs.encode_images_together
     together = load(wrapped, cuda_graph=True, cuda_graph_images_together=True)
     assert together.graphs.encode_images_together and together.graphs.blocks is None
-    assert policy.graphs.projections is None and together.graphs.projections is None
+    assert not policy.graphs.merge_projections and not together.graphs.merge_projections
     merged = load(wrapped, cuda_graph=True, cuda_graph_merge_projections=True)
-    assert merged.graphs.projections is not None and merged.graphs.projections.intact()
+    assert merged.graphs.merge_projections and merged.graphs.projections is None  # stacked at the first capture
     policy.save_pretrained(tmp_path)
     assert json.loads((tmp_path / "config.json").read_text())["cuda_graph"] is True
 

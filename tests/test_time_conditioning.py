@@ -155,3 +155,26 @@ def test_the_whole_call_graph_serves_it_and_captures_again_after_new_weights():
     with pytest.raises(TypeError, match="precompute_time_conditioning"):
         capture_sample_actions(policy, precompute_time_conditioning=1)
     assert "sample_actions" not in model.__dict__
+
+
+class _TableBreaksCapture(CpuReplay):
+    """A capture that fails whenever it is given a time table (as a GPU capture the table broke would)."""
+
+    def _record(self, args, kwargs, device, time_table):
+        if time_table is not None:
+            raise RuntimeError("stand-in for a capture the table broke")
+        return super()._record(args, kwargs, device, time_table)
+
+
+def test_a_capture_the_table_breaks_is_tried_again_without_it():
+    policy = tiny_policy("pi05")
+    model = policy.model
+    a, b = _inputs(policy, 18), _inputs(policy, 19)
+    with torch.no_grad(), _TableBreaksCapture(policy) as graphs:
+        with pytest.warns(RuntimeWarning, match="capturing again with it computed in the graph"):
+            model.sample_actions(**a, num_steps=NUM_STEPS)
+        assert not graphs.failures and graphs.stats.last == "capture"
+        assert next(iter(graphs._graphs.values())).time_table is None
+        torch.testing.assert_close(model.sample_actions(**b, num_steps=NUM_STEPS),
+                                   graphs._eager(**b, num_steps=NUM_STEPS), atol=0, rtol=0)
+        assert graphs.stats.last == "replay"

@@ -238,8 +238,9 @@ class WholeCallGraph:
             for them. Each replay first checks on the host that those Linears' weights did not change since the
             capture (else it captures again). No effect on pi0. False records them like every other kernel.
         merge_projections: record the action expert's ``q`` / ``k`` / ``v`` and ``gate`` / ``up`` projections as
-            one GEMM each (:mod:`.merged_projections`: their weights stacked once, the Linears' parameters made
-            views of the stack, so no memory is held twice; ``disable()`` separates them again). Fewer, wider
+            one GEMM each (:mod:`.merged_projections`: their weights stacked at the first capture, the Linears'
+            parameters made views of the stack, so no memory is held twice; stacked again when a capture finds
+            them replaced, e.g. by ``policy.to(device)``; ``disable()`` separates them again). Fewer, wider
             GEMMs in the launch-bound denoise loop; equal to the eager call only to rounding (another GEMM kernel
             may sum in another order), so off by default.
 
@@ -285,7 +286,10 @@ class WholeCallGraph:
         # The uncompiled method, also under lerobot's compile_model=True (whose torch.compile'd attribute is
         # shadowed, and restored by disable()).
         self._eager: Callable[..., Tensor] = type(model).sample_actions.__get__(model)
-        self.projections = MergedProjections(model) if merge_projections else None
+        self.merge_projections = merge_projections
+        # stacked at the first capture, from the parameters the model holds then (lerobot moves a policy to its
+        # device after building it; stacks made before would be left behind on the host)
+        self.projections: MergedProjections | None = None
         self._previous = model.__dict__.get("sample_actions", _MISSING)
         model.sample_actions = self
 
@@ -399,19 +403,27 @@ class WholeCallGraph:
         pinned_before = handle.pinned_drop_plan if handle is not None else None
         table = TimeConditioningTable(self.model) if self.precompute_time_conditioning else None
         table = table if table is not None and table.linears else None
-        if self.projections is not None and not self.projections.intact():
+        if self.merge_projections and (self.projections is None or not self.projections.intact()):
             self.projections = MergedProjections(self.model)  # stack the parameters the model holds now
         try:
             if handle is not None and isinstance(plan, DropPlan):
                 handle._pinned_plan = plan  # the graph bakes this plan in (restored below)
-            # a pruned handle reads its prefix in place itself; an unpruned graph does so only while recording
-            in_place = handle is None and self.prefix_in_place
-            with (self.blocks.active() if self.blocks is not None else contextlib.nullcontext(),
-                  prefix_read_in_place(self.model) if in_place else contextlib.nullcontext(),
-                  images_encoded_together(self.model, encoded_views(handle, plan))
-                  if self.encode_images_together else contextlib.nullcontext(),
-                  self.projections.active() if self.projections is not None else contextlib.nullcontext()):
-                graph, output, warm, constants = self._record(static_args, static_kwargs, inputs[0].device, table)
+            try:
+                graph, output, warm, constants = self._record_under_seams(handle, plan, static_args, static_kwargs,
+                                                                          inputs[0].device, table)
+            except Exception as error:  # one more try below, without the table (ours to leave out)
+                if table is None:
+                    raise
+                # The time table is an optimisation on by default: a capture it breaks is tried once more with
+                # the conditioning computed in the graph, as before it existed, rather than run eagerly.
+                if inputs[0].device.type == "cuda":
+                    torch.cuda.synchronize()
+                warnings.warn(f"geoscaffold: capture with the precomputed time conditioning failed "
+                              f"({type(error).__name__}: {error}); capturing again with it computed in the graph",
+                              RuntimeWarning, stacklevel=3)
+                table = None
+                graph, output, warm, constants = self._record_under_seams(handle, plan, static_args, static_kwargs,
+                                                                          inputs[0].device, None)
         except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager for this key
             if inputs[0].device.type == "cuda":
                 torch.cuda.synchronize()
@@ -429,6 +441,19 @@ class WholeCallGraph:
         self.stats.captures.append((_summary(key), seconds))
         self.stats.last = "capture"
         return warm  # the warm-up ran on these very inputs: it is this call's answer
+
+    def _record_under_seams(self, handle: Any, plan: Any, args: tuple, kwargs: dict, device: torch.device,
+                            table: TimeConditioningTable | None) -> tuple[Any, Tensor, Tensor, Any]:
+        """:meth:`_record` with every seam a capture records under entered (blocks, prefix in place, images
+        together, merged projections)."""
+        # a pruned handle reads its prefix in place itself; an unpruned graph does so only while recording
+        in_place = handle is None and self.prefix_in_place
+        with (self.blocks.active() if self.blocks is not None else contextlib.nullcontext(),
+              prefix_read_in_place(self.model) if in_place else contextlib.nullcontext(),
+              images_encoded_together(self.model, encoded_views(handle, plan))
+              if self.encode_images_together else contextlib.nullcontext(),
+              self.projections.active() if self.projections is not None else contextlib.nullcontext()):
+            return self._record(args, kwargs, device, table)
 
     def _record(self, args: tuple, kwargs: dict, device: torch.device, time_table: TimeConditioningTable | None
                 ) -> tuple[Any, Tensor, Tensor, Any]:
