@@ -61,21 +61,25 @@ class ProjectionGroup:
         self.weight = torch.cat([m.weight.detach() for m in members])
         self.bias = torch.cat([m.bias.detach() for m in members]) if first.bias is not None else None
         rows = 0
+        # (module, name, parameter, where its data must start): what intact() compares, cheaply, every replay
+        self._views: list[tuple[nn.Linear, str, Tensor, int]] = []
         for m, n in zip(members, self.splits):
             m.weight.data = self.weight[rows:rows + n]
+            self._views.append((m, "weight", m.weight, m.weight.data_ptr()))
             if self.bias is not None:
                 m.bias.data = self.bias[rows:rows + n]
+                self._views.append((m, "bias", m.bias, m.bias.data_ptr()))
             rows += n
         self._input: Tensor | None = None
         self._parts: tuple[Tensor, ...] = ()
         self._next = 0
 
     def intact(self) -> bool:
-        """Whether every member's parameters are still views of the stack."""
-        stack = self.weight.untyped_storage().data_ptr()
-        return all(m.weight.untyped_storage().data_ptr() == stack for m in self.members) and (
-            self.bias is None or all(m.bias.untyped_storage().data_ptr() == self.bias.untyped_storage().data_ptr()
-                                     for m in self.members))
+        """Whether every member's parameters are still views of the stack (the same ``nn.Parameter`` objects,
+        their data where the stacking put it: ``model.to(...)`` moves the data, an assignment replaces the
+        object)."""
+        return all(module._parameters.get(name) is param and param.data_ptr() == start
+                   for module, name, param, start in self._views)
 
     def undo(self) -> None:
         """Each member's parameters in their own storage again (same values)."""
@@ -147,10 +151,12 @@ class MergedProjections:
         if not members:
             raise ValueError(f"the action expert of {type(model).__name__} has none of the projection groups {GROUPS}")
         self.groups = [ProjectionGroup(m) for m in members]
+        self._views = [view for group in self.groups for view in group._views]  # one flat list: checked per replay
 
     def intact(self) -> bool:
         """Whether every group's Linears still hold views of its stack (host-side, no device sync)."""
-        return all(group.intact() for group in self.groups)
+        return all(module._parameters.get(name) is param and param.data_ptr() == start
+                   for module, name, param, start in self._views)
 
     @contextlib.contextmanager
     def active(self) -> Iterator[None]:

@@ -143,7 +143,9 @@ class TimeConditioningTable:
     def stale(self) -> bool:
         """Whether a Linear's parameters changed since the recording (replaced, or written in place: the version
         counter ``load_state_dict`` bumps). Host-side, no device sync."""
-        return any(getattr(linear, name) is not param or param._version != version
+        # (``_parameters`` rather than ``getattr``: nn.Module's attribute lookup is the slow part of this check,
+        # which every replay makes)
+        return any(linear._parameters.get(name) is not param or param._version != version
                    for linear, name, param, version in self._weights)
 
     def _check_untouched(self, when: str) -> None:
