@@ -43,7 +43,8 @@ recorded before this, session 42). ``encode_images_together=True`` records the c
 one batched vision-tower pass (:mod:`.images_together`): the same per-image computation in a larger GEMM, so
 equal to float32 rounding rather than bit for bit. ``precompute_time_conditioning=True`` (the default) records
 pi0.5's step-constant time conditioning once, in the warm-up, and the graph reads it instead of computing it
-(:mod:`.time_conditioning`): the same values bit for bit, 370 fewer kernels in a 10-step call.
+(:mod:`.time_conditioning`): the same values bit for bit, 390 fewer GEMMs in a 10-step call
+(37 adaptive norms and the time MLP's 2 Linears, per step).
 ``merge_projections=True`` records the action expert's projections that share an input as one GEMM each
 (:mod:`.merged_projections`; equal to rounding).
 """
