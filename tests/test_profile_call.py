@@ -23,6 +23,9 @@ from benchmarks.profile_call import kernel_class, main, summarize
     ("aten::addmm", "gemm"),
     ("aten::cat", "copy"),
     ("aten::mul", "other"),
+    ("nvjet_sm90_tst_48x64_64x15_4x1_v_bz_TNN", "gemm"),  # cuBLAS 13's own GEMM kernels
+    ("std::enable_if<!(false), void>::type internal::gemvx::kernel<int, int, float, float>", "gemm"),
+    ("fmha_cutlassF_f32_aligned_64x128_rf_sm80(PyTorchMemEffAttention::AttentionKernel<float>)", "attention"),
 ])
 def test_kernel_class_sorts_names(name, expected):
     assert kernel_class(name) == expected
@@ -55,6 +58,13 @@ def test_profile_call_runs_on_the_cpu(tmp_path, capsys):
     # pruning adds the anchor-layer scoring and the selection to the eager call's ops
     assert data["results"][1]["kernels"] > data["results"][0]["kernels"]
     assert "== geoscaffold@0.8:" in capsys.readouterr().out
+    # the file renders in the README's results section like every results file (benchmarks/report.py)
+    from benchmarks.report import load_results
+
+    tables = load_results(tmp_path)
+    assert [t["title"].split(",")[0] for t in tables] == ["Kernels by class", "Longest kernels"] * 2
+    assert all(t["card"] == data["card"] and t["rows"] for t in tables)
+    assert {row[0] for row in tables[0]["rows"]} == set(data["results"][0]["classes"])
 
 
 def test_profile_call_rejects_no_replays(tmp_path):
