@@ -21,6 +21,9 @@
 #           OUT/time/ (all timed in one process)
 #   profile the captured whole call's kernels by class (GEMM, inductor, copies, ...) per call, unpruned and R = 0.8
 #           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop)
+#   attention  the action expert's attention over each prefix length alone, by form: as lerobot runs it, keys padded
+#           to a multiple of 8 / 64, query heads folded, SDPA (benchmarks/bench_denoise_attention.py:
+#           attention_<card>.json; a diagnostic)
 #   e2e_blocks  the whole-call graph with compile_blocks=True (engine graph+blocks), 3 slots, B=1, the four R = 0.8
 #           check methods (appends to e2e_<card>.json; on the card that holds the compile rows, for graph_vs_compile)
 #   transformers  the transformers integration's CUDA-graph test, then the OpenVLA-OFT-shaped Llama-2-7B
@@ -149,6 +152,7 @@ run_step() {
                   --engines graph+blocks+images,graph+blocks+images+time,graph+blocks+images+time+merged \
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/time/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
+    attention) step attention 60 python benchmarks/bench_denoise_attention.py --out "$out" ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \

@@ -1,0 +1,189 @@
+"""The action expert's attention over the prefix, alone: how its cost depends on the prefix length's alignment.
+
+A diagnostic for the B = 1 denoise loop (no targets, nothing in the README's tables). Session 45's profile of
+the replayed call (``benchmarks/results/profile_h200.json``) shows both of the expert attention's products on
+CUTLASS ``*_align2`` kernels: the unpruned suffix attends to ``968 + 50 = 1018`` keys, a length that is not a
+multiple of 8, so cuBLAS may not pick its 16-byte-aligned kernels for ``attn_weights @ value`` and ``query @
+key^T``. 10.9 and 5.8 us per layer and step unpruned, 7.1 and 5.4 us at R = 0.8: 3.0 and 2.1 ms of a ~30 ms
+call. This times that one attention, as transformers' ``eager_attention_forward`` runs it for lerobot (one
+key/value head repeated to 8, float32 softmax), replayed from a CUDA graph like the whole-call graph replays it,
+in these forms, each over the same prefix + suffix:
+
+- ``eager``: as lerobot runs it, over ``L = P + S`` keys;
+- ``padded8`` / ``padded64``: keys and values padded with zeros to a multiple of 8 / 64 and the padding masked
+  with the dtype's minimum (it gets probability exactly 0, so only the products' summation order can differ);
+- ``folded``: the 8 query heads folded into one ``[H * S, Dh]`` operand against the single key/value head (the
+  same dot products, no ``repeat_kv`` copy, two plain GEMMs instead of two batched ones);
+- ``sdpa``: ``torch.nn.functional.scaled_dot_product_attention`` with the same additive mask.
+
+For each form it gives the median replay time and the largest difference to ``eager`` (0 means bit-identical on
+these inputs). Prefix lengths come from ``bench_e2e.SHAPES``: unpruned, GeoScaffold at each ``--ratios`` (kept
+visual tokens per view times slots, plus the padded text) and with ``drop_padding`` (visible slots, valid text).
+
+    python benchmarks/bench_denoise_attention.py --out OUT                       # GPU, bf16
+    python benchmarks/bench_denoise_attention.py --device cpu --out /tmp/x       # CPU smoke (float32, timed eagerly)
+
+Writes ``<out>/attention_<card>.json`` (CPU: ``attention_cpu.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_e2e import SHAPES
+from bench_policy import _slug
+
+from geoscaffold_kernels.api import keep_count
+
+TOKENS_PER_VIEW = 256  # pi0.5's SigLIP: a 16 x 16 patch grid per camera
+FORMS = ("eager", "padded8", "padded64", "folded", "sdpa")
+
+
+def prefix_lengths(ratios: list[float]) -> list[tuple[str, str, int]]:
+    """``(shape, method, P)`` for every shape of ``bench_e2e.SHAPES``: the prefix length the suffix attends to."""
+    rows = []
+    for shape, (slots, masked, valid_text, text) in SHAPES.items():
+        rows.append((shape, "unpruned", slots * TOKENS_PER_VIEW + text))
+        for ratio in ratios:
+            keep = keep_count(TOKENS_PER_VIEW, ratio)
+            rows.append((shape, f"geoscaffold@{ratio:g}", slots * keep + text))
+            if ratio == ratios[0]:
+                rows.append((shape, f"geoscaffold+drop_padding@{ratio:g}",
+                             (slots - len(masked)) * keep + valid_text))
+    return rows
+
+
+def attention_inputs(batch: int, heads: int, prefix: int, suffix: int, head_dim: int, dtype: torch.dtype,
+                     device: torch.device, seed: int = 0) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Random ``query: [B, H, S, Dh]``, ``key`` / ``value: [B, 1, P + S, Dh]`` and lerobot's additive mask
+    ``[B, 1, S, P + S]`` (the prefix and the suffix visible to every suffix query, as pi0.5's action tokens)."""
+    generator = torch.Generator().manual_seed(seed)
+    length = prefix + suffix
+
+    def draw(*shape: int) -> Tensor:
+        return torch.randn(*shape, generator=generator).to(device=device, dtype=dtype)
+
+    mask = torch.zeros(batch, 1, suffix, length, device=device, dtype=dtype)
+    return draw(batch, heads, suffix, head_dim), draw(batch, 1, length, head_dim), draw(batch, 1, length, head_dim), mask
+
+
+def eager(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor:
+    """transformers' ``eager_attention_forward`` math for one key/value head: ``[B, H, S, Dh]``."""
+    heads, scaling = query.shape[1], query.shape[-1] ** -0.5
+    key = key.expand(-1, heads, -1, -1).reshape(key.shape[0], heads, *key.shape[2:])  # repeat_kv
+    value = value.expand(-1, heads, -1, -1).reshape(value.shape[0], heads, *value.shape[2:])
+    weights = torch.matmul(query, key.transpose(2, 3)) * scaling + mask
+    weights = F.softmax(weights, dim=-1, dtype=torch.float32).to(query.dtype)
+    return torch.matmul(weights, value)
+
+
+def padded(multiple: int) -> Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]:
+    """:func:`eager` over keys / values zero-padded to a multiple of ``multiple``, the padding masked."""
+    def run(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor:
+        extra = -key.shape[-2] % multiple
+        key = F.pad(key, (0, 0, 0, extra))
+        value = F.pad(value, (0, 0, 0, extra))
+        mask = F.pad(mask, (0, extra), value=torch.finfo(mask.dtype).min)
+        return eager(query, key, value, mask)
+    return run
+
+
+def folded(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor:
+    """The same attention with the query heads folded into rows: ``[B, 1, H * S, Dh] @ [B, 1, Dh, L]``."""
+    batch, heads, suffix, head_dim = query.shape
+    rows = query.reshape(batch, 1, heads * suffix, head_dim)
+    weights = torch.matmul(rows, key.transpose(2, 3)) * head_dim ** -0.5
+    weights = weights.view(batch, heads, suffix, -1) + mask
+    weights = F.softmax(weights, dim=-1, dtype=torch.float32).to(query.dtype)
+    return torch.matmul(weights.view(batch, 1, heads * suffix, -1), value).view(batch, heads, suffix, head_dim)
+
+
+def sdpa(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor:
+    """``scaled_dot_product_attention`` with the key/value head expanded (no copy) and the same mask."""
+    heads = query.shape[1]
+    return F.scaled_dot_product_attention(query, key.expand(-1, heads, -1, -1), value.expand(-1, heads, -1, -1),
+                                          attn_mask=mask)
+
+
+FORM_FUNCTIONS: dict[str, Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]] = {
+    "eager": eager, "padded8": padded(8), "padded64": padded(64), "folded": folded, "sdpa": sdpa}
+
+
+def median_us(fn: Callable[[], Any], device: torch.device, repeats: int) -> float:
+    """Median time of ``fn`` in microseconds: on a GPU, replays of a CUDA graph of 20 calls (the whole-call
+    graph's regime, no launch overhead); on a CPU, plain calls."""
+    if device.type == "cuda":
+        import triton.testing
+
+        return 1e3 * triton.testing.do_bench_cudagraph(fn, rep=repeats, return_mode="median")
+    times = []
+    for _ in range(max(repeats // 10, 3)):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e6 * statistics.median(times)
+
+
+def measure(prefix: int, args: argparse.Namespace, dtype: torch.dtype, device: torch.device) -> dict[str, Any]:
+    """Every form of :data:`FORMS` over one prefix length: ``{form: {"us", "max_diff"}}`` plus ``P`` and ``L``."""
+    query, key, value, mask = attention_inputs(args.batch, args.heads, prefix, args.suffix, args.head_dim, dtype,
+                                               device)
+    reference = eager(query, key, value, mask)
+    row: dict[str, Any] = {"P": prefix, "L": prefix + args.suffix}
+    for form in FORMS:
+        fn = FORM_FUNCTIONS[form]
+        out = fn(query, key, value, mask)
+        row[form] = {"us": round(median_us(lambda fn=fn: fn(query, key, value, mask), device, args.rep), 2),
+                     "max_diff": float((out.float() - reference.float()).abs().max())}
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--heads", type=int, default=8, help="query heads (pi0.5's expert: 8, one key/value head)")
+    parser.add_argument("--head-dim", type=int, default=256)
+    parser.add_argument("--suffix", type=int, default=50, help="action tokens (pi0.5's chunk)")
+    parser.add_argument("--ratios", default="0.8,0.875,0.9")
+    parser.add_argument("--rep", type=int, default=200, help="milliseconds of replays per form (GPU)")
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    from geoscaffold_kernels.provenance import provenance
+
+    header = provenance(device, command=["python", "benchmarks/bench_denoise_attention.py",
+                                         *(argv if argv is not None else sys.argv[1:])])
+    results = []
+    for shape, method, prefix in prefix_lengths([float(r) for r in args.ratios.split(",")]):
+        results.append({"shape": shape, "method": method, "batch": args.batch,
+                        **measure(prefix, args, dtype, device)})
+        row = results[-1]
+        print(f"{shape:15s} {method:32s} L={row['L']:5d} "
+              + " ".join(f"{form}={row[form]['us']:7.2f}us(d{row[form]['max_diff']:.1e})" for form in FORMS))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"attention_{_slug(header['card']) if device.type == 'cuda' else 'cpu'}.json"
+    path.write_text(json.dumps({
+        "title": "the action expert's attention over the prefix alone, by form (median us per call; max |diff| "
+                 "to eager)", **header, "dtype": str(dtype).removeprefix("torch."), "heads": args.heads,
+        "head_dim": args.head_dim, "suffix": args.suffix, "forms": list(FORMS), "results": results}, indent=1))
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

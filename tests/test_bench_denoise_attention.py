@@ -1,0 +1,58 @@
+"""benchmarks/bench_denoise_attention.py on a CPU: every form computes lerobot's attention, the file is written."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_denoise_attention as bench
+
+
+def test_prefix_lengths_follow_the_shapes() -> None:
+    rows = {(shape, method): prefix for shape, method, prefix in bench.prefix_lengths([0.8])}
+    # 3 slots of 256 patches + 200 text tokens; at R = 0.8 round(0.2 * 256) = 51 kept per view
+    assert rows["slots3_text200", "unpruned"] == 968
+    assert rows["slots3_text200", "geoscaffold@0.8"] == 3 * 51 + 200
+    assert rows["slots3_text200", "geoscaffold+drop_padding@0.8"] == 2 * 51 + 60
+    assert rows["cams2_text48", "unpruned"] == 560
+
+
+@pytest.mark.parametrize("form", [f for f in bench.FORMS if f != "eager"])
+@pytest.mark.parametrize("prefix", [1, 13, 64])
+def test_every_form_is_the_same_attention(form: str, prefix: int) -> None:
+    query, key, value, mask = bench.attention_inputs(2, 4, prefix, 5, 16, torch.float64, torch.device("cpu"), seed=3)
+    # a masked column must get no weight in every form (the padded forms add their own on top)
+    mask[..., 2] = torch.finfo(mask.dtype).min
+    reference = bench.eager(query, key, value, mask)
+    out = bench.FORM_FUNCTIONS[form](query, key, value, mask)
+    assert out.shape == reference.shape == (2, 4, 5, 16)
+    # the softmax runs in float32 as transformers runs it, so agreement is to float32 precision
+    torch.testing.assert_close(out, reference, rtol=1e-5, atol=1e-6)
+
+
+def test_eager_matches_transformers() -> None:
+    from transformers.models.gemma.modeling_gemma import eager_attention_forward
+
+    query, key, value, mask = bench.attention_inputs(1, 8, 30, 6, 16, torch.float32, torch.device("cpu"), seed=1)
+    module = torch.nn.Module()
+    module.num_key_value_groups, module.training = 8, False
+    expected, _ = eager_attention_forward(module, query, key, value, mask, scaling=16 ** -0.5)
+    torch.testing.assert_close(bench.eager(query, key, value, mask).transpose(1, 2), expected, rtol=0, atol=0)
+
+
+def test_cpu_run_writes_every_form(tmp_path: Path) -> None:
+    assert bench.main(["--device", "cpu", "--out", str(tmp_path), "--head-dim", "16", "--rep", "30",
+                       "--ratios", "0.8"]) == 0
+    data = json.loads((tmp_path / "attention_cpu.json").read_text())
+    assert data["forms"] == list(bench.FORMS)
+    assert len(data["results"]) == 3 * len(bench.SHAPES)
+    for row in data["results"]:
+        assert row["L"] == row["P"] + 50
+        for form in bench.FORMS:
+            assert row[form]["us"] > 0
+            assert row[form]["max_diff"] < 1e-4, (row["method"], form)
