@@ -150,6 +150,15 @@ def measure(prefix: int, args: argparse.Namespace, dtype: torch.dtype, device: t
     return row
 
 
+def results_table(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """``columns`` / ``rows`` of the results, as ``benchmarks/report.py`` renders a results file: one row per
+    prefix length, per form its median us and max |diff| to eager."""
+    columns = ["shape", "method", "B", "keys L"] + [f"{form} {unit}" for form in FORMS for unit in ("us", "diff")]
+    rows = [[r["shape"], r["method"], r["batch"], r["L"],
+             *(v for form in FORMS for v in (r[form]["us"], float(f"{r[form]['max_diff']:.2g}")))] for r in results]
+    return {"columns": columns, "rows": rows}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True)
@@ -180,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     path.write_text(json.dumps({
         "title": "the action expert's attention over the prefix alone, by form (median us per call; max |diff| "
                  "to eager)", **header, "dtype": str(dtype).removeprefix("torch."), "heads": args.heads,
-        "head_dim": args.head_dim, "suffix": args.suffix, "forms": list(FORMS), "results": results}, indent=1))
+        "head_dim": args.head_dim, "suffix": args.suffix, "forms": list(FORMS), "results": results,
+        **results_table(results)}, indent=1))
     print(f"\nwrote {path}")
     return 0
 

@@ -56,3 +56,17 @@ def test_cpu_run_writes_every_form(tmp_path: Path) -> None:
         for form in bench.FORMS:
             assert row[form]["us"] > 0
             assert row[form]["max_diff"] < 1e-4, (row["method"], form)
+    table = data["columns"], data["rows"]
+    assert len(table[0]) == 4 + 2 * len(bench.FORMS) and len(table[1]) == len(data["results"])
+    for row, result in zip(table[1], data["results"]):
+        assert row[:4] == [result["shape"], result["method"], result["batch"], result["L"]]
+        assert row[4] == result["eager"]["us"]
+
+
+def test_results_render_in_the_report(tmp_path: Path) -> None:
+    """report.py refuses a results file without columns / rows (session 47: the first GPU file had none)."""
+    import report
+
+    bench.main(["--device", "cpu", "--out", str(tmp_path), "--head-dim", "16", "--rep", "5", "--ratios", "0.8"])
+    rendered = report.render_markdown(report.load_results(tmp_path))
+    assert "padded8 us" in rendered and "slots3_text200" in rendered
