@@ -24,6 +24,9 @@
 #   attention  the action expert's attention over each prefix length alone, by form: as lerobot runs it, keys padded
 #           to a multiple of 8 / 64, query heads folded, SDPA (benchmarks/bench_denoise_attention.py:
 #           attention_<card>.json; a diagnostic)
+#   gemms   the action expert's projections alone, by form: nn.Linear as lerobot runs it, operands swapped, inductor's
+#           max-autotune pick, and a copy of the weights' bytes as the floor (benchmarks/bench_expert_gemms.py:
+#           gemms_<card>.json; a diagnostic for the GEMMs every call pays, pruned or not)
 #   e2e_blocks  the whole-call graph with compile_blocks=True (engine graph+blocks), 3 slots, B=1, the four R = 0.8
 #           check methods (appends to e2e_<card>.json; on the card that holds the compile rows, for graph_vs_compile)
 #   transformers  the transformers integration's CUDA-graph test, then the OpenVLA-OFT-shaped Llama-2-7B
@@ -153,6 +156,7 @@ run_step() {
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/time/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
     attention) step attention 60 python benchmarks/bench_denoise_attention.py --out "$out" ;;
+    gemms) step gemms 150 python benchmarks/bench_expert_gemms.py --out "$out" --autotune ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \

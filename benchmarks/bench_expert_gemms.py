@@ -1,0 +1,150 @@
+"""The action expert's projections alone: how far cuBLAS's pick for a 50-row GEMM is from reading the weights once.
+
+A diagnostic for the B = 1 denoise loop (no targets, nothing in issue 15's tables). Session 47's H100 profile of the
+fastest whole-call graph (``benchmarks/results/profile_h100.json``) spends about 9 ms of a 28 ms call on the action
+expert's small GEMMs: 50 action tokens against 1024-wide weights, 7 kernels per layer and step, 180 of each a call.
+At 50 rows a projection is bound by reading its weight matrix (4-16 MB), yet the kernels take 4.9-8.9 us where
+reading the weights takes 1.3-5 us: a cost every call pays, pruned or not, so what it gives back raises the
+speedup of pruning too. This times each projection of pi0.5's expert (Gemma 300M: width 1024, 8 query heads and
+1 key/value head of 256, MLP 4096; lerobot's q / k / v, o, gate / up, down and the stacks of ``merge_projections``)
+in these forms, replayed from a CUDA graph like the whole-call graph replays them:
+
+- ``linear``: ``F.linear(x, weight)``, as lerobot's ``nn.Linear`` runs it (cuBLAS's heuristic pick);
+- ``swapped``: ``(weight @ x^T)^T`` as one ``torch.mm`` with the operands swapped (the same dot products; cuBLAS
+  then sees a tall-skinny problem and may pick another kernel), plus the copy back to row-major;
+- ``autotuned`` (``--autotune``, GPU only): ``F.linear`` compiled by inductor in ``"max-autotune-no-cudagraphs"``,
+  which times its Triton GEMM templates against cuBLAS and keeps the fastest;
+- ``floor``: a device copy of the weight's bytes (what any kernel that reads the weights once must at least pay).
+
+For each form it gives the median time and the largest difference to ``linear`` (summation order only).
+
+    python benchmarks/bench_expert_gemms.py --out OUT [--autotune]     # GPU, bf16
+    python benchmarks/bench_expert_gemms.py --device cpu --out /tmp/x  # CPU smoke (float32, timed eagerly)
+
+Writes ``<out>/gemms_<card>.json`` (CPU: ``gemms_cpu.json``), rendered by ``benchmarks/report.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_denoise_attention import median_us
+from bench_policy import _slug
+
+# (name, in_features, out_features) of pi0.5's action expert; the *_merged rows are merge_projections' stacks
+PROJECTIONS = (
+    ("q", 1024, 2048), ("k", 1024, 256), ("v", 1024, 256), ("qkv_merged", 1024, 2560), ("o", 2048, 1024),
+    ("gate", 1024, 4096), ("up", 1024, 4096), ("gate_up_merged", 1024, 8192), ("down", 4096, 1024),
+)
+FORMS = ("linear", "swapped", "autotuned", "floor")
+
+
+def linear(x: Tensor, weight: Tensor) -> Tensor:
+    """``x: [M, K]``, ``weight: [N, K]`` -> ``[M, N]``, as ``nn.Linear`` without a bias (lerobot's expert has none)."""
+    return F.linear(x, weight)
+
+
+def swapped(x: Tensor, weight: Tensor) -> Tensor:
+    """The same product as :func:`linear` computed as ``weight @ x^T`` and copied back to ``[M, N]`` row-major."""
+    return torch.mm(weight, x.t()).t().contiguous()
+
+
+def projection_inputs(rows: int, in_features: int, out_features: int, dtype: torch.dtype, device: torch.device,
+                      seed: int = 0) -> tuple[Tensor, Tensor]:
+    """``x: [rows, in_features]`` and ``weight: [out_features, in_features]`` at the scale of a trained layer."""
+    generator = torch.Generator().manual_seed(seed)
+    x = torch.randn(rows, in_features, generator=generator)
+    weight = torch.randn(out_features, in_features, generator=generator) / in_features ** 0.5
+    return x.to(device, dtype), weight.to(device, dtype)
+
+
+def weight_floor(weight: Tensor) -> Callable[[], Tensor]:
+    """A copy of as many bytes as ``weight`` holds: the time to read the weights once (and write them, so an upper
+    estimate of a pure read; on the GPU both run at the copy engine's bandwidth)."""
+    target = torch.empty_like(weight)
+    return lambda: target.copy_(weight)
+
+
+def measure(rows: int, in_features: int, out_features: int, args: argparse.Namespace, dtype: torch.dtype,
+            device: torch.device) -> dict[str, Any]:
+    """Every form over one projection shape: ``{form: {"us", "max_diff"}}`` (``floor``: no output to compare)."""
+    x, weight = projection_inputs(rows, in_features, out_features, dtype, device)
+    reference = linear(x, weight)
+    row: dict[str, Any] = {"M": rows, "K": in_features, "N": out_features,
+                           "weight_mb": round(weight.numel() * weight.element_size() / 2**20, 2)}
+    functions: dict[str, Callable[[Tensor, Tensor], Tensor]] = {"linear": linear, "swapped": swapped}
+    if args.autotune and device.type == "cuda":
+        functions["autotuned"] = torch.compile(linear, mode="max-autotune-no-cudagraphs", dynamic=False)
+    for form in FORMS:
+        if form == "floor":
+            row[form] = {"us": round(median_us(weight_floor(weight), device, args.rep), 2), "max_diff": None}
+            continue
+        fn = functions.get(form)
+        if fn is None:
+            row[form] = {"us": None, "max_diff": None}
+            continue
+        out = fn(x, weight)
+        row[form] = {"us": round(median_us(lambda fn=fn: fn(x, weight), device, args.rep), 2),
+                     "max_diff": float((out.float() - reference.float()).abs().max())}
+    return row
+
+
+def results_table(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """``columns`` / ``rows`` of the results, as ``benchmarks/report.py`` renders a results file."""
+    columns = ["projection", "M", "K", "N", "weight MB"] + [f"{form} us" for form in FORMS] + [
+        f"{form} diff" for form in FORMS if form != "floor"]
+    rows = [[r["projection"], r["M"], r["K"], r["N"], r["weight_mb"],
+             *(r[form]["us"] for form in FORMS),
+             *(None if r[form]["max_diff"] is None else float(f"{r[form]['max_diff']:.2g}")
+               for form in FORMS if form != "floor")] for r in results]
+    return {"columns": columns, "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--batches", default="1,8", help="batch sizes; rows = batch x --suffix")
+    parser.add_argument("--suffix", type=int, default=50, help="action tokens per sample (pi0.5's chunk)")
+    parser.add_argument("--scale", type=int, default=1, help="divide every width by this (CPU smoke tests)")
+    parser.add_argument("--autotune", action="store_true",
+                        help="also time inductor's max-autotune pick (GPU; compiles and tunes each shape)")
+    parser.add_argument("--rep", type=int, default=200, help="milliseconds of replays per form (GPU)")
+    args = parser.parse_args(argv)
+    device = torch.device(args.device)
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    from geoscaffold_kernels.provenance import provenance
+
+    header = provenance(device, command=["python", "benchmarks/bench_expert_gemms.py",
+                                         *(argv if argv is not None else sys.argv[1:])])
+    results = []
+    for batch in (int(b) for b in args.batches.split(",")):
+        for name, in_features, out_features in PROJECTIONS:
+            row = measure(batch * args.suffix, in_features // args.scale, out_features // args.scale, args, dtype,
+                          device)
+            results.append({"projection": name, "batch": batch, **row})
+            print(f"B={batch} {name:15s} M={row['M']:4d} K={row['K']:5d} N={row['N']:5d} "
+                  + " ".join(f"{form}={row[form]['us']}us" for form in FORMS), flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"gemms_{_slug(header['card']) if device.type == 'cuda' else 'cpu'}.json"
+    path.write_text(json.dumps({
+        "title": "the action expert's projections alone, by form (median us per call; max |diff| to linear)",
+        **header, "dtype": str(dtype).removeprefix("torch."), "forms": list(FORMS), "results": results,
+        **results_table(results)}, indent=1))
+    print(f"\nwrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,50 @@
+"""benchmarks/bench_expert_gemms.py on a CPU: the swapped form computes nn.Linear's product, the file is written."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_expert_gemms as bench
+
+
+@pytest.mark.parametrize("rows, in_features, out_features", [(50, 64, 80), (400, 128, 32), (1, 16, 16)])
+def test_swapped_equals_nn_linear(rows: int, in_features: int, out_features: int) -> None:
+    x, weight = bench.projection_inputs(rows, in_features, out_features, torch.float32, torch.device("cpu"))
+    layer = torch.nn.Linear(in_features, out_features, bias=False)
+    with torch.no_grad():
+        layer.weight.copy_(weight)
+        expected = layer(x)
+    torch.testing.assert_close(bench.linear(x, weight), expected, rtol=0, atol=0)
+    got = bench.swapped(x, weight)
+    assert got.shape == expected.shape and got.is_contiguous()
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_projections_are_pi05_experts() -> None:
+    shapes = {name: (k, n) for name, k, n in bench.PROJECTIONS}
+    # a stack is its members' output features side by side (merge_projections)
+    assert shapes["qkv_merged"] == (1024, sum(shapes[p][1] for p in ("q", "k", "v")))
+    assert shapes["gate_up_merged"] == (1024, shapes["gate"][1] + shapes["up"][1])
+    assert shapes["o"] == (shapes["q"][1], 1024) and shapes["down"] == (shapes["up"][1], 1024)
+
+
+def test_cpu_run_writes_and_renders(tmp_path: Path) -> None:
+    import report
+
+    assert bench.main(["--device", "cpu", "--out", str(tmp_path), "--scale", "16", "--rep", "30",
+                       "--batches", "1,2"]) == 0
+    data = json.loads((tmp_path / "gemms_cpu.json").read_text())
+    assert [r["projection"] for r in data["results"]] == [p[0] for p in bench.PROJECTIONS] * 2
+    for r in data["results"]:
+        assert r["M"] == 50 * r["batch"] and r["linear"]["max_diff"] == 0.0
+        assert r["swapped"]["us"] > 0 and r["swapped"]["max_diff"] < 1e-4 and r["floor"]["us"] > 0
+        assert r["autotuned"]["us"] is None  # GPU only
+    assert len(data["rows"]) == len(data["results"]) and all(len(row) == len(data["columns"]) for row in data["rows"])
+    rendered = report.render_markdown(report.load_results(tmp_path))
+    assert "gate_up_merged" in rendered and "swapped us" in rendered
