@@ -14,6 +14,8 @@ in these forms, replayed from a CUDA graph like the whole-call graph replays the
   then sees a tall-skinny problem and may pick another kernel), plus the copy back to row-major;
 - ``autotuned`` (``--autotune``, GPU only): ``F.linear`` compiled by inductor in ``"max-autotune-no-cudagraphs"``,
   which times its Triton GEMM templates against cuBLAS and keeps the fastest;
+- ``splitk``: the split-K Triton prototype of ``benchmarks/splitk_gemm.py``, the fastest of its ``CONFIGS``
+  (``splitk_config`` says which; on a CPU only under ``TRITON_INTERPRET=1``);
 - ``floor``: a device copy of the weight's bytes (what any kernel that reads the weights once must at least pay).
 
 For each form it gives the median time and the largest difference to ``linear`` (summation order only).
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -40,13 +43,14 @@ from torch import Tensor
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_denoise_attention import median_us
 from bench_policy import _slug
+from splitk_gemm import CONFIGS, splitk_linear
 
 # (name, in_features, out_features) of pi0.5's action expert; the *_merged rows are merge_projections' stacks
 PROJECTIONS = (
     ("q", 1024, 2048), ("k", 1024, 256), ("v", 1024, 256), ("qkv_merged", 1024, 2560), ("o", 2048, 1024),
     ("gate", 1024, 4096), ("up", 1024, 4096), ("gate_up_merged", 1024, 8192), ("down", 4096, 1024),
 )
-FORMS = ("linear", "swapped", "autotuned", "floor")
+FORMS = ("linear", "swapped", "autotuned", "splitk", "floor")
 
 
 def linear(x: Tensor, weight: Tensor) -> Tensor:
@@ -84,10 +88,16 @@ def measure(rows: int, in_features: int, out_features: int, args: argparse.Names
                            "weight_mb": round(weight.numel() * weight.element_size() / 2**20, 2)}
     functions: dict[str, Callable[[Tensor, Tensor], Tensor]] = {"linear": linear, "swapped": swapped}
     if args.autotune and device.type == "cuda":
+        # one dynamo entry per shape of the one code object: 18 shapes pass dynamo's default limit of 8, past which
+        # the compiled call would silently run eagerly and time cuBLAS again
+        torch._dynamo.config.recompile_limit = max(64, torch._dynamo.config.recompile_limit)
         functions["autotuned"] = torch.compile(linear, mode="max-autotune-no-cudagraphs", dynamic=False)
     for form in FORMS:
         if form == "floor":
             row[form] = {"us": round(median_us(weight_floor(weight), device, args.rep), 2), "max_diff": None}
+            continue
+        if form == "splitk":
+            row[form], row["splitk_config"] = splitk_best(x, weight, reference, args, device)
             continue
         fn = functions.get(form)
         if fn is None:
@@ -99,12 +109,30 @@ def measure(rows: int, in_features: int, out_features: int, args: argparse.Names
     return row
 
 
+def splitk_best(x: Tensor, weight: Tensor, reference: Tensor, args: argparse.Namespace,
+                device: torch.device) -> tuple[dict[str, Any], list[int] | None]:
+    """The fastest of ``--splitk-configs`` (default ``splitk_gemm.CONFIGS``) on this shape, and its ``[block_n, split]``; no time where Triton
+    cannot run (a CPU without ``TRITON_INTERPRET=1``)."""
+    if device.type != "cuda" and os.environ.get("TRITON_INTERPRET") != "1":
+        return {"us": None, "max_diff": None}, None
+    best: tuple[float, list[int], float] | None = None
+    for block_n, split in args.splitk_configs:
+        out = splitk_linear(x, weight, block_n, split)
+        us = median_us(lambda block_n=block_n, split=split: splitk_linear(x, weight, block_n, split), device,
+                       args.rep)
+        diff = float((out.float() - reference.float()).abs().max())
+        if best is None or us < best[0]:
+            best = (us, [block_n, split], diff)
+    return {"us": round(best[0], 2), "max_diff": best[2]}, best[1]
+
+
 def results_table(results: list[dict[str, Any]]) -> dict[str, Any]:
     """``columns`` / ``rows`` of the results, as ``benchmarks/report.py`` renders a results file."""
     columns = ["projection", "M", "K", "N", "weight MB"] + [f"{form} us" for form in FORMS] + [
-        f"{form} diff" for form in FORMS if form != "floor"]
+        "splitk block_n x split"] + [f"{form} diff" for form in FORMS if form != "floor"]
     rows = [[r["projection"], r["M"], r["K"], r["N"], r["weight_mb"],
              *(r[form]["us"] for form in FORMS),
+             "-" if r.get("splitk_config") is None else "x".join(map(str, r["splitk_config"])),
              *(None if r[form]["max_diff"] is None else float(f"{r[form]['max_diff']:.2g}")
                for form in FORMS if form != "floor")] for r in results]
     return {"columns": columns, "rows": rows}
@@ -120,13 +148,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--autotune", action="store_true",
                         help="also time inductor's max-autotune pick (GPU; compiles and tunes each shape)")
     parser.add_argument("--rep", type=int, default=200, help="milliseconds of replays per form (GPU)")
+    parser.add_argument("--splitk-configs", default=",".join(f"{n}x{s}" for n, s in CONFIGS),
+                        help="BLOCK_NxSPLIT pairs of the split-K prototype to try per shape")
     args = parser.parse_args(argv)
+    args.splitk_configs = [tuple(int(v) for v in pair.split("x")) for pair in args.splitk_configs.split(",")]
     device = torch.device(args.device)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     from geoscaffold_kernels.provenance import provenance
 
     header = provenance(device, command=["python", "benchmarks/bench_expert_gemms.py",
                                          *(argv if argv is not None else sys.argv[1:])])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"gemms_{_slug(header['card']) if device.type == 'cuda' else 'cpu'}.json"
     results = []
     for batch in (int(b) for b in args.batches.split(",")):
         for name, in_features, out_features in PROJECTIONS:
@@ -135,13 +169,11 @@ def main(argv: list[str] | None = None) -> int:
             results.append({"projection": name, "batch": batch, **row})
             print(f"B={batch} {name:15s} M={row['M']:4d} K={row['K']:5d} N={row['N']:5d} "
                   + " ".join(f"{form}={row[form]['us']}us" for form in FORMS), flush=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"gemms_{_slug(header['card']) if device.type == 'cuda' else 'cpu'}.json"
-    path.write_text(json.dumps({
-        "title": "the action expert's projections alone, by form (median us per call; max |diff| to linear)",
-        **header, "dtype": str(dtype).removeprefix("torch."), "forms": list(FORMS), "results": results,
-        **results_table(results)}, indent=1))
+            # after every shape, so a step cut short by its time limit still leaves what it measured
+            path.write_text(json.dumps({
+                "title": "the action expert's projections alone, by form (median us per call; max |diff| to "
+                         "linear)", **header, "dtype": str(dtype).removeprefix("torch."), "forms": list(FORMS),
+                "results": results, **results_table(results)}, indent=1))
     print(f"\nwrote {path}")
     return 0
 

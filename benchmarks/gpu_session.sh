@@ -156,7 +156,7 @@ run_step() {
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/time/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
     attention) step attention 60 python benchmarks/bench_denoise_attention.py --out "$out" ;;
-    gemms) step gemms 150 python benchmarks/bench_expert_gemms.py --out "$out" --autotune ;;
+    gemms) step gemms 240 python benchmarks/bench_expert_gemms.py --out "$out" --autotune --rep 100 ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \

@@ -38,13 +38,35 @@ def test_cpu_run_writes_and_renders(tmp_path: Path) -> None:
     import report
 
     assert bench.main(["--device", "cpu", "--out", str(tmp_path), "--scale", "16", "--rep", "30",
-                       "--batches", "1,2"]) == 0
+                       "--batches", "1,2", "--splitk-configs", "32x2,64x1"]) == 0
     data = json.loads((tmp_path / "gemms_cpu.json").read_text())
     assert [r["projection"] for r in data["results"]] == [p[0] for p in bench.PROJECTIONS] * 2
     for r in data["results"]:
         assert r["M"] == 50 * r["batch"] and r["linear"]["max_diff"] == 0.0
         assert r["swapped"]["us"] > 0 and r["swapped"]["max_diff"] < 1e-4 and r["floor"]["us"] > 0
         assert r["autotuned"]["us"] is None  # GPU only
+        assert r["splitk"]["us"] > 0 and r["splitk"]["max_diff"] < 1e-4 and r["splitk_config"] in ([32, 2], [64, 1])
     assert len(data["rows"]) == len(data["results"]) and all(len(row) == len(data["columns"]) for row in data["rows"])
     rendered = report.render_markdown(report.load_results(tmp_path))
     assert "gate_up_merged" in rendered and "swapped us" in rendered
+
+
+@pytest.mark.parametrize("rows, in_features, out_features", [(50, 256, 80), (1, 64, 16), (130, 200, 96)])
+@pytest.mark.parametrize("block_n, split", [(32, 1), (64, 2), (32, 8)])
+def test_splitk_prototype_equals_nn_linear(rows: int, in_features: int, out_features: int, block_n: int,
+                                           split: int) -> None:
+    """The Triton prototype (interpreted on a CPU) against nn.Linear, over odd sizes: rows and features not
+    multiples of the tiles, a K (200) that does not split evenly, more slices asked than K has blocks."""
+    from splitk_gemm import splitk_linear
+
+    x, weight = bench.projection_inputs(rows, in_features, out_features, torch.float32, torch.device("cpu"), seed=3)
+    torch.testing.assert_close(splitk_linear(x, weight, block_n, split), x @ weight.t(), rtol=1e-4, atol=1e-4)
+
+
+def test_splitk_prototype_names_bad_operands() -> None:
+    from splitk_gemm import splitk_linear
+
+    with pytest.raises(ValueError, match="weight"):
+        splitk_linear(torch.zeros(4, 8), torch.zeros(3, 9))
+    with pytest.raises(ValueError, match="contiguous"):
+        splitk_linear(torch.zeros(8, 4).t(), torch.zeros(3, 8))
