@@ -12,6 +12,8 @@ in these forms, replayed from a CUDA graph like the whole-call graph replays the
 - ``linear``: ``F.linear(x, weight)``, as lerobot's ``nn.Linear`` runs it (cuBLAS's heuristic pick);
 - ``swapped``: ``(weight @ x^T)^T`` as one ``torch.mm`` with the operands swapped (the same dot products; cuBLAS
   then sees a tall-skinny problem and may pick another kernel), plus the copy back to row-major;
+- ``transposed``: ``x @ weight_t`` against a ``[K, N]`` copy of the weight made once (cuBLAS's "NN" problem
+  instead of "TN": other kernels; a layout a model could hold its weights in);
 - ``autotuned`` (``--autotune``, GPU only): ``F.linear`` compiled by inductor in ``"max-autotune-no-cudagraphs"``,
   which times its Triton GEMM templates against cuBLAS and keeps the fastest;
 - ``splitk``: the split-K Triton prototype of ``benchmarks/splitk_gemm.py``, the fastest of its ``CONFIGS``
@@ -50,7 +52,7 @@ PROJECTIONS = (
     ("q", 1024, 2048), ("k", 1024, 256), ("v", 1024, 256), ("qkv_merged", 1024, 2560), ("o", 2048, 1024),
     ("gate", 1024, 4096), ("up", 1024, 4096), ("gate_up_merged", 1024, 8192), ("down", 4096, 1024),
 )
-FORMS = ("linear", "swapped", "autotuned", "splitk", "floor")
+FORMS = ("linear", "swapped", "transposed", "autotuned", "splitk", "floor")
 
 
 def linear(x: Tensor, weight: Tensor) -> Tensor:
@@ -86,7 +88,9 @@ def measure(rows: int, in_features: int, out_features: int, args: argparse.Names
     reference = linear(x, weight)
     row: dict[str, Any] = {"M": rows, "K": in_features, "N": out_features,
                            "weight_mb": round(weight.numel() * weight.element_size() / 2**20, 2)}
-    functions: dict[str, Callable[[Tensor, Tensor], Tensor]] = {"linear": linear, "swapped": swapped}
+    weight_t = weight.t().contiguous()
+    functions: dict[str, Callable[[Tensor, Tensor], Tensor]] = {
+        "linear": linear, "swapped": swapped, "transposed": lambda x, _: torch.mm(x, weight_t)}
     if args.autotune and device.type == "cuda":
         # one dynamo entry per shape of the one code object: 18 shapes pass dynamo's default limit of 8, past which
         # the compiled call would silently run eagerly and time cuBLAS again

@@ -43,7 +43,9 @@ def test_cpu_run_writes_and_renders(tmp_path: Path) -> None:
     assert [r["projection"] for r in data["results"]] == [p[0] for p in bench.PROJECTIONS] * 2
     for r in data["results"]:
         assert r["M"] == 50 * r["batch"] and r["linear"]["max_diff"] == 0.0
-        assert r["swapped"]["us"] > 0 and r["swapped"]["max_diff"] < 1e-4 and r["floor"]["us"] > 0
+        for form in ("swapped", "transposed"):
+            assert r[form]["us"] > 0 and r[form]["max_diff"] < 1e-4, form
+        assert r["floor"]["us"] > 0
         assert r["autotuned"]["us"] is None  # GPU only
         assert r["splitk"]["us"] > 0 and r["splitk"]["max_diff"] < 1e-4 and r["splitk_config"] in ([32, 2], [64, 1])
     assert len(data["rows"]) == len(data["results"]) and all(len(row) == len(data["columns"]) for row in data["rows"])
