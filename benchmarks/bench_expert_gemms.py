@@ -4,8 +4,8 @@ A diagnostic for the B = 1 denoise loop (no targets, nothing in issue 15's table
 fastest whole-call graph (``benchmarks/results/profile_h100.json``) spends about 9 ms of a 28 ms call on the action
 expert's small GEMMs: 50 action tokens against 1024-wide weights, 7 kernels per layer and step, 180 of each a call.
 At 50 rows a projection is bound by reading its weight matrix (4-16 MB), yet the kernels take 4.9-8.9 us where
-reading the weights takes 1.3-5 us: a cost every call pays, pruned or not, so what it gives back raises the
-speedup of pruning too. This times each projection of pi0.5's expert (Gemma 300M: width 1024, 8 query heads and
+reading the weights at the H100's nominal 3.35 TB/s would take 1.3-5 us: a cost every call pays, pruned or not, so
+what it gives back raises the speedup of pruning too. This times each projection of pi0.5's expert (Gemma 300M: width 1024, 8 query heads and
 1 key/value head of 256, MLP 4096; lerobot's q / k / v, o, gate / up, down and the stacks of ``merge_projections``)
 in these forms, replayed from a CUDA graph like the whole-call graph replays them:
 
