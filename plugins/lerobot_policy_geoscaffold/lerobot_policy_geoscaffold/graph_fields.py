@@ -17,9 +17,9 @@ class GraphFields:
     slot the call encodes instead of one per slot (``encode_images_together``): the same features to float rounding
     (another GEMM shape may pick another kernel), a 1.18x faster B = 1 call on an H200 (README).
     ``cuda_graph_merge_projections`` records the action expert's q / k / v and gate / up projections as one GEMM
-    each (``merge_projections``; equal to rounding, fewer kernels in the denoise loop). It is an alternative to
-    lerobot's ``compile_model``, not an addition: the graph would shadow the compiled call, so giving both is an
-    error.
+    each (``merge_projections``; equal to rounding, 540 fewer kernels in a 10-step call: 1.7 ms off a B = 1 call on
+    an H100, README). It is an alternative to lerobot's ``compile_model``, not an addition: the graph would shadow
+    the compiled call, so giving both is an error.
     """
 
     cuda_graph: bool = False
