@@ -16,6 +16,10 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
   in the graph, as every graph row before session 45 did;
 - ``+merged`` (``graph+blocks+images+time+merged``): with ``merge_projections=True`` too (the action expert's
   q / k / v and gate / up as one GEMM each; ``integrations/lerobot/merged_projections.py``);
+- ``+autotune`` (``graph+blocks+images+time+merged+autotune``): the blocks compiled in
+  ``"max-autotune-no-cudagraphs"`` (``compile_blocks="max-autotune-no-cudagraphs"``: inductor times its Triton
+  GEMM templates against cuBLAS for every GEMM inside a compiled block and records the fastest; ``capture_s``
+  includes that tuning);
 - ``compile:<mode>``: lerobot's ``compile_model=True`` with ``compile_mode=<mode>`` (``--compile-modes``),
   its first call's time in ``compile_s`` (cold: inductor's caches are off for this engine); total only (stages
   inside one compiled graph are not separable).
@@ -86,7 +90,7 @@ PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "com
 # with precompute_time_conditioning=True (capture_sample_actions' default since session 45; the engines without it
 # pass False, so that their rows mean what they meant when recorded)
 GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time", "graph+blocks+images+time",
-                 "graph+blocks+images+time+merged")
+                 "graph+blocks+images+time+merged", "graph+blocks+images+time+merged+autotune")
 # how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
 # engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
 PREFIX_CACHE = {"eager": "lerobot's copy", **dict.fromkeys(GRAPH_ENGINES, "in place"), "compile": "lerobot's copy"}
@@ -103,9 +107,10 @@ def _parse_method(name: str) -> tuple[str, float | None, bool]:
     return method, float(ratio), extra == "drop_padding"
 
 
-def graph_options(engine: str) -> dict[str, bool]:
+def graph_options(engine: str) -> dict[str, bool | str]:
     """``capture_sample_actions`` keyword arguments of one of :data:`GRAPH_ENGINES`."""
-    return {"compile_blocks": "+blocks" in engine, "encode_images_together": "+images" in engine,
+    blocks: bool | str = "max-autotune-no-cudagraphs" if "+autotune" in engine else "+blocks" in engine
+    return {"compile_blocks": blocks, "encode_images_together": "+images" in engine,
             "precompute_time_conditioning": "+time" in engine, "merge_projections": "+merged" in engine}
 
 
@@ -477,7 +482,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: graph, graph+blocks, graph+blocks+images, graph+time, graph+blocks+images+time, graph+blocks+images+time+merged)")
+    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: graph, graph+blocks, graph+blocks+images, graph+time, graph+blocks+images+time, graph+blocks+images+time+merged, graph+blocks+images+time+merged+autotune)")
     parser.add_argument("--compile-modes", default="reduce-overhead", help="comma list of lerobot compile_mode")
     parser.add_argument("--shapes", default=",".join(SHAPES))
     parser.add_argument("--batches", default="1,8")

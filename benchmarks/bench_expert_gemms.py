@@ -20,6 +20,10 @@ in these forms, replayed from a CUDA graph like the whole-call graph replays the
   (``splitk_config`` says which; on a CPU only under ``TRITON_INTERPRET=1``);
 - ``floor``: a device copy of the weight's bytes (what any kernel that reads the weights once must at least pay).
 
+Every form runs over ``--copies`` different weight matrices of the shape in turn (default 18, the expert's depth)
+and its time is per matrix: one matrix replayed alone would be read from L2, not from device memory as in the
+call. Files from before session 48 timed one matrix (``copies`` absent there).
+
 For each form it gives the median time and the largest difference to ``linear`` (summation order only).
 
     python benchmarks/bench_expert_gemms.py --out OUT [--autotune]     # GPU, bf16
@@ -74,23 +78,45 @@ def projection_inputs(rows: int, in_features: int, out_features: int, dtype: tor
     return x.to(device, dtype), weight.to(device, dtype)
 
 
-def weight_floor(weight: Tensor) -> Callable[[], Tensor]:
-    """A copy of as many bytes as ``weight`` holds: the time to read the weights once (and write them, so an upper
+def weight_floor(weights: list[Tensor]) -> Callable[[], None]:
+    """A copy of as many bytes as ``weights`` hold: the time to read the weights once (and write them, so an upper
     estimate of a pure read; on the GPU both run at the copy engine's bandwidth)."""
-    target = torch.empty_like(weight)
-    return lambda: target.copy_(weight)
+    target = torch.empty_like(weights[0])
+
+    def copy_all() -> None:
+        for weight in weights:
+            target.copy_(weight)
+
+    return copy_all
+
+
+def per_weight_us(fn: Callable[[Tensor, Tensor], Tensor], x: Tensor, weights: list[Tensor], device: torch.device,
+                  rep: int) -> float:
+    """Median microseconds of ``fn(x, weight)`` per weight, timed as one call over every weight in turn (each a
+    different matrix, like the expert's layers, so the weights come from device memory and not from L2)."""
+    def every_weight() -> None:
+        for weight in weights:
+            fn(x, weight)
+
+    return median_us(every_weight, device, rep) / len(weights)
 
 
 def measure(rows: int, in_features: int, out_features: int, args: argparse.Namespace, dtype: torch.dtype,
             device: torch.device) -> dict[str, Any]:
-    """Every form over one projection shape: ``{form: {"us", "max_diff"}}`` (``floor``: no output to compare)."""
+    """Every form over one projection shape: ``{form: {"us", "max_diff"}}`` (``floor``: no output to compare).
+
+    Each form is timed over ``args.copies`` weight matrices of the shape (different values), one after the
+    other: a single matrix replayed again and again would stay in L2 (50 MB on an H100), where the whole call
+    reads 18 layers' worth of them (about 600 MB a denoise step) from device memory."""
     x, weight = projection_inputs(rows, in_features, out_features, dtype, device)
+    weights = [weight] + [projection_inputs(rows, in_features, out_features, dtype, device, seed=seed)[1]
+                          for seed in range(1, args.copies)]
     reference = linear(x, weight)
     row: dict[str, Any] = {"M": rows, "K": in_features, "N": out_features,
                            "weight_mb": round(weight.numel() * weight.element_size() / 2**20, 2)}
-    weight_t = weight.t().contiguous()
+    transposed = {id(w): w.t().contiguous() for w in weights}
     functions: dict[str, Callable[[Tensor, Tensor], Tensor]] = {
-        "linear": linear, "swapped": swapped, "transposed": lambda x, _: torch.mm(x, weight_t)}
+        "linear": linear, "swapped": swapped, "transposed": lambda x, w: torch.mm(x, transposed[id(w)])}
     if args.autotune and device.type == "cuda":
         # one dynamo entry per shape of the one code object: 18 shapes pass dynamo's default limit of 8, past which
         # the compiled call would silently run eagerly and time cuBLAS again
@@ -98,32 +124,36 @@ def measure(rows: int, in_features: int, out_features: int, args: argparse.Names
         functions["autotuned"] = torch.compile(linear, mode="max-autotune-no-cudagraphs", dynamic=False)
     for form in FORMS:
         if form == "floor":
-            row[form] = {"us": round(median_us(weight_floor(weight), device, args.rep), 2), "max_diff": None}
+            row[form] = {"us": round(median_us(weight_floor(weights), device, args.rep) / len(weights), 2),
+                         "max_diff": None}
             continue
         if form == "splitk":
-            row[form], row["splitk_config"] = splitk_best(x, weight, reference, args, device)
+            row[form], row["splitk_config"] = splitk_best(x, weights, reference, args, device)
             continue
         fn = functions.get(form)
         if fn is None:
             row[form] = {"us": None, "max_diff": None}
             continue
         out = fn(x, weight)
-        row[form] = {"us": round(median_us(lambda fn=fn: fn(x, weight), device, args.rep), 2),
+        row[form] = {"us": round(per_weight_us(fn, x, weights, device, args.rep), 2),
                      "max_diff": float((out.float() - reference.float()).abs().max())}
     return row
 
 
-def splitk_best(x: Tensor, weight: Tensor, reference: Tensor, args: argparse.Namespace,
+def splitk_best(x: Tensor, weights: list[Tensor], reference: Tensor, args: argparse.Namespace,
                 device: torch.device) -> tuple[dict[str, Any], list[int] | None]:
-    """The fastest of ``--splitk-configs`` (default ``splitk_gemm.CONFIGS``) on this shape, and its ``[block_n, split]``; no time where Triton
-    cannot run (a CPU without ``TRITON_INTERPRET=1``)."""
+    """The fastest of ``--splitk-configs`` (default ``splitk_gemm.CONFIGS``) on this shape, and its
+    ``[block_n, split]``; ``reference`` is ``linear(x, weights[0])``. No time where Triton cannot run (a CPU
+    without ``TRITON_INTERPRET=1``)."""
     if device.type != "cuda" and os.environ.get("TRITON_INTERPRET") != "1":
         return {"us": None, "max_diff": None}, None
     best: tuple[float, list[int], float] | None = None
     for block_n, split in args.splitk_configs:
-        out = splitk_linear(x, weight, block_n, split)
-        us = median_us(lambda block_n=block_n, split=split: splitk_linear(x, weight, block_n, split), device,
-                       args.rep)
+        def form(x: Tensor, weight: Tensor, block_n: int = block_n, split: int = split) -> Tensor:
+            return splitk_linear(x, weight, block_n, split)
+
+        out = form(x, weights[0])
+        us = per_weight_us(form, x, weights, device, args.rep)
         diff = float((out.float() - reference.float()).abs().max())
         if best is None or us < best[0]:
             best = (us, [block_n, split], diff)
@@ -152,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--autotune", action="store_true",
                         help="also time inductor's max-autotune pick (GPU; compiles and tunes each shape)")
     parser.add_argument("--rep", type=int, default=200, help="milliseconds of replays per form (GPU)")
+    parser.add_argument("--copies", type=int, default=18,
+                        help="weight matrices per shape timed in turn (the expert's 18 layers: weights from device "
+                             "memory, not L2)")
     parser.add_argument("--splitk-configs", default=",".join(f"{n}x{s}" for n, s in CONFIGS),
                         help="BLOCK_NxSPLIT pairs of the split-K prototype to try per shape")
     args = parser.parse_args(argv)
@@ -176,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
             # after every shape, so a step cut short by its time limit still leaves what it measured
             path.write_text(json.dumps({
                 "title": "the action expert's projections alone, by form (median us per call; max |diff| to "
-                         "linear)", **header, "dtype": str(dtype).removeprefix("torch."), "forms": list(FORMS),
+                         "linear)", **header, "dtype": str(dtype).removeprefix("torch."), "copies": args.copies, "forms": list(FORMS),
                 "results": results, **results_table(results)}, indent=1))
     print(f"\nwrote {path}")
     return 0

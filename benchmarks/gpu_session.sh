@@ -19,6 +19,9 @@
 #   e2e_time  graph+blocks+images against graph+blocks+images+time (the time conditioning read from the capture's
 #           recording) and +time+merged (merge_projections), 3 slots, B = 1, the same three methods, in a fresh file
 #           OUT/time/ (all timed in one process)
+#   e2e_autotune  graph+blocks+images+time+merged against the same with the blocks compiled in
+#           "max-autotune-no-cudagraphs" (+autotune: inductor's Triton GEMM templates timed against cuBLAS per shape),
+#           3 slots, B = 1, the same three methods, in a fresh file OUT/autotune/ (both timed in one process)
 #   profile the captured whole call's kernels by class (GEMM, inductor, copies, ...) per call, unpruned and R = 0.8
 #           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop)
 #   attention  the action expert's attention over each prefix length alone, by form: as lerobot runs it, keys padded
@@ -155,6 +158,10 @@ run_step() {
                   --engines graph+blocks+images,graph+blocks+images+time,graph+blocks+images+time+merged \
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/time/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
+    e2e_autotune) step e2e_autotune 450 python benchmarks/bench_e2e.py --out "$out/autotune" \
+                  --engines graph+blocks+images+time+merged,graph+blocks+images+time+merged+autotune \
+                  --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
+                for file in "$out"/autotune/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
     attention) step attention 60 python benchmarks/bench_denoise_attention.py --out "$out" ;;
     gemms) step gemms 240 python benchmarks/bench_expert_gemms.py --out "$out" --autotune --rep 100 ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;

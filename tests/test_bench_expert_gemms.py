@@ -38,8 +38,9 @@ def test_cpu_run_writes_and_renders(tmp_path: Path) -> None:
     import report
 
     assert bench.main(["--device", "cpu", "--out", str(tmp_path), "--scale", "16", "--rep", "30",
-                       "--batches", "1,2", "--splitk-configs", "32x2,64x1"]) == 0
+                       "--batches", "1,2", "--splitk-configs", "32x2,64x1", "--copies", "2"]) == 0
     data = json.loads((tmp_path / "gemms_cpu.json").read_text())
+    assert data["copies"] == 2
     assert [r["projection"] for r in data["results"]] == [p[0] for p in bench.PROJECTIONS] * 2
     for r in data["results"]:
         assert r["M"] == 50 * r["batch"] and r["linear"]["max_diff"] == 0.0
@@ -72,3 +73,12 @@ def test_splitk_prototype_names_bad_operands() -> None:
         splitk_linear(torch.zeros(4, 8), torch.zeros(3, 9))
     with pytest.raises(ValueError, match="contiguous"):
         splitk_linear(torch.zeros(8, 4).t(), torch.zeros(3, 8))
+
+
+def test_each_form_is_timed_over_every_weight_copy() -> None:
+    """The timed call runs the form once per weight matrix (so the weights are read from memory, not L2)."""
+    x, weight = bench.projection_inputs(4, 8, 8, torch.float32, torch.device("cpu"))
+    weights = [weight, weight.clone(), weight.clone()]
+    seen: list[int] = []
+    bench.per_weight_us(lambda x, w: seen.append(id(w)) or x, x, weights, torch.device("cpu"), 30)
+    assert len(seen) % 3 == 0 and set(seen) == {id(w) for w in weights}

@@ -494,3 +494,14 @@ def test_both_files_name_the_same_graph_engines():
     bench = _bench_e2e()
     assert e2e_table.GRAPH_ENGINES == bench.GRAPH_ENGINES
     assert set(bench.PREFIX_CACHE) == {"eager", "compile", *bench.GRAPH_ENGINES}
+
+
+def test_graph_engine_names_map_to_capture_options():
+    """Each flag in an engine's name turns on its capture_sample_actions option, and only that one."""
+    options = _bench_e2e().graph_options
+    assert options("graph") == {"compile_blocks": False, "encode_images_together": False,
+                                "precompute_time_conditioning": False, "merge_projections": False}
+    assert options("graph+blocks+images+time+merged") == {
+        "compile_blocks": True, "encode_images_together": True, "precompute_time_conditioning": True,
+        "merge_projections": True}
+    assert options("graph+blocks+images+time+merged+autotune")["compile_blocks"] == "max-autotune-no-cudagraphs"

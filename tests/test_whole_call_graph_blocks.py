@@ -217,17 +217,26 @@ def test_inductor_blocks_equal_eager_on_cpu():
 def test_compile_blocks_arguments_are_checked():
     policy = tiny_policy("pi05")
     with pytest.raises(TypeError, match="compile_blocks"):
-        capture_sample_actions(policy, compile_blocks="yes")
+        capture_sample_actions(policy, compile_blocks=1.0)
+    with pytest.raises(ValueError, match="compile_blocks must be one of the modes"):
+        capture_sample_actions(policy, compile_blocks="reduce-overhead")
     with pytest.raises(ValueError, match="another model"):
         capture_sample_actions(policy, compile_blocks=CompiledBlocks(tiny_policy("pi0"), backend="eager"))
     assert "sample_actions" not in policy.model.__dict__  # a refused capture leaves the model alone
     for mode in ("reduce-overhead", "max-autotune"):
-        with pytest.raises(ValueError, match="mode must not make CUDA graphs"):
+        with pytest.raises(ValueError, match="not one that makes CUDA graphs"):
             CompiledBlocks(policy, mode=mode)
     with pytest.raises(TypeError, match="policy must be"):
         CompiledBlocks(torch.nn.Linear(2, 2))
     blocks = CompiledBlocks(policy, backend="eager")
     assert blocks.belongs_to(policy.model) and "GemmaMLP" in repr(blocks)
+    # a mode string is CompiledBlocks(model, mode=...); True is the default mode
+    for option, mode in ((True, "default"), ("max-autotune-no-cudagraphs", "max-autotune-no-cudagraphs")):
+        graphs = capture_sample_actions(policy, compile_blocks=option)
+        try:
+            assert graphs.blocks.mode == mode and graphs.blocks.belongs_to(policy.model)
+        finally:
+            graphs.disable()
 
 
 def test_merged_projections_compile_into_the_blocks_once():

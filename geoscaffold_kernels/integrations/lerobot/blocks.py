@@ -53,6 +53,9 @@ FUNCTION_SEAMS = (
     ("transformers.models.gemma.modeling_gemma", "apply_rotary_pos_emb"),
     ("lerobot.policies.pi_gemma", "_gated_residual"),
 )
+# torch.compile modes a block may compile in: the whole-call graph around the blocks is the CUDA graph, so not the
+# modes that make their own ("reduce-overhead", "max-autotune")
+BLOCK_MODES = ("default", "max-autotune-no-cudagraphs")
 RECOMPILE_LIMIT = 256  # dynamo entries per code object while blocks compile (see the module docstring)
 
 
@@ -78,9 +81,9 @@ class CompiledBlocks:
 
     def __init__(self, policy: Any, *, mode: str | None = "default",
                  backend: str | Callable[..., Any] = "inductor", functions: bool = True) -> None:
-        if mode in ("reduce-overhead", "max-autotune"):
-            raise ValueError(f"mode must not make CUDA graphs inside the whole-call graph, got {mode!r} "
-                             "(use 'default' or 'max-autotune-no-cudagraphs')")
+        if mode is not None and mode not in BLOCK_MODES:
+            raise ValueError(f"mode must be None or one of {BLOCK_MODES} (not one that makes CUDA graphs inside the "
+                             f"whole-call graph), got {mode!r}")
         model = resolve_model(policy)
         self.blocks = find_blocks(model)
         if not self.blocks:

@@ -63,7 +63,7 @@ import torch
 from torch import Tensor
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from .blocks import CompiledBlocks
+from .blocks import BLOCK_MODES, CompiledBlocks
 from .images_together import images_encoded_together
 from .merged_projections import MergedProjections
 from .padding import DropPlan, plan_for_batch
@@ -219,12 +219,14 @@ class WholeCallGraph:
         max_graphs: graphs kept at once (least recently used first out; each holds its activations).
         check_plan: with a pinned ``drop_padding`` plan, check on the host before each replay that the batch
             fits it (a batch that does not runs eagerly, which raises).
-        compile_blocks: ``True`` (or a :class:`~.blocks.CompiledBlocks` of this model, for another compile
-            mode) records inductor-compiled SigLIP layers, Gemma MLPs and RMSNorms instead of their eager
+        compile_blocks: ``True`` (or a ``torch.compile`` mode, ``"default"`` or ``"max-autotune-no-cudagraphs"``,
+            or a :class:`~.blocks.CompiledBlocks` of this model) records inductor-compiled SigLIP layers, Gemma MLPs and RMSNorms instead of their eager
             kernels (:mod:`.blocks`): the first capture per shape then compiles (tens of seconds cold;
             inductor's on-disk cache makes later processes faster), and replays no longer equal the eager call
             bit for bit (inductor's fused arithmetic: 5e-7 on the tiny float32 test model), they equal the
-            compiled warm-up. Calls that run eagerly run the blocks uncompiled.
+            compiled warm-up. Calls that run eagerly run the blocks uncompiled. ``True`` is ``"default"`` (the
+            GEMMs stay cuBLAS's); ``"max-autotune-no-cudagraphs"`` also lets inductor time its Triton GEMM
+            templates against cuBLAS per shape and record the fastest (a longer first capture).
         prefix_in_place: unpruned graphs record denoise steps that read the prefix cache in place instead of
             lerobot's per-step copy of it (:mod:`.prefix_in_place`: the same keys and values bit for bit, the
             copy pruned graphs always skip). False records lerobot's step as shipped, copy included.
@@ -251,13 +253,16 @@ class WholeCallGraph:
     """
 
     def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
-                 compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True,
+                 compile_blocks: bool | str | CompiledBlocks = False, prefix_in_place: bool = True,
                  encode_images_together: bool = False, precompute_time_conditioning: bool = True,
                  merge_projections: bool = False) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
-        if not isinstance(compile_blocks, (bool, CompiledBlocks)):
-            raise TypeError(f"compile_blocks must be a bool or a CompiledBlocks, got {type(compile_blocks).__name__}")
+        if not isinstance(compile_blocks, (bool, str, CompiledBlocks)):
+            raise TypeError("compile_blocks must be a bool, a torch.compile mode or a CompiledBlocks, got "
+                            f"{type(compile_blocks).__name__}")
+        if isinstance(compile_blocks, str) and compile_blocks not in BLOCK_MODES:
+            raise ValueError(f"compile_blocks must be one of the modes {BLOCK_MODES} (or a bool), got {compile_blocks!r}")
         if not isinstance(prefix_in_place, bool):
             raise TypeError(f"prefix_in_place must be a bool, got {type(prefix_in_place).__name__}")
         if not isinstance(encode_images_together, bool):
@@ -278,6 +283,7 @@ class WholeCallGraph:
         self.encode_images_together = encode_images_together
         self.precompute_time_conditioning = precompute_time_conditioning
         self.blocks = (compile_blocks if isinstance(compile_blocks, CompiledBlocks)
+                       else CompiledBlocks(model, mode=compile_blocks) if isinstance(compile_blocks, str)
                        else CompiledBlocks(model) if compile_blocks else None)
         self.stats = GraphStats()
         self.failures: dict[Any, str] = {}
@@ -539,7 +545,7 @@ def _summary(key: Any) -> str:
 
 
 def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
-                           compile_blocks: bool | CompiledBlocks = False, prefix_in_place: bool = True,
+                           compile_blocks: bool | str | CompiledBlocks = False, prefix_in_place: bool = True,
                            encode_images_together: bool = False, precompute_time_conditioning: bool = True,
                            merge_projections: bool = False) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
