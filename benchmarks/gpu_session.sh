@@ -47,6 +47,8 @@
 # GEOSCAFFOLD_FASTPATH_S: seconds the fastpath step may take (default 420).
 # GEOSCAFFOLD_E2E_ARGS: extra arguments of the e2e and e2e_b1 steps (e.g. "--engines graph").
 # "e2e_b1 e2e" runs the B = 1 rows first and goes on with the rest (both resume from the same file) in one call.
+# GEOSCAFFOLD_GEMMS_ARGS: arguments of the gemms step (default --autotune; "" skips inductor's tuning, e.g.
+#   "--batches 1").
 # GEOSCAFFOLD_PROFILE_ARGS: extra arguments of the profile step (e.g. "--engine graph --batch 8").
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 # GEOSCAFFOLD_COMPILE_REDO: methods the e2e_compile step compiles again although the file has them (--redo).
@@ -163,7 +165,7 @@ run_step() {
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/autotune/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
     attention) step attention 60 python benchmarks/bench_denoise_attention.py --out "$out" ;;
-    gemms) step gemms 240 python benchmarks/bench_expert_gemms.py --out "$out" --autotune --rep 100 ;;
+    gemms) step gemms 240 python benchmarks/bench_expert_gemms.py --out "$out" --rep 100 ${GEOSCAFFOLD_GEMMS_ARGS---autotune} ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \

@@ -134,9 +134,11 @@ def test_whole_call_graph_merges_projections(pruning):
         handle.disable()
 
 
-@pytest.mark.parametrize("pruning", ["none", "geoscaffold"])
-def test_whole_call_graph_with_compiled_blocks(pruning):
-    """``compile_blocks=True``: the graph records inductor's SigLIP layers, MLPs, norms and attention functions; replays of new
+@pytest.mark.parametrize(("pruning", "mode"), [("none", True), ("geoscaffold", True),
+                                               ("none", "max-autotune-no-cudagraphs")])
+def test_whole_call_graph_with_compiled_blocks(pruning, mode):
+    """``compile_blocks=True`` (and ``"max-autotune-no-cudagraphs"``: inductor's GEMM templates tuned against
+    cuBLAS): the graph records inductor's SigLIP layers, MLPs, norms and attention functions; replays of new
     observations stay within 1e-4 of the eager call (fused float32 arithmetic, full FP32 matmuls)."""
     from torch._dynamo.utils import counters
 
@@ -146,15 +148,19 @@ def test_whole_call_graph_with_compiled_blocks(pruning):
     model = policy.model
     handle = enable_pruning(policy, ratio=0.8) if pruning != "none" else None
     counters.clear()
-    with capture_sample_actions(policy, compile_blocks=True) as graphs:
+    with capture_sample_actions(policy, compile_blocks=mode) as graphs:
         for seed in (1, 2, 3):
             inputs = _inputs(policy, seed)
             got = model.sample_actions(**inputs, num_steps=3)
             torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=3), atol=1e-4, rtol=0)
         assert not graphs.failures, graphs.failures
         assert len(graphs.stats.captures) == 1 and graphs.stats.replays == 2
+        assert graphs.blocks.mode == ("default" if mode is True else mode)
         assert counters["stats"]["unique_graphs"] >= 3, dict(counters["stats"])  # compiled, not skipped
-        assert not counters["graph_break"], dict(counters["graph_break"])
+        # no break but the one split the time conditioning asks for (the adaptive norms' modulation is served
+        # outside the compiled code: precompute_time_conditioning=True, time_conditioning.py)
+        breaks = set(counters["graph_break"])
+        assert all("torch.compiler.disable" in reason and "_routed_class" in reason for reason in breaks), breaks
     assert all(block._compiled_call_impl is None for block in graphs.blocks.blocks)
     assert graphs.blocks.functions and all(getattr(module, name) is original
                                            for module, name, original, _ in graphs.blocks.functions)
