@@ -14,7 +14,11 @@ in these forms, each over the same prefix + suffix:
   with the dtype's minimum (it gets probability exactly 0, so only the products' summation order can differ);
 - ``folded``: the 8 query heads folded into one ``[H * S, Dh]`` operand against the single key/value head (the
   same dot products, no ``repeat_kv`` copy, two plain GEMMs instead of two batched ones);
-- ``sdpa``: ``torch.nn.functional.scaled_dot_product_attention`` with the same additive mask.
+- ``sdpa``: ``torch.nn.functional.scaled_dot_product_attention`` with the same additive mask;
+- ``eager_cat``: ``eager`` with the concatenation of the prefix cache and the suffix's keys and values that
+  precedes it in every layer and step (the forms above start from the concatenated keys);
+- ``fused``: ``geoscaffold_kernels.expert_attention`` (``capture_sample_actions(fuse_attention=True)``), which
+  reads the prefix and the suffix where they lie: compare it with ``eager_cat``.
 
 For each form it gives the median replay time and the largest difference to ``eager`` (0 means bit-identical on
 these inputs). Prefix lengths come from ``bench_e2e.SHAPES``: unpruned, GeoScaffold at each ``--ratios`` (kept
@@ -48,7 +52,7 @@ from bench_policy import _slug
 from geoscaffold_kernels.api import keep_count
 
 TOKENS_PER_VIEW = 256  # pi0.5's SigLIP: a 16 x 16 patch grid per camera
-FORMS = ("eager", "padded8", "padded64", "folded", "sdpa")
+FORMS = ("eager", "padded8", "padded64", "folded", "sdpa", "eager_cat", "fused")
 
 
 def prefix_lengths(ratios: list[float]) -> list[tuple[str, str, int]]:
@@ -117,8 +121,32 @@ def sdpa(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor:
                                           attn_mask=mask)
 
 
+def _split(key: Tensor, value: Tensor, suffix: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    prefix = key.shape[-2] - suffix
+    return key[..., :prefix, :], value[..., :prefix, :], key[..., prefix:, :], value[..., prefix:, :]
+
+
+def eager_cat(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor:
+    """:func:`eager` after concatenating the prefix cache and the suffix's keys / values, as the denoise step
+    does every layer and step (the other forms start from the concatenation)."""
+    prefix_key, prefix_value, suffix_key, suffix_value = _split(key, value, query.shape[2])
+    return eager(query, torch.cat([prefix_key, suffix_key], dim=-2), torch.cat([prefix_value, suffix_value], dim=-2),
+                 mask)
+
+
+def fused(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor:
+    """``geoscaffold_kernels.expert_attention`` (``fuse_attention=True``): the prefix and the suffix read where
+    they lie, ``[B, S, H, Dh]`` returned as a ``[B, H, S, Dh]`` view."""
+    from geoscaffold_kernels.expert_attention import expert_attention
+
+    prefix_key, prefix_value, suffix_key, suffix_value = _split(key, value, query.shape[2])
+    out = expert_attention(query, prefix_key, prefix_value, suffix_key, suffix_value, mask, query.shape[-1] ** -0.5)
+    return out.transpose(1, 2)
+
+
 FORM_FUNCTIONS: dict[str, Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]] = {
-    "eager": eager, "padded8": padded(8), "padded64": padded(64), "folded": folded, "sdpa": sdpa}
+    "eager": eager, "padded8": padded(8), "padded64": padded(64), "folded": folded, "sdpa": sdpa,
+    "eager_cat": eager_cat, "fused": fused}
 
 
 def median_us(fn: Callable[[], Any], device: torch.device, repeats: int) -> float:

@@ -20,6 +20,8 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
   ``"max-autotune-no-cudagraphs"`` (``compile_blocks="max-autotune-no-cudagraphs"``: inductor times its Triton
   GEMM templates against cuBLAS for every GEMM inside a compiled block and records the fastest; ``capture_s``
   includes that tuning);
+- ``+attn`` (``graph+blocks+images+time+merged+attn``): with ``fuse_attention=True`` too (the action expert's
+  attention as one fused Triton kernel over the prefix cache and the suffix, ``integrations/lerobot/fused_attention.py``);
 - ``compile:<mode>``: lerobot's ``compile_model=True`` with ``compile_mode=<mode>`` (``--compile-modes``),
   its first call's time in ``compile_s`` (cold: inductor's caches are off for this engine); total only (stages
   inside one compiled graph are not separable).
@@ -90,7 +92,8 @@ PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "com
 # with precompute_time_conditioning=True (capture_sample_actions' default since session 45; the engines without it
 # pass False, so that their rows mean what they meant when recorded)
 GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time", "graph+blocks+images+time",
-                 "graph+blocks+images+time+merged", "graph+blocks+images+time+merged+autotune")
+                 "graph+blocks+images+time+merged", "graph+blocks+images+time+merged+autotune",
+                 "graph+blocks+images+time+merged+attn")
 # how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
 # engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
 PREFIX_CACHE = {"eager": "lerobot's copy", **dict.fromkeys(GRAPH_ENGINES, "in place"), "compile": "lerobot's copy"}
@@ -111,7 +114,8 @@ def graph_options(engine: str) -> dict[str, bool | str]:
     """``capture_sample_actions`` keyword arguments of one of :data:`GRAPH_ENGINES`."""
     blocks: bool | str = "max-autotune-no-cudagraphs" if "+autotune" in engine else "+blocks" in engine
     return {"compile_blocks": blocks, "encode_images_together": "+images" in engine,
-            "precompute_time_conditioning": "+time" in engine, "merge_projections": "+merged" in engine}
+            "precompute_time_conditioning": "+time" in engine, "merge_projections": "+merged" in engine,
+            "fuse_attention": "+attn" in engine}
 
 
 def _row_key(method: str) -> tuple[str, str]:
@@ -154,15 +158,17 @@ def _since(before: dict[str, float]) -> dict[str, float]:
 
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
                   iters: int, blocks: Any = None, in_place: bool = False, images_together: bool = False,
-                  time_table: bool = False, merged: bool = False) -> dict[str, float]:
+                  time_table: bool = False, merged: bool = False, fused: bool = False) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise), recorded
     with ``blocks`` (a ``CompiledBlocks``) active when given, an unpruned denoise reading the prefix cache in
     place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``), the encode as
     one vision-tower pass with ``images_together`` (``encode_images_together``), and the denoise stage reading
     the recorded time conditioning with ``time_table`` (``precompute_time_conditioning``) and the action expert's
-    projections stacked with ``merged`` (``merge_projections``; stacked for these graphs, separated after)."""
+    projections stacked with ``merged`` (``merge_projections``; stacked for these graphs, separated after) and its
+    attention fused with ``fused`` (``fuse_attention``)."""
     from lerobot.policies.common.vla_utils import clone_past_key_values
 
+    from geoscaffold_kernels.integrations.lerobot.fused_attention import FusedExpertAttention
     from geoscaffold_kernels.integrations.lerobot.graphs import encoded_views, record_graph
     from geoscaffold_kernels.integrations.lerobot.images_together import images_encoded_together
     from geoscaffold_kernels.integrations.lerobot.merged_projections import MergedProjections
@@ -176,7 +182,8 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
     views = encoded_views(handle, handle.pinned_drop_plan) if handle is not None else None
     projections = MergedProjections(model) if merged else None
     with (blocks.active() if blocks is not None else contextlib.nullcontext(),
-          projections.active() if projections is not None else contextlib.nullcontext()):
+          projections.active() if projections is not None else contextlib.nullcontext(),
+          FusedExpertAttention(model).active() if fused else contextlib.nullcontext()):
         with images_encoded_together(model, views) if images_together else contextlib.nullcontext():
             encode, prefix, _, keep_a = record_graph(runner.encode, device)
         prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
@@ -245,7 +252,7 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                                          in_place=handle is None and graphs.prefix_in_place,
                                          images_together=graphs.encode_images_together,
                                          time_table=graphs.precompute_time_conditioning,
-                                         merged=graphs.merge_projections))
+                                         merged=graphs.merge_projections, fused=graphs.fuse_attention))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 before = _dynamo_snapshot()
                 t0 = time.perf_counter()
@@ -482,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: graph, graph+blocks, graph+blocks+images, graph+time, graph+blocks+images+time, graph+blocks+images+time+merged, graph+blocks+images+time+merged+autotune)")
+    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: graph, graph+blocks, graph+blocks+images, graph+time, graph+blocks+images+time, graph+blocks+images+time+merged, graph+blocks+images+time+merged+autotune, graph+blocks+images+time+merged+attn)")
     parser.add_argument("--compile-modes", default="reduce-overhead", help="comma list of lerobot compile_mode")
     parser.add_argument("--shapes", default=",".join(SHAPES))
     parser.add_argument("--batches", default="1,8")

@@ -22,8 +22,8 @@ The targets, each a ratio of two rows of one run on one card (issue 15), one lin
 - ``graph_vs_compile``: our whole-call graph's unpruned total no slower than the fastest unpruned
   ``compile:<mode>`` row of the same shape and batch (only where such a row exists), for ``graph``,
   ``graph+blocks`` (``compile_blocks=True``), ``graph+blocks+images`` (and ``encode_images_together=True``) and
-  the ``+time`` / ``+merged`` / ``+autotune`` engines (``precompute_time_conditioning`` / ``merge_projections`` /
-  ``compile_blocks="max-autotune-no-cudagraphs"``) each;
+  the ``+time`` / ``+merged`` / ``+autotune`` / ``+attn`` engines (``precompute_time_conditioning`` /
+  ``merge_projections`` / ``compile_blocks="max-autotune-no-cudagraphs"`` / ``fuse_attention``) each;
 - ``capture_s``: capturing the whole call (``graph``, nothing compiled) takes at most 20 s;
 - ``recompiles`` / ``graph_breaks_added`` (from the file's ``compile_checks``): a ``compile:<mode>`` row compiles
   no graph on a new observation of the same shapes, and a pruned row's first call breaks the graph no more often
@@ -49,7 +49,7 @@ SHAPE_TITLES = {
 MASKED_SLOTS = {"slots3_text200": 1, "cams2_text48": 0}
 GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time",  # bench_e2e.py's whole-call graph
                  "graph+blocks+images+time", "graph+blocks+images+time+merged",  # engines
-                 "graph+blocks+images+time+merged+autotune")
+                 "graph+blocks+images+time+merged+autotune", "graph+blocks+images+time+merged+attn")
 METHOD_ORDER = ["unpruned", "fastv", "geoscaffold", "geoscaffold+drop_padding"]
 TABLE4_COLUMNS = ["engine", "method", "R", "encode ms", "prefill ms", "denoise ms", "total ms", "total x",
                   "prefill x", "compile s", "capture s", "max diff"]
@@ -88,7 +88,8 @@ def rows_of(data: dict) -> list[dict[str, Any]]:
 def _engine_rank(engine: str) -> tuple[int, str]:
     return ({"eager": 0, "graph": 1, "graph+time": 2, "graph+blocks": 3, "graph+blocks+images": 4,
              "graph+blocks+images+time": 5, "graph+blocks+images+time+merged": 6,
-             "graph+blocks+images+time+merged+autotune": 7}.get(engine, 8), engine)
+             "graph+blocks+images+time+merged+autotune": 7, "graph+blocks+images+time+merged+attn": 8}.get(engine, 9),
+            engine)
 
 
 def _method_rank(row: dict[str, Any]) -> tuple[int, float]:

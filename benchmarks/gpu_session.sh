@@ -12,6 +12,8 @@
 #   breakdown  where the pruned prefill spends time beyond the ideal loop (diagnostic)
 #   pybench the pytest-benchmark suite benchmarks/test_bench_select.py (pytest_benchmark.json)
 #   fastpath  GPU tests of the whole-call graph and lerobot's compile_model with pruning (tests/test_gpu_fast_path.py)
+#   attn_kernel  the fused expert attention kernel against its reference on CUDA (tests/test_expert_attention.py,
+#           one process; bf16 at pi0.5's shapes included)
 #   e2e     whole action call per engine (eager, our whole-call graph) x method (e2e_<card>.json)
 #   e2e_compile  the same rows for lerobot's compile_model=True, reduce-overhead, B=1 (appends to e2e_<card>.json)
 #   e2e_images  graph+blocks against graph+blocks+images (one vision-tower pass for all slots), 3 slots, B = 1,
@@ -22,6 +24,10 @@
 #   e2e_autotune  graph+blocks+images+time+merged against the same with the blocks compiled in
 #           "max-autotune-no-cudagraphs" (+autotune: inductor's Triton GEMM templates timed against cuBLAS per shape),
 #           3 slots, B = 1, the same three methods, in a fresh file OUT/autotune/ (both timed in one process)
+#   e2e_attn  graph+blocks+images+time+merged against the same with fuse_attention=True (+attn: the expert's
+#           attention as one fused Triton kernel over the prefix cache and the suffix), B = 1, the same three methods,
+#           in a fresh file OUT/attn/ (both timed in one process; GEOSCAFFOLD_ATTN_SHAPES: shapes, default
+#           slots3_text200)
 #   profile the captured whole call's kernels by class (GEMM, inductor, copies, ...) per call, unpruned and R = 0.8
 #           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop)
 #   attention  the action expert's attention over each prefix length alone, by form: as lerobot runs it, keys padded
@@ -164,6 +170,12 @@ run_step() {
                   --engines graph+blocks+images+time+merged,graph+blocks+images+time+merged+autotune \
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/autotune/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
+    e2e_attn) step e2e_attn 330 python benchmarks/bench_e2e.py --out "$out/attn" \
+                  --engines graph+blocks+images+time+merged,graph+blocks+images+time+merged+attn \
+                  --shapes "${GEOSCAFFOLD_ATTN_SHAPES:-slots3_text200}" --batches 1 \
+                  --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
+                for file in "$out"/attn/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
+    attn_kernel) step attn_kernel 120 python -m pytest -q -rfE -p no:cacheprovider tests/test_expert_attention.py ;;
     attention) step attention 60 python benchmarks/bench_denoise_attention.py --out "$out" ;;
     gemms) step gemms 240 python benchmarks/bench_expert_gemms.py --out "$out" --rep 100 ${GEOSCAFFOLD_GEMMS_ARGS---autotune} ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;

@@ -25,7 +25,8 @@ def test_prefix_lengths_follow_the_shapes() -> None:
 @pytest.mark.parametrize("form", [f for f in bench.FORMS if f != "eager"])
 @pytest.mark.parametrize("prefix", [1, 13, 64])
 def test_every_form_is_the_same_attention(form: str, prefix: int) -> None:
-    query, key, value, mask = bench.attention_inputs(2, 4, prefix, 5, 16, torch.float64, torch.device("cpu"), seed=3)
+    dtype = torch.float32 if form == "fused" else torch.float64  # the fused kernel's dtypes: float32, bf16, fp16
+    query, key, value, mask = bench.attention_inputs(2, 4, prefix, 5, 16, dtype, torch.device("cpu"), seed=3)
     # a masked column must get no weight in every form (the padded forms add their own on top)
     mask[..., 2] = torch.finfo(mask.dtype).min
     reference = bench.eager(query, key, value, mask)

@@ -500,8 +500,10 @@ def test_graph_engine_names_map_to_capture_options():
     """Each flag in an engine's name turns on its capture_sample_actions option, and only that one."""
     options = _bench_e2e().graph_options
     assert options("graph") == {"compile_blocks": False, "encode_images_together": False,
-                                "precompute_time_conditioning": False, "merge_projections": False}
+                                "precompute_time_conditioning": False, "merge_projections": False,
+                                "fuse_attention": False}
     assert options("graph+blocks+images+time+merged") == {
         "compile_blocks": True, "encode_images_together": True, "precompute_time_conditioning": True,
-        "merge_projections": True}
+        "merge_projections": True, "fuse_attention": False}
+    assert options("graph+blocks+images+time+merged+attn")["fuse_attention"] is True
     assert options("graph+blocks+images+time+merged+autotune")["compile_blocks"] == "max-autotune-no-cudagraphs"

@@ -6,7 +6,8 @@
 - the same with ``compile_blocks=True`` (inductor's blocks recorded in the graph), and with
   ``encode_images_together=True`` (one vision-tower pass); the recorded time conditioning (the default
   ``precompute_time_conditioning=True``) bit for bit against a graph that computes it, and recaptured on new weights;
-  ``merge_projections=True`` (stacked q / k / v and gate / up) to rounding;
+  ``merge_projections=True`` (stacked q / k / v and gate / up) to rounding; ``fuse_attention=True`` (the
+  expert's attention as one fused kernel) to rounding;
 - lerobot's own ``compile_model=True`` in every ``compile_mode``, with pruning enabled after construction:
   no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call;
 - ``geoscaffold demo`` on CUDA times every configuration's whole call from the graph (``--cuda-graph``);
@@ -130,6 +131,44 @@ def test_whole_call_graph_merges_projections(pruning):
         assert not graphs.failures, graphs.failures
         assert graphs.stats.replays == 1
     assert all(p.untyped_storage().data_ptr() not in stacks for p in model.parameters())
+    if handle is not None:
+        handle.disable()
+
+
+@pytest.mark.parametrize("pruning", ["none", "geoscaffold", "drop_padding"])
+def test_whole_call_graph_fuses_the_expert_attention(pruning, monkeypatch):
+    """fuse_attention=True: the graph records the fused expert attention (every expert layer of every step, the
+    prefix read where it lies), replays of new observations equal the eager call to float32 rounding, and the
+    expert's attention setting is lerobot's again outside the recording."""
+    from geoscaffold_kernels import expert_attention as module
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+
+    policy = _policy()
+    model = policy.model
+    expert = model.paligemma_with_expert.gemma_expert.model
+    handle = None
+    if pruning == "drop_padding":
+        handle = enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
+    elif pruning != "none":
+        handle = enable_pruning(policy, ratio=0.8)
+    calls = []
+    original = module.expert_attention
+
+    def counting(query, prefix_key, *args, **kwargs):
+        calls.append(prefix_key.shape[-2])
+        return original(query, prefix_key, *args, **kwargs)
+
+    monkeypatch.setattr(module, "expert_attention", counting)
+    with capture_sample_actions(policy, fuse_attention=True) as graphs:
+        for seed in (1, 2):
+            inputs = _inputs(policy, seed)
+            got = model.sample_actions(**inputs, num_steps=3)
+            torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=3), atol=1e-4, rtol=0)
+        assert not graphs.failures, graphs.failures
+        assert graphs.stats.replays == 1
+    # recorded once per expert layer and step (warm-up and capture), each with a prefix of its own
+    assert len(calls) >= 3 * len(expert.layers) and min(calls) > 0
+    assert expert.config._attn_implementation == "eager"
     if handle is not None:
         handle.disable()
 

@@ -23,6 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .fused_attention import fused_implementation, stash_prefix
 from .tensors import attn_implementation, final_norm, gather_mask, input_dtype, mask_for
 
 
@@ -31,7 +32,9 @@ class PrefixKV:
 
     ``update(key_states, value_states, layer_idx)`` is the one cache call an attention layer makes: it
     returns that layer's ``[B, Hkv, P_l + S, Dh]`` prefix + suffix keys and values and stores nothing, so
-    the shared prefix cache is never grown or written and every denoise step reads the same one.
+    the shared prefix cache is never grown or written and every denoise step reads the same one. Under
+    :class:`~.fused_attention.FusedExpertAttention` it hands the prefix to the fused attention call instead and
+    returns the suffix's alone (no concatenation).
     """
 
     def __init__(self, cache: Any) -> None:
@@ -40,6 +43,8 @@ class PrefixKV:
     def update(self, key_states: Tensor, value_states: Tensor, layer_idx: int, *args: Any,
                **kwargs: Any) -> tuple[Tensor, Tensor]:
         layer = self.layers[layer_idx]
+        if stash_prefix(layer_idx, layer.keys, layer.values):  # the fused attention reads the prefix where it is
+            return key_states, value_states
         return torch.cat([layer.keys, key_states], dim=-2), torch.cat([layer.values, value_states], dim=-2)
 
 
@@ -78,6 +83,7 @@ def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, p
     layers = expert.layers
     prefix_len = attention_mask.shape[-1] - suffix_embeds.shape[1]
     hidden = input_dtype(layers, suffix_embeds)
+    implementation = fused_implementation() or implementation  # the fused kernel while a graph records with it
     name = implementation or expert.config._attn_implementation
     mask = mask_for(name, attention_mask, hidden)
     prefix_mask, suffix_mask = mask[..., :prefix_len], mask[..., prefix_len:]

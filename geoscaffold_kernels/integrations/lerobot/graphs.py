@@ -46,7 +46,9 @@ pi0.5's step-constant time conditioning once, in the warm-up, and the graph read
 (:mod:`.time_conditioning`): the same values bit for bit, 390 fewer GEMMs in a 10-step call
 (37 adaptive norms and the time MLP's 2 Linears, per step).
 ``merge_projections=True`` records the action expert's projections that share an input as one GEMM each
-(:mod:`.merged_projections`; equal to rounding).
+(:mod:`.merged_projections`; equal to rounding). ``fuse_attention=True`` records the action expert's attention as
+one fused Triton kernel that reads the prefix cache and the suffix where they lie (:mod:`.fused_attention`; equal
+to bfloat16 rounding).
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from .blocks import BLOCK_MODES, CompiledBlocks
 from .images_together import images_encoded_together
+from .fused_attention import FusedExpertAttention
 from .merged_projections import MergedProjections
 from .padding import DropPlan, plan_for_batch
 from .prefix_in_place import prefix_read_in_place
@@ -246,6 +249,10 @@ class WholeCallGraph:
             them replaced, e.g. by ``policy.to(device)``; ``disable()`` separates them again). Fewer, wider
             GEMMs in the launch-bound denoise loop; equal to the eager call only to rounding (another GEMM kernel
             may sum in another order), so off by default.
+        fuse_attention: record the action expert's attention as one fused kernel over the prefix cache and the
+            suffix, read where they lie (:mod:`.fused_attention`: no concatenation of the prefix per layer and
+            step, two launches instead of 6-7). Equal to the eager call to bfloat16 rounding (another order of
+            the softmax sums; the weights are not rounded before the value product), so off by default.
 
     Attributes:
         stats: a :class:`GraphStats`.
@@ -255,7 +262,7 @@ class WholeCallGraph:
     def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
                  compile_blocks: bool | str | CompiledBlocks = False, prefix_in_place: bool = True,
                  encode_images_together: bool = False, precompute_time_conditioning: bool = True,
-                 merge_projections: bool = False) -> None:
+                 merge_projections: bool = False, fuse_attention: bool = False) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
         if not isinstance(compile_blocks, (bool, str, CompiledBlocks)):
@@ -269,6 +276,8 @@ class WholeCallGraph:
             raise TypeError(f"encode_images_together must be a bool, got {type(encode_images_together).__name__}")
         if not isinstance(merge_projections, bool):
             raise TypeError(f"merge_projections must be a bool, got {type(merge_projections).__name__}")
+        if not isinstance(fuse_attention, bool):
+            raise TypeError(f"fuse_attention must be a bool, got {type(fuse_attention).__name__}")
         if not isinstance(precompute_time_conditioning, bool):
             raise TypeError("precompute_time_conditioning must be a bool, got "
                             f"{type(precompute_time_conditioning).__name__}")
@@ -294,6 +303,8 @@ class WholeCallGraph:
         # shadowed, and restored by disable()).
         self._eager: Callable[..., Tensor] = type(model).sample_actions.__get__(model)
         self.merge_projections = merge_projections
+        self.fuse_attention = fuse_attention
+        self.attention = FusedExpertAttention(model) if fuse_attention else None
         # stacked at the first capture, from the parameters the model holds then (lerobot moves a policy to its
         # device after building it; stacks made before would be left behind on the host)
         self.projections: MergedProjections | None = None
@@ -452,14 +463,15 @@ class WholeCallGraph:
     def _record_under_seams(self, handle: Any, plan: Any, args: tuple, kwargs: dict, device: torch.device,
                             table: TimeConditioningTable | None) -> tuple[Any, Tensor, Tensor, Any]:
         """:meth:`_record` with every seam a capture records under entered (blocks, prefix in place, images
-        together, merged projections)."""
+        together, merged projections, fused attention)."""
         # a pruned handle reads its prefix in place itself; an unpruned graph does so only while recording
         in_place = handle is None and self.prefix_in_place
         with (self.blocks.active() if self.blocks is not None else contextlib.nullcontext(),
               prefix_read_in_place(self.model) if in_place else contextlib.nullcontext(),
               images_encoded_together(self.model, encoded_views(handle, plan))
               if self.encode_images_together else contextlib.nullcontext(),
-              self.projections.active() if self.projections is not None else contextlib.nullcontext()):
+              self.projections.active() if self.projections is not None else contextlib.nullcontext(),
+              self.attention.active() if self.attention is not None else contextlib.nullcontext()):
             return self._record(args, kwargs, device, table)
 
     def _record(self, args: tuple, kwargs: dict, device: torch.device, time_table: TimeConditioningTable | None
@@ -547,10 +559,10 @@ def _summary(key: Any) -> str:
 def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
                            compile_blocks: bool | str | CompiledBlocks = False, prefix_in_place: bool = True,
                            encode_images_together: bool = False, precompute_time_conditioning: bool = True,
-                           merge_projections: bool = False) -> WholeCallGraph:
+                           merge_projections: bool = False, fuse_attention: bool = False) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
     shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
     return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks,
                           prefix_in_place=prefix_in_place, encode_images_together=encode_images_together,
                           precompute_time_conditioning=precompute_time_conditioning,
-                          merge_projections=merge_projections)
+                          merge_projections=merge_projections, fuse_attention=fuse_attention)

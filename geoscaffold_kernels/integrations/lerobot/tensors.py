@@ -47,8 +47,11 @@ def input_dtype(layers: Any, hidden: Tensor) -> Tensor:
 
 
 def mask_for(implementation: str, mask: Tensor, hidden: Tensor) -> Tensor:
-    """SDPA wants a float mask of the query dtype; eager adds lerobot's float32 mask as it is."""
-    if implementation != "eager" and mask.dtype != hidden.dtype:
+    """SDPA wants a float mask of the query dtype; eager (and our fused expert attention, which computes the
+    scores in float32) adds lerobot's float32 mask as it is."""
+    from .fused_attention import ATTENTION_NAME
+
+    if implementation not in ("eager", ATTENTION_NAME) and mask.dtype != hidden.dtype:
         return mask.to(hidden.dtype)
     return mask
 
