@@ -105,7 +105,9 @@ class FusedExpertAttention:
     """
 
     def __init__(self, policy: Any) -> None:
-        from .seam import resolve_model  # (the seam imports the denoise step, which imports stash_prefix from here)
+        from .seam import (
+            resolve_model,  # (the seam imports the denoise step, which imports stash_prefix from here)
+        )
 
         self.model = resolve_model(policy)
         _register()

@@ -66,8 +66,8 @@ from torch import Tensor
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from .blocks import BLOCK_MODES, CompiledBlocks
-from .images_together import images_encoded_together
 from .fused_attention import FusedExpertAttention
+from .images_together import images_encoded_together
 from .merged_projections import MergedProjections
 from .padding import DropPlan, plan_for_batch
 from .prefix_in_place import prefix_read_in_place
