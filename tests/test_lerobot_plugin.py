@@ -201,8 +201,6 @@ def test_cuda_graph_fields_capture_the_whole_call(checkpoints, tmp_path):
     assert not policy.graphs.merge_projections and not together.graphs.merge_projections
     merged = load(wrapped, cuda_graph=True, cuda_graph_merge_projections=True)
     assert merged.graphs.merge_projections and merged.graphs.projections is None  # stacked at the first capture
-    fused = load(wrapped, cuda_graph=True, cuda_graph_fuse_attention=True)
-    assert fused.graphs.fuse_attention and not policy.graphs.fuse_attention
     policy.save_pretrained(tmp_path)
     assert json.loads((tmp_path / "config.json").read_text())["cuda_graph"] is True
 
@@ -239,8 +237,6 @@ def test_config_errors_name_the_field():
             config_cls(cuda_graph_merge_projections=True)
         with pytest.raises(TypeError, match="cuda_graph_merge_projections"):
             config_cls(cuda_graph=True, cuda_graph_merge_projections="yes")
-        with pytest.raises(ValueError, match="cuda_graph_fuse_attention needs cuda_graph"):
-            config_cls(cuda_graph_fuse_attention=True)
         with pytest.raises(ValueError, match="cuda_graph or compile_model"):
             config_cls(cuda_graph=True, compile_model=True)
         assert not config_cls().pruning_enabled

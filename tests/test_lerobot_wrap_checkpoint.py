@@ -25,8 +25,7 @@ PRUNING = (
     "pruning_rho",
     "pruning_drop_padding",
 )
-GRAPH = ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together", "cuda_graph_merge_projections",
-         "cuda_graph_fuse_attention")
+GRAPH = ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together", "cuda_graph_merge_projections")
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +62,7 @@ def test_every_field_kept_and_nothing_copied(stock, tmp_path):
         k: v for k, v in source.items() if k != "type"
     }
     assert [wrapped[k] for k in PRUNING] == [0.875, None, 2, "fastv", [2, 4], 0.2, True]
-    assert [wrapped[k] for k in GRAPH] == [False] * len(GRAPH)
+    assert [wrapped[k] for k in GRAPH] == [False, False, False, False]
     entries = sorted(os.listdir(dst))
     assert entries == sorted(os.listdir(stock))
     for name in entries:
@@ -106,19 +105,19 @@ def test_rewrap_keeps_unnamed_fields_and_hardlinks(stock, tmp_path):
 def test_the_whole_call_graph_fields_reach_a_served_checkpoint(stock, tmp_path, capsys):
     first, second = tmp_path / "a", tmp_path / "b"
     assert main(["wrap-checkpoint", str(stock), str(first), "--ratio", "0.8", "--cuda-graph", "--compile-blocks",
-                 "--images-together", "--merge-projections", "--fuse-attention"]) == 0
-    assert ("whole-call CUDA graph with compiled blocks, images encoded together, projections merged, attention fused"
+                 "--images-together", "--merge-projections"]) == 0
+    assert ("whole-call CUDA graph with compiled blocks, images encoded together, projections merged"
             in capsys.readouterr().out)
-    assert [_config(first)[k] for k in GRAPH] == [True] * len(GRAPH)
+    assert [_config(first)[k] for k in GRAPH] == [True, True, True, True]
     from lerobot.configs.policies import PreTrainedConfig
 
     config = PreTrainedConfig.from_pretrained(str(first), local_files_only=True)
-    assert [getattr(config, k) for k in GRAPH] == [True] * len(GRAPH)
+    assert [getattr(config, k) for k in GRAPH] == [True, True, True, True]
     assert main(["wrap-checkpoint", str(first), str(second), "--ratio", "0.9"]) == 0  # a rewrap keeps them
-    assert [_config(second)[k] for k in GRAPH] == [True] * len(GRAPH)
+    assert [_config(second)[k] for k in GRAPH] == [True, True, True, True]
     assert main(["wrap-checkpoint", str(first), str(second), "--no-cuda-graph", "--no-compile-blocks",
-                 "--no-images-together", "--no-merge-projections", "--no-fuse-attention", "--force"]) == 0
-    assert [_config(second)[k] for k in GRAPH] == [False] * len(GRAPH)
+                 "--no-images-together", "--no-merge-projections", "--force"]) == 0
+    assert [_config(second)[k] for k in GRAPH] == [False, False, False, False]
     assert main(["wrap-checkpoint", str(stock), str(tmp_path / "y"), "--merge-projections"]) == 2
     assert "cuda_graph_merge_projections needs cuda_graph" in capsys.readouterr().err
     assert main(["wrap-checkpoint", str(stock), str(tmp_path / "z"), "--images-together"]) == 2

@@ -68,12 +68,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="with --cuda-graph: record the action expert's q/k/v and gate/up projections as one GEMM each",
     )
     p.add_argument(
-        "--fuse-attention",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="with --cuda-graph: record the action expert's attention as one fused kernel over prefix and suffix",
-    )
-    p.add_argument(
         "--hardlink",
         action="store_true",
         help="hard links instead of absolute symlinks (same filesystem; survives SRC moving)",
@@ -104,7 +98,6 @@ def run(args: argparse.Namespace) -> int:
             cuda_graph_compile_blocks=args.compile_blocks,
             cuda_graph_images_together=args.images_together,
             cuda_graph_merge_projections=args.merge_projections,
-            cuda_graph_fuse_attention=args.fuse_attention,
             **{k: v for k, v in fields.items() if v is not None},
         )
     except (FileNotFoundError, FileExistsError, ValueError, TypeError, OSError) as error:
@@ -120,8 +113,7 @@ def run(args: argparse.Namespace) -> int:
         f"layer {config['pruning_layer']}{', whole-call CUDA graph' if config['cuda_graph'] else ''}"
         f"{' with compiled blocks' if config['cuda_graph_compile_blocks'] else ''}"
         f"{', images encoded together' if config.get('cuda_graph_images_together') else ''}"
-        f"{', projections merged' if config.get('cuda_graph_merge_projections') else ''}"
-        f"{', attention fused' if config.get('cuda_graph_fuse_attention') else ''} "
+        f"{', projections merged' if config.get('cuda_graph_merge_projections') else ''} "
         f"(weights linked from {args.src.resolve()})"
     )
     print(

@@ -18,8 +18,7 @@ class GraphFields:
     (another GEMM shape may pick another kernel), a 1.18x faster B = 1 call on an H200 (README).
     ``cuda_graph_merge_projections`` records the action expert's q / k / v and gate / up projections as one GEMM
     each (``merge_projections``; equal to rounding, 540 fewer kernels in a 10-step call: 1.7 ms off a B = 1 call on
-    an H100, README). ``cuda_graph_fuse_attention`` records the action expert's attention as one fused Triton
-    kernel over the prefix cache and the suffix (``fuse_attention``; equal to bfloat16 rounding). It is an alternative to lerobot's ``compile_model``, not an addition: the graph would shadow
+    an H100, README). It is an alternative to lerobot's ``compile_model``, not an addition: the graph would shadow
     the compiled call, so giving both is an error.
     """
 
@@ -27,17 +26,16 @@ class GraphFields:
     cuda_graph_compile_blocks: bool = False
     cuda_graph_images_together: bool = False
     cuda_graph_merge_projections: bool = False
-    cuda_graph_fuse_attention: bool = False
 
     def validate_graph_fields(self) -> None:
         """Raise TypeError / ValueError naming the field."""
         for name in ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together",
-                     "cuda_graph_merge_projections", "cuda_graph_fuse_attention"):
+                     "cuda_graph_merge_projections"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
         if self.cuda_graph_compile_blocks and not self.cuda_graph:
             raise ValueError("cuda_graph_compile_blocks needs cuda_graph=true")
-        for name in ("cuda_graph_images_together", "cuda_graph_merge_projections", "cuda_graph_fuse_attention"):
+        for name in ("cuda_graph_images_together", "cuda_graph_merge_projections"):
             if getattr(self, name) and not self.cuda_graph:
                 raise ValueError(f"{name} needs cuda_graph=true")
         if self.cuda_graph and getattr(self, "compile_model", False):
