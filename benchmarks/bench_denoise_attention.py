@@ -18,7 +18,9 @@ in these forms, each over the same prefix + suffix:
 - ``eager_cat``: ``eager`` with the concatenation of the prefix cache and the suffix's keys and values that
   precedes it in every layer and step (the forms above start from the concatenated keys);
 - ``fused``: ``geoscaffold_kernels.expert_attention`` (``capture_sample_actions(fuse_attention=True)``), which
-  reads the prefix and the suffix where they lie: compare it with ``eager_cat``.
+  reads the prefix and the suffix where they lie: compare it with ``eager_cat``;
+- ``fused_best``: the fastest of its launch configurations ``--fused-configs`` (``fused_config`` says which):
+  what tuning the kernel's blocks, splits and warps could give.
 
 For each form it gives the median replay time and the largest difference to ``eager`` (0 means bit-identical on
 these inputs). Prefix lengths come from ``bench_e2e.SHAPES``: unpruned, GeoScaffold at each ``--ratios`` (kept
@@ -52,7 +54,11 @@ from bench_policy import _slug
 from geoscaffold_kernels.api import keep_count
 
 TOKENS_PER_VIEW = 256  # pi0.5's SigLIP: a 16 x 16 patch grid per camera
-FORMS = ("eager", "padded8", "padded64", "folded", "sdpa", "eager_cat", "fused")
+FORMS = ("eager", "padded8", "padded64", "folded", "sdpa", "eager_cat", "fused", "fused_best")
+# expert_attention launch configurations fused_best tries per prefix length: block_m x block_n x splits x num_warps
+# (0: the launcher's default; splits 1: one launch, the partial kernel writes the output)
+FUSED_CONFIGS = ("64x32x0x8", "64x64x0x8", "32x32x0x4", "32x64x0x4", "16x64x0x4", "16x32x0x4", "64x32x1x8",
+                 "32x64x1x4", "16x64x1x4", "32x32x2x4")
 
 
 def prefix_lengths(ratios: list[float]) -> list[tuple[str, str, int]]:
@@ -134,19 +140,22 @@ def eager_cat(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor
                  mask)
 
 
-def fused(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor:
+def fused(query: Tensor, key: Tensor, value: Tensor, mask: Tensor, config: str = "0x0x0x0") -> Tensor:
     """``geoscaffold_kernels.expert_attention`` (``fuse_attention=True``): the prefix and the suffix read where
-    they lie, ``[B, S, H, Dh]`` returned as a ``[B, H, S, Dh]`` view."""
+    they lie, ``[B, S, H, Dh]`` returned as a ``[B, H, S, Dh]`` view. ``config``: one of :data:`FUSED_CONFIGS`'
+    ``block_m x block_n x splits x num_warps`` (0: the launcher's default)."""
     from geoscaffold_kernels.expert_attention import expert_attention
 
+    block_m, block_n, splits, num_warps = (int(v) or None for v in config.split("x"))
     prefix_key, prefix_value, suffix_key, suffix_value = _split(key, value, query.shape[2])
-    out = expert_attention(query, prefix_key, prefix_value, suffix_key, suffix_value, mask, query.shape[-1] ** -0.5)
+    out = expert_attention(query, prefix_key, prefix_value, suffix_key, suffix_value, mask, query.shape[-1] ** -0.5,
+                           block_m=block_m, block_n=block_n, splits=splits, num_warps=num_warps)
     return out.transpose(1, 2)
 
 
 FORM_FUNCTIONS: dict[str, Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]] = {
     "eager": eager, "padded8": padded(8), "padded64": padded(64), "folded": folded, "sdpa": sdpa,
-    "eager_cat": eager_cat, "fused": fused}
+    "eager_cat": eager_cat, "fused": fused}  # fused_best: measure() tries FUSED_CONFIGS
 
 
 def median_us(fn: Callable[[], Any], device: torch.device, repeats: int) -> float:
@@ -171,6 +180,9 @@ def measure(prefix: int, args: argparse.Namespace, dtype: torch.dtype, device: t
     reference = eager(query, key, value, mask)
     row: dict[str, Any] = {"P": prefix, "L": prefix + args.suffix}
     for form in FORMS:
+        if form == "fused_best":
+            row[form], row["fused_config"] = fused_best(query, key, value, mask, reference, args, device)
+            continue
         fn = FORM_FUNCTIONS[form]
         out = fn(query, key, value, mask)
         row[form] = {"us": round(median_us(lambda fn=fn: fn(query, key, value, mask), device, args.rep), 2),
@@ -178,12 +190,26 @@ def measure(prefix: int, args: argparse.Namespace, dtype: torch.dtype, device: t
     return row
 
 
+def fused_best(query: Tensor, key: Tensor, value: Tensor, mask: Tensor, reference: Tensor, args: argparse.Namespace,
+               device: torch.device) -> tuple[dict[str, Any], str]:
+    """The fastest of ``args.fused_configs`` on these inputs: ``({"us", "max_diff"}, its config)``."""
+    best: tuple[float, str, float] | None = None
+    for config in args.fused_configs:
+        out = fused(query, key, value, mask, config)
+        us = median_us(lambda config=config: fused(query, key, value, mask, config), device, args.rep)
+        if best is None or us < best[0]:
+            best = (us, config, float((out.float() - reference.float()).abs().max()))
+    return {"us": round(best[0], 2), "max_diff": best[2]}, best[1]
+
+
 def results_table(results: list[dict[str, Any]]) -> dict[str, Any]:
     """``columns`` / ``rows`` of the results, as ``benchmarks/report.py`` renders a results file: one row per
     prefix length, per form its median us and max |diff| to eager."""
-    columns = ["shape", "method", "B", "keys L"] + [f"{form} {unit}" for form in FORMS for unit in ("us", "diff")]
+    columns = ["shape", "method", "B", "keys L"] + [f"{form} {unit}" for form in FORMS for unit in ("us", "diff")] + [
+        "fused_best config"]
     rows = [[r["shape"], r["method"], r["batch"], r["L"],
-             *(v for form in FORMS for v in (r[form]["us"], float(f"{r[form]['max_diff']:.2g}")))] for r in results]
+             *(v for form in FORMS for v in (r[form]["us"], float(f"{r[form]['max_diff']:.2g}"))),
+             r.get("fused_config", "-")] for r in results]
     return {"columns": columns, "rows": rows}
 
 
@@ -197,7 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--suffix", type=int, default=50, help="action tokens (pi0.5's chunk)")
     parser.add_argument("--ratios", default="0.8,0.875,0.9")
     parser.add_argument("--rep", type=int, default=200, help="milliseconds of replays per form (GPU)")
+    parser.add_argument("--fused-configs", default=",".join(FUSED_CONFIGS),
+                        help="block_m x block_n x splits x num_warps of the fused kernel fused_best tries (0: default)")
     args = parser.parse_args(argv)
+    args.fused_configs = args.fused_configs.split(",")
     device = torch.device(args.device)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     from geoscaffold_kernels.provenance import provenance

@@ -139,7 +139,7 @@ def _split_plan(keys: int, block_n: int, programs: int, sms: int, splits: int | 
 
 def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, key: Tensor, value: Tensor,
                      mask: Tensor | None, scaling: float, *, block_m: int | None = None, block_n: int | None = None,
-                     splits: int | None = None) -> Tensor:
+                     splits: int | None = None, num_warps: int | None = None) -> Tensor:
     """``eager_attention_forward`` over ``cat([prefix_key, key])`` / ``cat([prefix_value, value])``, fused.
 
     Args:
@@ -151,7 +151,9 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
         block_m: rows (heads x queries of one kv head) per program; default 64, at least 16, at most the
             next power of two of ``(H // Hkv) * S``.
         block_n: keys per tile (default 32).
-        splits: key splits (default: a host-only heuristic from the SM count); clamped to the key tiles.
+        splits: key splits (default: a host-only heuristic from the SM count); clamped to the key tiles. One
+            split writes the output from the partial kernel (one launch instead of two).
+        num_warps: warps of the partial kernel (default 4 up to D = 64, else 8).
 
     Returns: [B, S, H, D] contiguous, in the query dtype (eager's ``attn_output``).
     Runs the Triton kernels on CUDA tensors or under ``TRITON_INTERPRET=1``, else the reference.
@@ -163,6 +165,8 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
     G = H // Hkv
     keys = P + Sk
     block_m, block_n = _block_sizes(G * S, block_m, block_n)
+    if num_warps is not None and num_warps not in (1, 2, 4, 8, 16):
+        raise ValueError(f"num_warps must be 1, 2, 4, 8 or 16, got {num_warps!r}")
     device = query.device
     if device.type != "cuda" and not (device.type == "cpu" and triton_interpreter_enabled()):
         return expert_attention_reference(query, prefix_key, prefix_value, key, value, mask, float(scaling))
@@ -178,10 +182,12 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
     m_blocks = _cdiv(G * S, block_m)
     n_splits, keys_per_split = _split_plan(keys, block_n, m_blocks * B * Hkv, _multiprocessors(device), splits)
     total_rows = B * H * S
-    m_part = torch.empty(n_splits, total_rows, dtype=torch.float32, device=device)
-    l_part = torch.empty(n_splits, total_rows, dtype=torch.float32, device=device)
-    acc_part = torch.empty(n_splits, total_rows, D, dtype=torch.float32, device=device)
     out = torch.empty(B, S, H, D, dtype=query.dtype, device=device)
+    direct = n_splits == 1  # every key in one split: the partial kernel writes the output, no combine launch
+    parts = (1, 1, 1) if direct else (n_splits, total_rows, D)  # (never read when direct)
+    m_part = torch.empty(parts[:2], dtype=torch.float32, device=device)
+    l_part = torch.empty(parts[:2], dtype=torch.float32, device=device)
+    acc_part = torch.empty(parts, dtype=torch.float32, device=device)
     if mask is not None:
         mask_arg = mask
         mask_strides = (mask.stride(0), mask.stride(1) if mask.shape[1] > 1 else 0, mask.stride(2))
@@ -190,7 +196,8 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
     # a simple rule: 4 warps cover the [BLOCK_M, D] float32 accumulator up to D = 64, wider heads need 8;
     # two stages of key / value tiles keep D = 256's shared memory (2 x 32 KB + the query tile) under the
     # ~99 KB an RTX 4090 (sm_89) gives a program
-    num_warps = 4 if D <= 64 else 8
+    if num_warps is None:
+        num_warps = 4 if D <= 64 else 8
     num_stages = 2
 
     expert_attention_partial_kernel[(m_blocks, n_splits, B * Hkv)](
@@ -201,10 +208,13 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
         value, *value.stride()[:3],
         mask_arg, *mask_strides,
         m_part, l_part, acc_part,
+        out, out.stride(0), out.stride(1), out.stride(2),
         Hkv, G, S, P, Sk, keys_per_split, total_rows, float(scaling),
-        HAS_MASK=mask is not None, HEAD_DIM=D, BLOCK_M=block_m, BLOCK_N=block_n, num_warps=num_warps,
-        num_stages=num_stages,
+        HAS_MASK=mask is not None, HEAD_DIM=D, BLOCK_M=block_m, BLOCK_N=block_n, DIRECT=direct,
+        num_warps=num_warps, num_stages=num_stages,
     )
+    if direct:
+        return out
     block_r = max(1, min(_pow2(total_rows), COMBINE_TILE_ELEMENTS // D))
     expert_attention_combine_kernel[(_cdiv(total_rows, block_r),)](
         m_part, l_part, acc_part,

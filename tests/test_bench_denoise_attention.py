@@ -22,10 +22,10 @@ def test_prefix_lengths_follow_the_shapes() -> None:
     assert rows["cams2_text48", "unpruned"] == 560
 
 
-@pytest.mark.parametrize("form", [f for f in bench.FORMS if f != "eager"])
+@pytest.mark.parametrize("form", [f for f in bench.FORMS if f not in ("eager", "fused_best")])
 @pytest.mark.parametrize("prefix", [1, 13, 64])
 def test_every_form_is_the_same_attention(form: str, prefix: int) -> None:
-    dtype = torch.float32 if form == "fused" else torch.float64  # the fused kernel's dtypes: float32, bf16, fp16
+    dtype = torch.float32 if form.startswith("fused") else torch.float64  # the fused kernel's dtypes: float32, bf16, fp16
     query, key, value, mask = bench.attention_inputs(2, 4, prefix, 5, 16, dtype, torch.device("cpu"), seed=3)
     # a masked column must get no weight in every form (the padded forms add their own on top)
     mask[..., 2] = torch.finfo(mask.dtype).min
@@ -48,7 +48,7 @@ def test_eager_matches_transformers() -> None:
 
 def test_cpu_run_writes_every_form(tmp_path: Path) -> None:
     assert bench.main(["--device", "cpu", "--out", str(tmp_path), "--head-dim", "16", "--rep", "30",
-                       "--ratios", "0.8"]) == 0
+                       "--ratios", "0.8", "--fused-configs", "64x32x0x8,64x32x1x8"]) == 0
     data = json.loads((tmp_path / "attention_cpu.json").read_text())
     assert data["forms"] == list(bench.FORMS)
     assert len(data["results"]) == 3 * len(bench.SHAPES)
@@ -58,7 +58,8 @@ def test_cpu_run_writes_every_form(tmp_path: Path) -> None:
             assert row[form]["us"] > 0
             assert row[form]["max_diff"] < 1e-4, (row["method"], form)
     table = data["columns"], data["rows"]
-    assert len(table[0]) == 4 + 2 * len(bench.FORMS) and len(table[1]) == len(data["results"])
+    assert len(table[0]) == 5 + 2 * len(bench.FORMS) and len(table[1]) == len(data["results"])
+    assert {row["fused_config"] for row in data["results"]} <= {"64x32x0x8", "64x32x1x8"}
     for row, result in zip(table[1], data["results"]):
         assert row[:4] == [result["shape"], result["method"], result["batch"], result["L"]]
         assert row[4] == result["eager"]["us"]
@@ -68,6 +69,16 @@ def test_results_render_in_the_report(tmp_path: Path) -> None:
     """report.py refuses a results file without columns / rows (session 47: the first GPU file had none)."""
     import report
 
-    bench.main(["--device", "cpu", "--out", str(tmp_path), "--head-dim", "16", "--rep", "5", "--ratios", "0.8"])
+    bench.main(["--device", "cpu", "--out", str(tmp_path), "--head-dim", "16", "--rep", "5", "--ratios", "0.8",
+                "--fused-configs", "64x32x1x8"])
     rendered = report.render_markdown(report.load_results(tmp_path))
     assert "padded8 us" in rendered and "slots3_text200" in rendered
+
+
+@pytest.mark.parametrize("config", bench.FUSED_CONFIGS)
+def test_every_fused_config_is_the_same_attention(config: str) -> None:
+    """Each launch configuration fused_best may pick computes the same attention (interpreted on a CPU; the
+    blocks are clamped by the launcher where the shape is smaller)."""
+    query, key, value, mask = bench.attention_inputs(1, 4, 37, 5, 16, torch.float32, torch.device("cpu"), seed=4)
+    torch.testing.assert_close(bench.fused(query, key, value, mask, config), bench.eager(query, key, value, mask),
+                               rtol=1e-5, atol=1e-5)

@@ -191,7 +191,7 @@ def test_bad_argument_named(case):
         expert_attention(*args, 0.25)
 
 
-@pytest.mark.parametrize(("option", "value"), [("block_m", 8), ("block_n", 24), ("splits", 0)])
+@pytest.mark.parametrize(("option", "value"), [("block_m", 8), ("block_n", 24), ("splits", 0), ("num_warps", 3)])
 def test_bad_option_named(option, value):
     with pytest.raises(ValueError, match=option):
         expert_attention(*_good(), 0.25, **{option: value})
@@ -212,3 +212,23 @@ def test_imports_without_triton_and_falls_back_to_reference():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env,
                           cwd=Path(__file__).resolve().parents[1], check=False)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+@pytest.mark.parametrize("splits", [1, 2], ids=lambda s: f"splits{s}")
+def test_one_split_writes_the_output_in_one_launch(splits, monkeypatch):
+    """With every key in one split the partial kernel normalizes and writes the output; the combine launch runs
+    only for two splits or more (and both give the reference's answer)."""
+    from geoscaffold_kernels.kernels import expert_attention_kernel as kernels
+
+    launched = []
+    combine = kernels.expert_attention_combine_kernel
+
+    class Counting:
+        def __getitem__(self, grid):
+            launched.append(grid)
+            return combine[grid]
+
+    monkeypatch.setattr(kernels, "expert_attention_combine_kernel", Counting())
+    args = _inputs(1, 2, 1, 5, 5, 27, 16)
+    _check(args, 0.25, block_m=16, block_n=16, splits=splits)
+    assert len(launched) == (splits > 1)

@@ -30,8 +30,10 @@ def expert_attention_partial_kernel(
     v_ptr, stride_vb, stride_vh, stride_vs,
     mask_ptr, stride_mb, stride_mh, stride_ms,
     m_ptr, l_ptr, acc_ptr,
+    out_ptr, stride_ob, stride_os, stride_oh,
     Hkv, G, S, P, Sk, keys_per_split, total_rows, scaling,
     HAS_MASK: tl.constexpr, HEAD_DIM: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
+    DIRECT: tl.constexpr,
 ):
     """One ``[BLOCK_M]`` row tile of one kv head over the keys of one split. Grid ``(m_blocks, splits, B*Hkv)``.
 
@@ -43,12 +45,15 @@ def expert_attention_partial_kernel(
                           read only when HAS_MASK); stride_mb, stride_mh (0 when broadcast over heads), stride_ms
       m_ptr, l_ptr        float32 [splits, total_rows]: the split's row max and sum of exp(score - max)
       acc_ptr             float32 [splits, total_rows, HEAD_DIM]: sum of exp(score - max) * value
+      out_ptr             output [B, S, H, HEAD_DIM] in the query dtype (written only when DIRECT);
+                          stride_ob, stride_os, stride_oh
       Hkv, G, S, P, Sk    kv heads, heads per kv head, queries, prefix keys, suffix keys
       keys_per_split      keys of one split, a multiple of BLOCK_N (the last split may hold fewer)
       total_rows          B * Hkv * G * S
       scaling             multiplies the scores after their rounding to the input dtype
     Constexprs: HAS_MASK, HEAD_DIM (a power of two >= 16), BLOCK_M (rows per tile), BLOCK_N (keys per tile);
-    both blocks powers of two >= 16 (tl.dot's minimum).
+    both blocks powers of two >= 16 (tl.dot's minimum). DIRECT: one split holds every key, so the program
+    normalizes and writes the output itself (no partials, no combine launch; m / l / acc are not touched).
     """
     pid_m = tl.program_id(0)
     split = tl.program_id(1)
@@ -116,6 +121,12 @@ def expert_attention_partial_kernel(
         acc = acc * alpha[:, None] + tl.dot(p.to(vt.dtype), vt, input_precision="ieee")
         m_i = m_new
 
+    if DIRECT:
+        # as the combine does for one split: a row -inf everywhere is 0 / 0 = NaN, like eager's softmax
+        o = acc / l_i[:, None]
+        out_rows = out_ptr + b64 * stride_ob + sq.to(tl.int64) * stride_os + head.to(tl.int64) * stride_oh
+        tl.store(out_rows[:, None] + d[None, :], o.to(out_ptr.dtype.element_ty), mask=row_ok[:, None])
+        return
     row = bh.to(tl.int64) * G * S + r
     out_row = split.to(tl.int64) * total_rows + row
     tl.store(m_ptr + out_row, m_i, mask=row_ok)
