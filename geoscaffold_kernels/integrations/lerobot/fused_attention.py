@@ -6,8 +6,8 @@ concatenation of the prefix and suffix keys and values (two copies of the whole 
 score GEMM, the mask and a float32 softmax, a value GEMM and a transpose copy. In the graph those are 6-7
 kernels of a few microseconds each, about 25 us per layer and step (H100 profile of the fastest engine,
 ``benchmarks/results/profile_h100.json``: 180 of each a call), for a problem that reads under 1 MB.
-:func:`~geoscaffold_kernels.expert_attention.expert_attention` does it in two launches (split-key partials and
-their combination) and reads the prefix and the suffix where they lie, so the concatenation goes too.
+:func:`~geoscaffold_kernels.expert_attention.expert_attention` does it in one or two launches (split-key partials
+and their combination) and reads the prefix and the suffix where they lie, so the concatenation goes too.
 
 How it is routed, narrowly:
 
@@ -24,8 +24,11 @@ How it is routed, narrowly:
 
 Not bit for bit: the kernel rounds the scores to bfloat16 like the score GEMM does, but sums the softmax and the
 value product in another order and does not round the weights to bfloat16 before the value product (the eager
-code does), so outputs agree to bfloat16 rounding. Opt-in: ``capture_sample_actions(fuse_attention=True)``.
-Calls outside a recording run lerobot's attention unchanged.
+code does), so outputs agree to bfloat16 rounding. Opt-in and experimental:
+``capture_sample_actions(fuse_attention=True)``. Measured on an H200 (session 48, ``results/e2e_attn_h200.json``)
+it is 0.2-1.3 ms *slower* per call than the inductor-compiled eager attention it replaces: the kernel's own floor
+(~18 us per layer and step) is the problem, and ``benchmarks/bench_denoise_attention.py`` sweeps its launch
+configurations for the tuning. Calls outside a recording run lerobot's attention unchanged.
 """
 
 from __future__ import annotations

@@ -251,8 +251,9 @@ class WholeCallGraph:
             may sum in another order), so off by default.
         fuse_attention: record the action expert's attention as one fused kernel over the prefix cache and the
             suffix, read where they lie (:mod:`.fused_attention`: no concatenation of the prefix per layer and
-            step, two launches instead of 6-7). Equal to the eager call to bfloat16 rounding (another order of
-            the softmax sums; the weights are not rounded before the value product), so off by default.
+            step, one or two launches instead of 6-7). Equal to the eager call to bfloat16 rounding (another order
+            of the softmax sums; the weights are not rounded before the value product). Experimental: slower than
+            the compiled eager attention on an H200 so far (README, session 48), so off by default.
 
     Attributes:
         stats: a :class:`GraphStats`.
