@@ -56,9 +56,11 @@ from geoscaffold_kernels.api import keep_count
 TOKENS_PER_VIEW = 256  # pi0.5's SigLIP: a 16 x 16 patch grid per camera
 FORMS = ("eager", "padded8", "padded64", "folded", "sdpa", "eager_cat", "fused", "fused_best")
 # expert_attention launch configurations fused_best tries per prefix length: block_m x block_n x splits x num_warps
-# (0: the launcher's default; splits 1: one launch, the partial kernel writes the output)
+# [x value_split] (0: the launcher's default; splits 1: one launch, the partial kernel writes the output;
+# value_split 2 / 4: the value columns shared by that many programs)
 FUSED_CONFIGS = ("64x32x0x8", "64x64x0x8", "32x32x0x4", "32x64x0x4", "16x64x0x4", "16x32x0x4", "64x32x1x8",
-                 "32x64x1x4", "16x64x1x4", "32x32x2x4")
+                 "32x64x1x4", "16x64x1x4", "32x32x2x4", "64x32x0x4x2", "64x64x0x4x2", "32x64x0x4x2", "64x32x1x4x2",
+                 "32x32x0x4x4", "64x64x1x4x4")
 
 
 def prefix_lengths(ratios: list[float]) -> list[tuple[str, str, int]]:
@@ -140,16 +142,19 @@ def eager_cat(query: Tensor, key: Tensor, value: Tensor, mask: Tensor) -> Tensor
                  mask)
 
 
-def fused(query: Tensor, key: Tensor, value: Tensor, mask: Tensor, config: str = "0x0x0x0") -> Tensor:
+def fused(query: Tensor, key: Tensor, value: Tensor, mask: Tensor, config: str = "0x0x0x0x1") -> Tensor:
     """``geoscaffold_kernels.expert_attention`` (``fuse_attention=True``): the prefix and the suffix read where
     they lie, ``[B, S, H, Dh]`` returned as a ``[B, H, S, Dh]`` view. ``config``: one of :data:`FUSED_CONFIGS`'
-    ``block_m x block_n x splits x num_warps`` (0: the launcher's default)."""
+    ``block_m x block_n x splits x num_warps [x value_split]`` (0: the launcher's default)."""
     from geoscaffold_kernels.expert_attention import expert_attention
 
-    block_m, block_n, splits, num_warps = (int(v) or None for v in config.split("x"))
+    fields = [int(v) for v in config.split("x")]
+    block_m, block_n, splits, num_warps = (v or None for v in fields[:4])
+    value_split = fields[4] if len(fields) > 4 else 1
     prefix_key, prefix_value, suffix_key, suffix_value = _split(key, value, query.shape[2])
     out = expert_attention(query, prefix_key, prefix_value, suffix_key, suffix_value, mask, query.shape[-1] ** -0.5,
-                           block_m=block_m, block_n=block_n, splits=splits, num_warps=num_warps)
+                           block_m=block_m, block_n=block_n, splits=splits, num_warps=num_warps,
+                           value_split=value_split)
     return out.transpose(1, 2)
 
 
@@ -224,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ratios", default="0.8,0.875,0.9")
     parser.add_argument("--rep", type=int, default=200, help="milliseconds of replays per form (GPU)")
     parser.add_argument("--fused-configs", default=",".join(FUSED_CONFIGS),
-                        help="block_m x block_n x splits x num_warps of the fused kernel fused_best tries (0: default)")
+                        help="block_m x block_n x splits x num_warps [x value_split] of the fused kernel fused_best "
+                             "tries (0: default)")
     args = parser.parse_args(argv)
     args.fused_configs = args.fused_configs.split(",")
     device = torch.device(args.device)

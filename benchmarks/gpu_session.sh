@@ -176,7 +176,7 @@ run_step() {
                   --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/attn/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
     attn_kernel) step attn_kernel 120 python -m pytest -q -rfE -p no:cacheprovider tests/test_expert_attention.py ;;
-    attention) step attention 60 python benchmarks/bench_denoise_attention.py --out "$out" ;;
+    attention) step attention 150 python benchmarks/bench_denoise_attention.py --out "$out" --rep 100 ;;
     gemms) step gemms 240 python benchmarks/bench_expert_gemms.py --out "$out" --rep 100 ${GEOSCAFFOLD_GEMMS_ARGS---autotune} ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590

@@ -139,7 +139,7 @@ def _split_plan(keys: int, block_n: int, programs: int, sms: int, splits: int | 
 
 def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, key: Tensor, value: Tensor,
                      mask: Tensor | None, scaling: float, *, block_m: int | None = None, block_n: int | None = None,
-                     splits: int | None = None, num_warps: int | None = None) -> Tensor:
+                     splits: int | None = None, num_warps: int | None = None, value_split: int = 1) -> Tensor:
     """``eager_attention_forward`` over ``cat([prefix_key, key])`` / ``cat([prefix_value, value])``, fused.
 
     Args:
@@ -154,6 +154,8 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
         splits: key splits (default: a host-only heuristic from the SM count); clamped to the key tiles. One
             split writes the output from the partial kernel (one launch instead of two).
         num_warps: warps of the partial kernel (default 4 up to D = 64, else 8).
+        value_split: programs sharing one row tile's value columns (1, 2, 4, ...; D / value_split >= 16): each
+            holds a ``[block_m, D / value_split]`` accumulator and recomputes the scores.
 
     Returns: [B, S, H, D] contiguous, in the query dtype (eager's ``attn_output``).
     Runs the Triton kernels on CUDA tensors or under ``TRITON_INTERPRET=1``, else the reference.
@@ -167,6 +169,9 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
     block_m, block_n = _block_sizes(G * S, block_m, block_n)
     if num_warps is not None and num_warps not in (1, 2, 4, 8, 16):
         raise ValueError(f"num_warps must be 1, 2, 4, 8 or 16, got {num_warps!r}")
+    if (isinstance(value_split, bool) or not isinstance(value_split, int) or not _is_pow2(value_split)
+            or query.shape[-1] // value_split < 16):
+        raise ValueError(f"value_split must be a power of two with head dim / value_split >= 16, got {value_split!r}")
     device = query.device
     if device.type != "cuda" and not (device.type == "cpu" and triton_interpreter_enabled()):
         return expert_attention_reference(query, prefix_key, prefix_value, key, value, mask, float(scaling))
@@ -180,7 +185,8 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
     )
 
     m_blocks = _cdiv(G * S, block_m)
-    n_splits, keys_per_split = _split_plan(keys, block_n, m_blocks * B * Hkv, _multiprocessors(device), splits)
+    n_splits, keys_per_split = _split_plan(keys, block_n, m_blocks * B * Hkv * value_split, _multiprocessors(device),
+                                           splits)
     total_rows = B * H * S
     out = torch.empty(B, S, H, D, dtype=query.dtype, device=device)
     direct = n_splits == 1  # every key in one split: the partial kernel writes the output, no combine launch
@@ -200,7 +206,7 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
         num_warps = 4 if D <= 64 else 8
     num_stages = 2
 
-    expert_attention_partial_kernel[(m_blocks, n_splits, B * Hkv)](
+    expert_attention_partial_kernel[(m_blocks, n_splits, B * Hkv * value_split)](
         query, *query.stride()[:3],
         prefix_key, *prefix_key.stride()[:3],
         prefix_value, *prefix_value.stride()[:3],
@@ -211,6 +217,7 @@ def expert_attention(query: Tensor, prefix_key: Tensor, prefix_value: Tensor, ke
         out, out.stride(0), out.stride(1), out.stride(2),
         Hkv, G, S, P, Sk, keys_per_split, total_rows, float(scaling),
         HAS_MASK=mask is not None, HEAD_DIM=D, BLOCK_M=block_m, BLOCK_N=block_n, DIRECT=direct,
+        BLOCK_DV=D // value_split,
         num_warps=num_warps, num_stages=num_stages,
     )
     if direct:

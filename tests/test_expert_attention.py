@@ -83,6 +83,14 @@ def test_forced_splits(splits):
     _check(args, 0.25, block_m=16, block_n=16, splits=splits)
 
 
+@pytest.mark.parametrize("splits", [1, 3], ids=lambda s: f"splits{s}")
+@pytest.mark.parametrize("value_split", [2, 4], ids=lambda v: f"dv{v}")
+def test_value_columns_split_between_programs(value_split, splits):
+    # D = 64 in 2 / 4 column blocks; with one split each program writes its own output columns
+    args = _inputs(2, 4, 2, 5, 7, 37, 64)
+    _check(args, 0.125, block_m=16, block_n=16, splits=splits, value_split=value_split)
+
+
 @pytest.mark.parametrize("fill", [NEG, float("-inf")], ids=["finfo-min", "minus-inf"])
 def test_fully_masked_columns(fill):
     # 44 keys in 3 splits of one 16-key tile: columns 16..31 are the whole middle split
@@ -191,7 +199,8 @@ def test_bad_argument_named(case):
         expert_attention(*args, 0.25)
 
 
-@pytest.mark.parametrize(("option", "value"), [("block_m", 8), ("block_n", 24), ("splits", 0), ("num_warps", 3)])
+@pytest.mark.parametrize(("option", "value"), [("block_m", 8), ("block_n", 24), ("splits", 0), ("num_warps", 3),
+                                               ("value_split", 3), ("value_split", 64)])
 def test_bad_option_named(option, value):
     with pytest.raises(ValueError, match=option):
         expert_attention(*_good(), 0.25, **{option: value})

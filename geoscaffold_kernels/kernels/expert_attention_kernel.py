@@ -33,9 +33,10 @@ def expert_attention_partial_kernel(
     out_ptr, stride_ob, stride_os, stride_oh,
     Hkv, G, S, P, Sk, keys_per_split, total_rows, scaling,
     HAS_MASK: tl.constexpr, HEAD_DIM: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr,
-    DIRECT: tl.constexpr,
+    DIRECT: tl.constexpr, BLOCK_DV: tl.constexpr,
 ):
-    """One ``[BLOCK_M]`` row tile of one kv head over the keys of one split. Grid ``(m_blocks, splits, B*Hkv)``.
+    """One ``[BLOCK_M]`` row tile of one kv head over the keys of one split, for ``BLOCK_DV`` of the value's
+    ``HEAD_DIM`` columns. Grid ``(m_blocks, splits, B*Hkv*(HEAD_DIM // BLOCK_DV))``.
 
     Pointers / arguments (strides in elements; the last dim of every tensor has stride 1):
       q_ptr               query [B, H, S, HEAD_DIM]; stride_qb/qh/qs
@@ -54,10 +55,15 @@ def expert_attention_partial_kernel(
     Constexprs: HAS_MASK, HEAD_DIM (a power of two >= 16), BLOCK_M (rows per tile), BLOCK_N (keys per tile);
     both blocks powers of two >= 16 (tl.dot's minimum). DIRECT: one split holds every key, so the program
     normalizes and writes the output itself (no partials, no combine launch; m / l / acc are not touched).
+    BLOCK_DV: value columns per program (a power of two dividing HEAD_DIM): below HEAD_DIM, the programs of one
+    row tile split the ``[BLOCK_M, HEAD_DIM]`` float32 accumulator between them (each recomputes the same
+    scores, cheap next to the value product) for fewer registers a program and more programs; the one with the
+    first columns writes m / l.
     """
     pid_m = tl.program_id(0)
     split = tl.program_id(1)
-    bh = tl.program_id(2)
+    bh = tl.program_id(2) // (HEAD_DIM // BLOCK_DV)
+    dv = tl.program_id(2) % (HEAD_DIM // BLOCK_DV)
     b = bh // Hkv
     hk = bh % Hkv
 
@@ -66,6 +72,7 @@ def expert_attention_partial_kernel(
     head = hk * G + r // S
     sq = r % S
     d = tl.arange(0, HEAD_DIM)
+    dcols = dv * BLOCK_DV + tl.arange(0, BLOCK_DV)  # this program's value / output columns
 
     b64 = b.to(tl.int64)
     q_rows = q_ptr + b64 * stride_qb + head.to(tl.int64) * stride_qh + sq.to(tl.int64) * stride_qs
@@ -79,7 +86,7 @@ def expert_attention_partial_kernel(
 
     m_i = tl.full((BLOCK_M,), float("-inf"), dtype=tl.float32)
     l_i = tl.zeros((BLOCK_M,), dtype=tl.float32)
-    acc = tl.zeros((BLOCK_M, HEAD_DIM), dtype=tl.float32)
+    acc = tl.zeros((BLOCK_M, BLOCK_DV), dtype=tl.float32)
 
     L = P + Sk
     start = split * keys_per_split
@@ -114,8 +121,9 @@ def expert_attention_partial_kernel(
 
         vt = tl.where(
             in_prefix[:, None],
-            tl.load(pv_base + j[:, None].to(tl.int64) * stride_pvs + d[None, :], mask=in_prefix[:, None], other=0.0),
-            tl.load(v_base + (j - P)[:, None].to(tl.int64) * stride_vs + d[None, :], mask=in_suffix[:, None],
+            tl.load(pv_base + j[:, None].to(tl.int64) * stride_pvs + dcols[None, :], mask=in_prefix[:, None],
+                    other=0.0),
+            tl.load(v_base + (j - P)[:, None].to(tl.int64) * stride_vs + dcols[None, :], mask=in_suffix[:, None],
                     other=0.0),
         )
         acc = acc * alpha[:, None] + tl.dot(p.to(vt.dtype), vt, input_precision="ieee")
@@ -125,13 +133,13 @@ def expert_attention_partial_kernel(
         # as the combine does for one split: a row -inf everywhere is 0 / 0 = NaN, like eager's softmax
         o = acc / l_i[:, None]
         out_rows = out_ptr + b64 * stride_ob + sq.to(tl.int64) * stride_os + head.to(tl.int64) * stride_oh
-        tl.store(out_rows[:, None] + d[None, :], o.to(out_ptr.dtype.element_ty), mask=row_ok[:, None])
+        tl.store(out_rows[:, None] + dcols[None, :], o.to(out_ptr.dtype.element_ty), mask=row_ok[:, None])
         return
     row = bh.to(tl.int64) * G * S + r
     out_row = split.to(tl.int64) * total_rows + row
-    tl.store(m_ptr + out_row, m_i, mask=row_ok)
-    tl.store(l_ptr + out_row, l_i, mask=row_ok)
-    tl.store(acc_ptr + out_row[:, None] * HEAD_DIM + d[None, :], acc, mask=row_ok[:, None])
+    tl.store(m_ptr + out_row, m_i, mask=row_ok & (dv == 0))
+    tl.store(l_ptr + out_row, l_i, mask=row_ok & (dv == 0))
+    tl.store(acc_ptr + out_row[:, None] * HEAD_DIM + dcols[None, :], acc, mask=row_ok[:, None])
 
 
 @triton.jit
