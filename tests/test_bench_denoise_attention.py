@@ -79,6 +79,7 @@ def test_results_render_in_the_report(tmp_path: Path) -> None:
 def test_every_fused_config_is_the_same_attention(config: str) -> None:
     """Each launch configuration fused_best may pick computes the same attention (interpreted on a CPU; the
     blocks are clamped by the launcher where the shape is smaller)."""
-    query, key, value, mask = bench.attention_inputs(1, 4, 37, 5, 16, torch.float32, torch.device("cpu"), seed=4)
+    # head dim 64: a value_split of 4 leaves the kernel 16 columns, its minimum
+    query, key, value, mask = bench.attention_inputs(1, 4, 37, 5, 64, torch.float32, torch.device("cpu"), seed=4)
     torch.testing.assert_close(bench.fused(query, key, value, mask, config), bench.eager(query, key, value, mask),
                                rtol=1e-5, atol=1e-5)
