@@ -1,8 +1,9 @@
 """Split-K attention of pi0.5's action expert: queries over ``[prefix cache, suffix]`` keys, no concatenation.
 
-Two launches. ``expert_attention_partial_kernel`` runs an online softmax over one key range (a split) for a
-tile of rows and writes the split's running max ``m``, sum ``l`` and unnormalized output ``acc``;
-``expert_attention_combine_kernel`` rescales the splits to a common max and writes the normalized output.
+Two launches, or one. ``expert_attention_partial_kernel`` runs an online softmax over one key range (a split)
+for a tile of rows and writes the split's running max ``m``, sum ``l`` and unnormalized output ``acc``;
+``expert_attention_combine_kernel`` rescales the splits to a common max and writes the normalized output. With
+one split (``DIRECT``) the partial kernel normalizes and writes the output itself.
 Splitting the keys gives enough programs to fill the GPU at B = 1 (50 queries, one kv head), and the fixed
 order of the combine keeps the result independent of scheduling (no atomics).
 
