@@ -18,7 +18,12 @@ in these forms, replayed from a CUDA graph like the whole-call graph replays the
   which times its Triton GEMM templates against cuBLAS and keeps the fastest;
 - ``splitk``: the split-K Triton prototype of ``benchmarks/splitk_gemm.py``, the fastest of its ``CONFIGS``
   (``splitk_config`` says which; on a CPU only under ``TRITON_INTERPRET=1``);
-- ``floor``: a device copy of the weight's bytes (what any kernel that reads the weights once must at least pay).
+- ``floor``: a device copy of the weight's bytes (read and written: twice a GEMM's weight traffic);
+- ``read``: a float32 sum over the weight (its bytes read once, nothing written: the floor of a kernel whose only
+  traffic is the weights; added in session 49, after session 48 compared with ``floor`` alone).
+
+``--model vlm`` times the prefill language model's projections instead (Gemma 2B), at ``--rows`` row counts
+(a pruned prefill's prefix: 150 rows for 2 cameras at R = 0.8, 162 for 3 slots with ``drop_padding``).
 
 Every form runs over ``--copies`` different weight matrices of the shape in turn (default 18, the expert's depth)
 and its time is per matrix: one matrix replayed alone would be read from L2, not from device memory as in the
@@ -27,6 +32,7 @@ call. Files from before session 48 timed one matrix (``copies`` absent there).
 For each form it gives the median time and the largest difference to ``linear`` (summation order only).
 
     python benchmarks/bench_expert_gemms.py --out OUT [--autotune]     # GPU, bf16
+    python benchmarks/bench_expert_gemms.py --model vlm --rows 150,560 --out OUT        # the prefill's GEMMs
     python benchmarks/bench_expert_gemms.py --device cpu --out /tmp/x  # CPU smoke (float32, timed eagerly)
 
 Writes ``<out>/gemms_<card>.json`` (CPU: ``gemms_cpu.json``), rendered by ``benchmarks/report.py``.
@@ -56,7 +62,14 @@ PROJECTIONS = (
     ("q", 1024, 2048), ("k", 1024, 256), ("v", 1024, 256), ("qkv_merged", 1024, 2560), ("o", 2048, 1024),
     ("gate", 1024, 4096), ("up", 1024, 4096), ("gate_up_merged", 1024, 8192), ("down", 4096, 1024),
 )
-FORMS = ("linear", "swapped", "transposed", "autotuned", "splitk", "floor")
+# the same for the prefill's language model (PaliGemma's Gemma 2B: width 2048, 8 query heads and 1 key/value
+# head of 256, MLP 16384): at a pruned prefix (~150-350 rows) these read 8-128 MB of weights for little arithmetic
+VLM_PROJECTIONS = (
+    ("q", 2048, 2048), ("k", 2048, 256), ("v", 2048, 256), ("qkv_merged", 2048, 2560), ("o", 2048, 2048),
+    ("gate", 2048, 16384), ("up", 2048, 16384), ("gate_up_merged", 2048, 32768), ("down", 16384, 2048),
+)
+MODELS = {"expert": PROJECTIONS, "vlm": VLM_PROJECTIONS}
+FORMS = ("linear", "swapped", "transposed", "autotuned", "splitk", "floor", "read")
 
 
 def linear(x: Tensor, weight: Tensor) -> Tensor:
@@ -71,11 +84,13 @@ def swapped(x: Tensor, weight: Tensor) -> Tensor:
 
 def projection_inputs(rows: int, in_features: int, out_features: int, dtype: torch.dtype, device: torch.device,
                       seed: int = 0) -> tuple[Tensor, Tensor]:
-    """``x: [rows, in_features]`` and ``weight: [out_features, in_features]`` at the scale of a trained layer."""
-    generator = torch.Generator().manual_seed(seed)
-    x = torch.randn(rows, in_features, generator=generator)
-    weight = torch.randn(out_features, in_features, generator=generator) / in_features ** 0.5
-    return x.to(device, dtype), weight.to(device, dtype)
+    """``x: [rows, in_features]`` and ``weight: [out_features, in_features]`` at the scale of a trained layer.
+
+    Drawn on ``device`` (a CPU generator would spend seconds on each of the 18 copies of a 128 MB prefill weight)."""
+    generator = torch.Generator(device=device).manual_seed(seed)
+    x = torch.randn(rows, in_features, generator=generator, device=device)
+    weight = torch.randn(out_features, in_features, generator=generator, device=device) / in_features ** 0.5
+    return x.to(dtype), weight.to(dtype)
 
 
 def weight_floor(weights: list[Tensor]) -> Callable[[], None]:
@@ -88,6 +103,18 @@ def weight_floor(weights: list[Tensor]) -> Callable[[], None]:
             target.copy_(weight)
 
     return copy_all
+
+
+def weight_read(weights: list[Tensor]) -> Callable[[], None]:
+    """A float32 sum over each weight: reads the weights' bytes once and writes nothing (the floor of a kernel
+    whose only traffic is the weights; :func:`weight_floor`'s copy also writes them)."""
+    total = torch.empty((), device=weights[0].device, dtype=torch.float32)
+
+    def read_all() -> None:
+        for weight in weights:
+            torch.sum(weight, dim=(0, 1), dtype=torch.float32, out=total)
+
+    return read_all
 
 
 def per_weight_us(fn: Callable[[Tensor, Tensor], Tensor], x: Tensor, weights: list[Tensor], device: torch.device,
@@ -123,8 +150,9 @@ def measure(rows: int, in_features: int, out_features: int, args: argparse.Names
         torch._dynamo.config.recompile_limit = max(64, torch._dynamo.config.recompile_limit)
         functions["autotuned"] = torch.compile(linear, mode="max-autotune-no-cudagraphs", dynamic=False)
     for form in FORMS:
-        if form == "floor":
-            row[form] = {"us": round(median_us(weight_floor(weights), device, args.rep) / len(weights), 2),
+        if form in ("floor", "read"):
+            bytes_fn = weight_floor if form == "floor" else weight_read
+            row[form] = {"us": round(median_us(bytes_fn(weights), device, args.rep) / len(weights), 2),
                          "max_diff": None}
             continue
         if form == "splitk":
@@ -163,12 +191,12 @@ def splitk_best(x: Tensor, weights: list[Tensor], reference: Tensor, args: argpa
 def results_table(results: list[dict[str, Any]]) -> dict[str, Any]:
     """``columns`` / ``rows`` of the results, as ``benchmarks/report.py`` renders a results file."""
     columns = ["projection", "M", "K", "N", "weight MB"] + [f"{form} us" for form in FORMS] + [
-        "splitk block_n x split"] + [f"{form} diff" for form in FORMS if form != "floor"]
+        "splitk block_n x split"] + [f"{form} diff" for form in FORMS if form not in ("floor", "read")]
     rows = [[r["projection"], r["M"], r["K"], r["N"], r["weight_mb"],
              *(r[form]["us"] for form in FORMS),
              "-" if r.get("splitk_config") is None else "x".join(map(str, r["splitk_config"])),
              *(None if r[form]["max_diff"] is None else float(f"{r[form]['max_diff']:.2g}")
-               for form in FORMS if form != "floor")] for r in results]
+               for form in FORMS if form not in ("floor", "read"))] for r in results]
     return {"columns": columns, "rows": rows}
 
 
@@ -176,6 +204,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True)
     parser.add_argument("--device", default="cuda")
+    parser.add_argument("--model", choices=sorted(MODELS), default="expert",
+                        help="whose projections: the action expert's (default) or the prefill's language model's "
+                             "(writes gemms_vlm_<card>.json)")
+    parser.add_argument("--projections", default="",
+                        help="comma-separated projection names to time (default: every one of --model)")
+    parser.add_argument("--rows", default="",
+                        help="comma-separated row counts, instead of --batches x --suffix (e.g. the prefix "
+                             "lengths of a pruned prefill: 150,353)")
     parser.add_argument("--batches", default="1,8", help="batch sizes; rows = batch x --suffix")
     parser.add_argument("--suffix", type=int, default=50, help="action tokens per sample (pi0.5's chunk)")
     parser.add_argument("--scale", type=int, default=1, help="divide every width by this (CPU smoke tests)")
@@ -197,20 +233,31 @@ def main(argv: list[str] | None = None) -> int:
                                          *(argv if argv is not None else sys.argv[1:])])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / f"gemms_{_slug(header['card']) if device.type == 'cuda' else 'cpu'}.json"
+    card = _slug(header["card"]) if device.type == "cuda" else "cpu"
+    path = out / (f"gemms_{card}.json" if args.model == "expert" else f"gemms_{args.model}_{card}.json")
+    projections = MODELS[args.model]
+    if args.projections:
+        wanted = args.projections.split(",")
+        unknown = sorted(set(wanted) - {name for name, _, _ in projections})
+        if unknown:
+            parser.error(f"--projections: unknown {unknown} for --model {args.model}")
+        projections = tuple(p for p in projections if p[0] in wanted)
+    # (batch or None, rows): --rows gives row counts directly (a prefix length is not a batch of chunks)
+    sizes = ([(None, int(r)) for r in args.rows.split(",")] if args.rows
+             else [(int(b), int(b) * args.suffix) for b in args.batches.split(",")])
+    whose = "the action expert's" if args.model == "expert" else "the prefill language model's"
     results = []
-    for batch in (int(b) for b in args.batches.split(",")):
-        for name, in_features, out_features in PROJECTIONS:
-            row = measure(batch * args.suffix, in_features // args.scale, out_features // args.scale, args, dtype,
-                          device)
+    for batch, rows in sizes:
+        for name, in_features, out_features in projections:
+            row = measure(rows, in_features // args.scale, out_features // args.scale, args, dtype, device)
             results.append({"projection": name, "batch": batch, **row})
             print(f"B={batch} {name:15s} M={row['M']:4d} K={row['K']:5d} N={row['N']:5d} "
                   + " ".join(f"{form}={row[form]['us']}us" for form in FORMS), flush=True)
             # after every shape, so a step cut short by its time limit still leaves what it measured
             path.write_text(json.dumps({
-                "title": "the action expert's projections alone, by form (median us per call; max |diff| to "
-                         "linear)", **header, "dtype": str(dtype).removeprefix("torch."), "copies": args.copies, "forms": list(FORMS),
-                "results": results, **results_table(results)}, indent=1))
+                "title": f"{whose} projections alone, by form (median us per call; max |diff| to linear)",
+                **header, "model": args.model, "dtype": str(dtype).removeprefix("torch."), "copies": args.copies,
+                "forms": list(FORMS), "results": results, **results_table(results)}, indent=1))
     print(f"\nwrote {path}")
     return 0
 

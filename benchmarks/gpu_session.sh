@@ -36,6 +36,8 @@
 #   gemms   the action expert's projections alone, by form: nn.Linear as lerobot runs it, operands swapped, inductor's
 #           max-autotune pick, and a copy of the weights' bytes as the floor (benchmarks/bench_expert_gemms.py:
 #           gemms_<card>.json; a diagnostic for the GEMMs every call pays, pruned or not)
+#   gemms_vlm  the same for the prefill language model's projections (Gemma 2B) at a pruned prefix's row counts
+#           (GEOSCAFFOLD_VLM_ROWS, default 150,162,560; gemms_vlm_<card>.json; no inductor tuning)
 #   e2e_blocks  the whole-call graph with compile_blocks=True (engine graph+blocks), 3 slots, B=1, the four R = 0.8
 #           check methods (appends to e2e_<card>.json; on the card that holds the compile rows, for graph_vs_compile)
 #   transformers  the transformers integration's CUDA-graph test, then the OpenVLA-OFT-shaped Llama-2-7B
@@ -55,6 +57,7 @@
 # "e2e_b1 e2e" runs the B = 1 rows first and goes on with the rest (both resume from the same file) in one call.
 # GEOSCAFFOLD_GEMMS_ARGS: arguments of the gemms step (default --autotune; "" skips inductor's tuning, e.g.
 #   "--batches 1").
+# GEOSCAFFOLD_VLM_ROWS: row counts of the gemms_vlm step (default 150,162,560).
 # GEOSCAFFOLD_PROFILE_ARGS: extra arguments of the profile step (e.g. "--engine graph --batch 8").
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 # GEOSCAFFOLD_COMPILE_REDO: methods the e2e_compile step compiles again although the file has them (--redo).
@@ -178,6 +181,9 @@ run_step() {
     attn_kernel) step attn_kernel 120 python -m pytest -q -rfE -p no:cacheprovider tests/test_expert_attention.py ;;
     attention) step attention 150 python benchmarks/bench_denoise_attention.py --out "$out" --rep 100 ;;
     gemms) step gemms 240 python benchmarks/bench_expert_gemms.py --out "$out" --rep 100 ${GEOSCAFFOLD_GEMMS_ARGS---autotune} ;;
+    gemms_vlm) step gemms_vlm 200 python benchmarks/bench_expert_gemms.py --out "$out" --rep 100 --model vlm \
+                 --rows "${GEOSCAFFOLD_VLM_ROWS:-150,162,560}" --projections qkv_merged,o,gate,up,gate_up_merged,down \
+                 --splitk-configs 64x1,64x4 ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \

@@ -46,7 +46,7 @@ def test_cpu_run_writes_and_renders(tmp_path: Path) -> None:
         assert r["M"] == 50 * r["batch"] and r["linear"]["max_diff"] == 0.0
         for form in ("swapped", "transposed"):
             assert r[form]["us"] > 0 and r[form]["max_diff"] < 1e-4, form
-        assert r["floor"]["us"] > 0
+        assert r["floor"]["us"] > 0 and r["read"]["us"] > 0
         assert r["autotuned"]["us"] is None  # GPU only
         assert r["splitk"]["us"] > 0 and r["splitk"]["max_diff"] < 1e-4 and r["splitk_config"] in ([32, 2], [64, 1])
     assert len(data["rows"]) == len(data["results"]) and all(len(row) == len(data["columns"]) for row in data["rows"])
@@ -73,6 +73,27 @@ def test_splitk_prototype_names_bad_operands() -> None:
         splitk_linear(torch.zeros(4, 8), torch.zeros(3, 9))
     with pytest.raises(ValueError, match="contiguous"):
         splitk_linear(torch.zeros(8, 4).t(), torch.zeros(3, 8))
+
+
+def test_vlm_rows_run_the_prefill_projections(tmp_path: Path) -> None:
+    """--model vlm --rows: the language model's shapes at the given row counts, in their own file."""
+    assert bench.main(["--device", "cpu", "--out", str(tmp_path), "--scale", "64", "--rep", "30", "--model", "vlm",
+                       "--rows", "7,20", "--projections", "gate_up_merged,down", "--splitk-configs", "32x1",
+                       "--copies", "2"]) == 0
+    data = json.loads((tmp_path / "gemms_vlm_cpu.json").read_text())
+    shapes = {name: (k, n) for name, k, n in bench.VLM_PROJECTIONS}
+    assert data["model"] == "vlm" and "language model" in data["title"]
+    assert [(r["projection"], r["M"]) for r in data["results"]] == [
+        ("gate_up_merged", 7), ("down", 7), ("gate_up_merged", 20), ("down", 20)]
+    for r in data["results"]:
+        assert (r["K"] * 64, r["N"] * 64) == shapes[r["projection"]] and r["batch"] is None
+    assert shapes["gate_up_merged"] == (2048, shapes["gate"][1] + shapes["up"][1])
+    assert shapes["down"] == (shapes["up"][1], 2048)
+
+
+def test_unknown_projection_is_named() -> None:
+    with pytest.raises(SystemExit):
+        bench.main(["--device", "cpu", "--out", "/tmp/unused", "--model", "vlm", "--projections", "gate,qkv_fused"])
 
 
 def test_each_form_is_timed_over_every_weight_copy() -> None:
