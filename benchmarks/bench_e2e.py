@@ -16,6 +16,8 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
   in the graph, as every graph row before session 45 did;
 - ``+merged`` (``graph+blocks+images+time+merged``): with ``merge_projections=True`` too (the action expert's
   q / k / v and gate / up as one GEMM each; ``integrations/lerobot/merged_projections.py``);
+- ``+merged_all`` (``graph+blocks+images+time+merged_all``): with ``merge_projections="all"`` (the prefill language
+  model's q / k / v and gate / up stacked too: weight-bound GEMMs at a pruned prefix's row count);
 - ``+autotune`` (``graph+blocks+images+time+merged+autotune``): the blocks compiled in
   ``"max-autotune-no-cudagraphs"`` (``compile_blocks="max-autotune-no-cudagraphs"``: inductor times its Triton
   GEMM templates against cuBLAS for every GEMM inside a compiled block and records the fastest; ``capture_s``
@@ -93,7 +95,7 @@ PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "com
 # pass False, so that their rows mean what they meant when recorded)
 GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time", "graph+blocks+images+time",
                  "graph+blocks+images+time+merged", "graph+blocks+images+time+merged+autotune",
-                 "graph+blocks+images+time+merged+attn")
+                 "graph+blocks+images+time+merged+attn", "graph+blocks+images+time+merged_all")
 # how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
 # engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
 PREFIX_CACHE = {"eager": "lerobot's copy", **dict.fromkeys(GRAPH_ENGINES, "in place"), "compile": "lerobot's copy"}
@@ -114,7 +116,8 @@ def graph_options(engine: str) -> dict[str, bool | str]:
     """``capture_sample_actions`` keyword arguments of one of :data:`GRAPH_ENGINES`."""
     blocks: bool | str = "max-autotune-no-cudagraphs" if "+autotune" in engine else "+blocks" in engine
     return {"compile_blocks": blocks, "encode_images_together": "+images" in engine,
-            "precompute_time_conditioning": "+time" in engine, "merge_projections": "+merged" in engine,
+            "precompute_time_conditioning": "+time" in engine,
+            "merge_projections": "all" if "+merged_all" in engine else "+merged" in engine,
             "fuse_attention": "+attn" in engine}
 
 
@@ -158,7 +161,7 @@ def _since(before: dict[str, float]) -> dict[str, float]:
 
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
                   iters: int, blocks: Any = None, in_place: bool = False, images_together: bool = False,
-                  time_table: bool = False, merged: bool = False, fused: bool = False) -> dict[str, float]:
+                  time_table: bool = False, merged: bool | str = False, fused: bool = False) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise), recorded
     with ``blocks`` (a ``CompiledBlocks``) active when given, an unpruned denoise reading the prefix cache in
     place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``), the encode as
@@ -180,7 +183,7 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
     runner = StageRunner(model, inputs, num_steps)
     handle = pruning_handle(model)
     views = encoded_views(handle, handle.pinned_drop_plan) if handle is not None else None
-    projections = MergedProjections(model) if merged else None
+    projections = MergedProjections(model, scope="expert" if merged is True else merged) if merged else None
     with (blocks.active() if blocks is not None else contextlib.nullcontext(),
           projections.active() if projections is not None else contextlib.nullcontext(),
           FusedExpertAttention(model).active() if fused else contextlib.nullcontext()):
@@ -489,7 +492,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: graph, graph+blocks, graph+blocks+images, graph+time, graph+blocks+images+time, graph+blocks+images+time+merged, graph+blocks+images+time+merged+autotune, graph+blocks+images+time+merged+attn)")
+    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: graph, graph+blocks, graph+blocks+images, graph+time, graph+blocks+images+time, graph+blocks+images+time+merged, graph+blocks+images+time+merged+autotune, graph+blocks+images+time+merged+attn, graph+blocks+images+time+merged_all)")
     parser.add_argument("--compile-modes", default="reduce-overhead", help="comma list of lerobot compile_mode")
     parser.add_argument("--shapes", default=",".join(SHAPES))
     parser.add_argument("--batches", default="1,8")

@@ -28,6 +28,9 @@
 #           attention as one fused Triton kernel over the prefix cache and the suffix), B = 1, the same three methods,
 #           in a fresh file OUT/attn/ (both timed in one process; GEOSCAFFOLD_ATTN_SHAPES: shapes, default
 #           slots3_text200)
+#   e2e_merged_all  graph+blocks+images+time+merged against +merged_all (merge_projections="all": the prefill language
+#           model's q / k / v and gate / up stacked too), B = 1, the same three methods, in a fresh file OUT/merged_all/
+#           (GEOSCAFFOLD_MERGED_SHAPES: shapes, default cams2_text48,slots3_text200; both timed in one process)
 #   profile the captured whole call's kernels by class (GEMM, inductor, copies, ...) per call, unpruned and R = 0.8
 #           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop)
 #   attention  the action expert's attention over each prefix length alone, by form: as lerobot runs it, keys padded
@@ -57,6 +60,7 @@
 # "e2e_b1 e2e" runs the B = 1 rows first and goes on with the rest (both resume from the same file) in one call.
 # GEOSCAFFOLD_GEMMS_ARGS: arguments of the gemms step (default --autotune; "" skips inductor's tuning, e.g.
 #   "--batches 1").
+# GEOSCAFFOLD_MERGED_SHAPES: shapes of the e2e_merged_all step (default cams2_text48,slots3_text200).
 # GEOSCAFFOLD_VLM_ROWS: row counts of the gemms_vlm step (default 150,162,560).
 # GEOSCAFFOLD_PROFILE_ARGS: extra arguments of the profile step (e.g. "--engine graph --batch 8").
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
@@ -178,6 +182,11 @@ run_step() {
                   --shapes "${GEOSCAFFOLD_ATTN_SHAPES:-slots3_text200}" --batches 1 \
                   --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/attn/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
+    e2e_merged_all) step e2e_merged_all 420 python benchmarks/bench_e2e.py --out "$out/merged_all" \
+                  --engines graph+blocks+images+time+merged,graph+blocks+images+time+merged_all \
+                  --shapes "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" --batches 1 \
+                  --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
+                for file in "$out"/merged_all/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -40; done ;;
     attn_kernel) step attn_kernel 120 python -m pytest -q -rfE -p no:cacheprovider tests/test_expert_attention.py ;;
     attention) step attention 150 python benchmarks/bench_denoise_attention.py --out "$out" --rep 100 ;;
     gemms) step gemms 240 python benchmarks/bench_expert_gemms.py --out "$out" --rep 100 ${GEOSCAFFOLD_GEMMS_ARGS---autotune} ;;

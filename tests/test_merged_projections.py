@@ -94,6 +94,49 @@ def test_inside_active_the_groups_run_as_one_gemm_and_the_actions_equal_lerobots
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
+def _language_layers(policy):
+    return policy.model.paligemma_with_expert.paligemma.model.language_model.layers
+
+
+@pytest.mark.parametrize(("kind", "pruning"), [("pi05", "unpruned"), ("pi05", "geoscaffold"),
+                                               ("pi05", "drop_padding"), ("pi0", "unpruned")])
+def test_scope_all_merges_the_language_models_groups_too(kind, pruning):
+    """scope="all": the prefill's q / k / v and gate / up run as one GEMM each as well (the pruned prefill's
+    anchor query recomputation included: its stacked GEMM replaces the q GEMM one for one), the vision tower's
+    are left alone, and the actions equal lerobot's to rounding."""
+    policy = copy.deepcopy(tiny_policy(kind))
+    model = policy.model
+    inputs = _inputs(policy, 24)
+    handle = None
+    if pruning != "unpruned":
+        handle = enable_pruning(policy, ratio=0.8, drop_padding=pruning == "drop_padding")
+    try:
+        with torch.no_grad():
+            if pruning == "drop_padding":
+                model.sample_actions(**inputs, num_steps=NUM_STEPS)
+                handle.pin_drop_plan(handle.last_drop_plan)
+            plain, merged_gemms = _Gemms(), _Gemms()
+            with plain:
+                want = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+            merged = MergedProjections(policy, scope="all")
+            language = {id(m) for layer in _language_layers(policy) for m in layer.modules()}
+            tower = {id(m) for m in model.paligemma_with_expert.paligemma.model.vision_tower.modules()}
+            in_language = [all(id(m) in language for m in g.members) for g in merged.groups]
+            assert sum(in_language) == 2 * len(_language_layers(policy)) and "'all'" in repr(merged)
+            assert not any(id(m) in tower for g in merged.groups for m in g.members)
+            with merged.active(), merged_gemms:
+                got = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+            merged.undo()
+    finally:
+        if handle is not None:
+            handle.disable()
+    expected = 3 * (len(_expert_layers(policy)) * NUM_STEPS + len(_language_layers(policy)))
+    assert plain.count - merged_gemms.count == expected
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="scope"):
+        MergedProjections(policy, scope="vlm")
+
+
 def test_a_member_called_out_of_turn_computes_its_own():
     policy = copy.deepcopy(tiny_policy("pi05"))
     merged = MergedProjections(policy)
@@ -134,8 +177,10 @@ def test_loads_update_the_stack_and_replaced_parameters_are_seen():
         stacks = [g.weight for g in graphs.projections.groups]
     assert all(m.weight.untyped_storage().data_ptr() not in {s.untyped_storage().data_ptr() for s in stacks}
                for m in mlp.modules() if isinstance(m, torch.nn.Linear))  # disable() separated them
-    with pytest.raises(TypeError, match="merge_projections"):
+    with pytest.raises(ValueError, match="merge_projections"):
         capture_sample_actions(policy, merge_projections="yes")
+    with pytest.raises(TypeError, match="merge_projections"):
+        capture_sample_actions(policy, merge_projections=1)
     merged = MergedProjections(policy)
     _expert_layers(policy)[0].self_attn.v_proj.weight = torch.nn.Parameter(torch.zeros(1))
     with pytest.raises(RuntimeError, match="replaced since they were merged"), merged.active():

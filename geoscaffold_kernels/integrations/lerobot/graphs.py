@@ -68,6 +68,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from .blocks import BLOCK_MODES, CompiledBlocks
 from .fused_attention import FusedExpertAttention
 from .images_together import images_encoded_together
+from .merged_projections import SCOPES as MERGE_SCOPES
 from .merged_projections import MergedProjections
 from .padding import DropPlan, plan_for_batch
 from .prefix_in_place import prefix_read_in_place
@@ -248,7 +249,8 @@ class WholeCallGraph:
             parameters made views of the stack, so no memory is held twice; stacked again when a capture finds
             them replaced, e.g. by ``policy.to(device)``; ``disable()`` separates them again). Fewer, wider
             GEMMs in the launch-bound denoise loop; equal to the eager call only to rounding (another GEMM kernel
-            may sum in another order), so off by default.
+            may sum in another order), so off by default. ``True`` is ``"expert"``; ``"all"`` merges the prefill
+            language model's groups too (its weight-bound GEMMs at a pruned prefix's 150-350 rows).
         fuse_attention: record the action expert's attention as one fused kernel over the prefix cache and the
             suffix, read where they lie (:mod:`.fused_attention`: no concatenation of the prefix per layer and
             step, one or two launches instead of 6-7). Equal to the eager call to bfloat16 rounding (another order
@@ -275,8 +277,11 @@ class WholeCallGraph:
             raise TypeError(f"prefix_in_place must be a bool, got {type(prefix_in_place).__name__}")
         if not isinstance(encode_images_together, bool):
             raise TypeError(f"encode_images_together must be a bool, got {type(encode_images_together).__name__}")
-        if not isinstance(merge_projections, bool):
-            raise TypeError(f"merge_projections must be a bool, got {type(merge_projections).__name__}")
+        if not isinstance(merge_projections, (bool, str)):
+            raise TypeError(f"merge_projections must be a bool or one of {MERGE_SCOPES}, got "
+                            f"{type(merge_projections).__name__}")
+        if isinstance(merge_projections, str) and merge_projections not in MERGE_SCOPES:
+            raise ValueError(f"merge_projections must be one of {MERGE_SCOPES} (or a bool), got {merge_projections!r}")
         if not isinstance(fuse_attention, bool):
             raise TypeError(f"fuse_attention must be a bool, got {type(fuse_attention).__name__}")
         if not isinstance(precompute_time_conditioning, bool):
@@ -303,7 +308,8 @@ class WholeCallGraph:
         # The uncompiled method, also under lerobot's compile_model=True (whose torch.compile'd attribute is
         # shadowed, and restored by disable()).
         self._eager: Callable[..., Tensor] = type(model).sample_actions.__get__(model)
-        self.merge_projections = merge_projections
+        # the scope MergedProjections stacks ("expert" / "all"), or False; True is "expert"
+        self.merge_projections: str | bool = "expert" if merge_projections is True else merge_projections
         self.fuse_attention = fuse_attention
         self.attention = FusedExpertAttention(model) if fuse_attention else None
         # stacked at the first capture, from the parameters the model holds then (lerobot moves a policy to its
@@ -423,7 +429,8 @@ class WholeCallGraph:
         table = TimeConditioningTable(self.model) if self.precompute_time_conditioning else None
         table = table if table is not None and table.linears else None
         if self.merge_projections and (self.projections is None or not self.projections.intact()):
-            self.projections = MergedProjections(self.model)  # stack the parameters the model holds now
+            # stack the parameters the model holds now
+            self.projections = MergedProjections(self.model, scope=self.merge_projections)
         try:
             if handle is not None and isinstance(plan, DropPlan):
                 handle._pinned_plan = plan  # the graph bakes this plan in (restored below)

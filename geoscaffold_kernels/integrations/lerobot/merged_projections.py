@@ -19,9 +19,14 @@ Not bit for bit: the stacked GEMM gives each output the same dot product, but cu
 another kernel, and with it another order of the float32 sums, for the wider problem. So it is opt-in
 (``capture_sample_actions(merge_projections=True)``), like ``encode_images_together``.
 
-Only the action expert (``gemma_expert``): PaliGemma's prefill GEMMs are large enough to run well apart (and
-pruning shortens them), and SigLIP's run once per call. Under ``compile_blocks=True`` the MLPs are compiled
-blocks; dynamo traces the routing (one graph, the stacked weight an input, no graph break).
+Which Linears (``scope``): ``"expert"`` (the default) merges the action expert's (``gemma_expert``);
+``"all"`` also the prefill language model's (PaliGemma's Gemma: q / k / v, gate / up of every decoder layer).
+A pruned prefill runs those at 150-350 rows, where a GEMM is bound by reading its 8-67 MB weight and cuBLAS's
+pick for the narrower problem reads it below the card's bandwidth (``benchmarks/bench_expert_gemms.py --model
+vlm``); SigLIP's run once per call and are left alone. Under ``compile_blocks=True`` the MLPs are compiled
+blocks; dynamo traces the routing (one graph, the stacked weight an input, no graph break). The anchor layer's
+query recomputation (``prefill.anchor_selection``) calls ``q_proj`` on a tensor of its own: as the group's first
+member it runs the stacked GEMM there (k / v columns computed and dropped, once a call).
 
 :meth:`MergedProjections.intact` says whether every Linear's parameters are still views of their stack (a
 ``model.to(...)`` or an assigned ``nn.Parameter`` replaces them; then the stack is stale), which the whole-call
@@ -39,8 +44,9 @@ from torch import Tensor, nn
 
 from .seam import resolve_model
 
-# (module class name, the Linears of one group in call order), in lerobot 0.6's action expert
+# (module class name, the Linears of one group in call order), in lerobot 0.6's action expert and language model
 GROUPS = (("GemmaAttention", ("q_proj", "k_proj", "v_proj")), ("GemmaMLP", ("gate_proj", "up_proj")))
+SCOPES = ("expert", "all")  # whose projections MergedProjections stacks (module docstring)
 _GROUP = "_geoscaffold_projection_group"  # instance attribute of a routed Linear: its ProjectionGroup
 
 
@@ -140,16 +146,23 @@ class MergedProjections:
 
     Args:
         policy: a ``PI05Policy`` / ``PI0Policy`` or the inner model.
+        scope: ``"expert"`` (the action expert's groups) or ``"all"`` (the language model's too).
 
-    Raises ``ValueError`` when the expert has no group to merge.
+    Raises ``ValueError`` for an unknown scope, or when the expert has no group to merge.
     """
 
-    def __init__(self, policy: Any) -> None:
+    def __init__(self, policy: Any, scope: str = "expert") -> None:
+        if scope not in SCOPES:
+            raise ValueError(f"scope must be one of {SCOPES}, got {scope!r}")
         model = resolve_model(policy)
         expert = model.paligemma_with_expert.gemma_expert
         members = _groups(expert)
         if not members:
             raise ValueError(f"the action expert of {type(model).__name__} has none of the projection groups {GROUPS}")
+        if scope == "all":
+            # SigLIP's modules are other classes (SiglipAttention / SiglipMLP): only the language model matches
+            members = _groups(model.paligemma_with_expert.paligemma) + members
+        self.scope = scope
         self.groups = [ProjectionGroup(m) for m in members]
         self._views = [view for group in self.groups for view in group._views]  # one flat list: checked per replay
 
@@ -195,4 +208,4 @@ class MergedProjections:
         for group in self.groups:
             sizes[len(group.members)] = sizes.get(len(group.members), 0) + 1
         listed = ", ".join(f"{count} of {size}" for size, count in sorted(sizes.items(), reverse=True))
-        return f"MergedProjections({listed} Linears)"
+        return f"MergedProjections({listed} Linears, scope={self.scope!r})"
