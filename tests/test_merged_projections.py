@@ -94,6 +94,14 @@ def test_inside_active_the_groups_run_as_one_gemm_and_the_actions_equal_lerobots
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
+def _tower_layers(policy):
+    return policy.model.paligemma_with_expert.paligemma.model.vision_tower.vision_model.encoder.layers
+
+
+def _slots(inputs):
+    return len(inputs["images"])
+
+
 def _language_layers(policy):
     return policy.model.paligemma_with_expert.paligemma.model.language_model.layers
 
@@ -101,9 +109,9 @@ def _language_layers(policy):
 @pytest.mark.parametrize(("kind", "pruning"), [("pi05", "unpruned"), ("pi05", "geoscaffold"),
                                                ("pi05", "drop_padding"), ("pi0", "unpruned")])
 def test_scope_all_merges_the_language_models_groups_too(kind, pruning):
-    """scope="all": the prefill's q / k / v and gate / up run as one GEMM each as well (the pruned prefill's
-    anchor query recomputation included: its stacked GEMM replaces the q GEMM one for one), the vision tower's
-    are left alone, and the actions equal lerobot's to rounding."""
+    """scope="all": the prefill's q / k / v and gate / up and the vision tower's q / k / v (biases stacked too)
+    run as one GEMM each as well (the pruned prefill's anchor query recomputation included: its stacked GEMM
+    replaces the q GEMM one for one), and the actions equal lerobot's to rounding."""
     policy = copy.deepcopy(tiny_policy(kind))
     model = policy.model
     inputs = _inputs(policy, 24)
@@ -122,15 +130,20 @@ def test_scope_all_merges_the_language_models_groups_too(kind, pruning):
             language = {id(m) for layer in _language_layers(policy) for m in layer.modules()}
             tower = {id(m) for m in model.paligemma_with_expert.paligemma.model.vision_tower.modules()}
             in_language = [all(id(m) in language for m in g.members) for g in merged.groups]
+            in_tower = [g for g in merged.groups if all(id(m) in tower for m in g.members)]
             assert sum(in_language) == 2 * len(_language_layers(policy)) and "'all'" in repr(merged)
-            assert not any(id(m) in tower for g in merged.groups for m in g.members)
+            assert len(in_tower) == len(_tower_layers(policy))
+            assert all(g.bias is not None and g.bias.shape == (g.weight.shape[0],) for g in in_tower)
             with merged.active(), merged_gemms:
                 got = model.sample_actions(**inputs, num_steps=NUM_STEPS)
             merged.undo()
     finally:
         if handle is not None:
             handle.disable()
-    expected = 3 * (len(_expert_layers(policy)) * NUM_STEPS + len(_language_layers(policy)))
+    # SigLIP: 2 of 3 GEMMs saved per layer and encoded slot (the dead slots of a pinned plan are not encoded)
+    slots = len(handle.pinned_drop_plan.views) if pruning == "drop_padding" else _slots(inputs)
+    expected = (3 * (len(_expert_layers(policy)) * NUM_STEPS + len(_language_layers(policy)))
+                + 2 * len(_tower_layers(policy)) * slots)
     assert plain.count - merged_gemms.count == expected
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="scope"):

@@ -20,10 +20,11 @@ another kernel, and with it another order of the float32 sums, for the wider pro
 (``capture_sample_actions(merge_projections=True)``), like ``encode_images_together``.
 
 Which Linears (``scope``): ``"expert"`` (the default) merges the action expert's (``gemma_expert``);
-``"all"`` also the prefill language model's (PaliGemma's Gemma: q / k / v, gate / up of every decoder layer).
-A pruned prefill runs those at 150-350 rows, where a GEMM is bound by reading its 8-67 MB weight and cuBLAS's
-pick for the narrower problem reads it below the card's bandwidth (``benchmarks/bench_expert_gemms.py --model
-vlm``); SigLIP's run once per call and are left alone. Under ``compile_blocks=True`` the MLPs are compiled
+``"all"`` also the prefill language model's (PaliGemma's Gemma: q / k / v, gate / up of every decoder layer)
+and the vision tower's (SigLIP: q / k / v, with their biases). A pruned prefill runs the language model's at
+150-350 rows, where a GEMM is bound by reading its 8-67 MB weight and cuBLAS's pick for the narrower problem
+reads it below the card's bandwidth (``benchmarks/bench_expert_gemms.py --model vlm``); SigLIP's three float32
+q / k / v GEMMs per layer were 0.87 ms of an H100 call (``results/profile_h100.json``). Under ``compile_blocks=True`` the MLPs are compiled
 blocks; dynamo traces the routing (one graph, the stacked weight an input, no graph break). The anchor layer's
 query recomputation (``prefill.anchor_selection``) calls ``q_proj`` on a tensor of its own: as the group's first
 member it runs the stacked GEMM there (k / v columns computed and dropped, once a call).
@@ -45,7 +46,8 @@ from torch import Tensor, nn
 from .seam import resolve_model
 
 # (module class name, the Linears of one group in call order), in lerobot 0.6's action expert and language model
-GROUPS = (("GemmaAttention", ("q_proj", "k_proj", "v_proj")), ("GemmaMLP", ("gate_proj", "up_proj")))
+GROUPS = (("GemmaAttention", ("q_proj", "k_proj", "v_proj")), ("GemmaMLP", ("gate_proj", "up_proj")),
+          ("SiglipAttention", ("q_proj", "k_proj", "v_proj")))
 SCOPES = ("expert", "all")  # whose projections MergedProjections stacks (module docstring)
 _GROUP = "_geoscaffold_projection_group"  # instance attribute of a routed Linear: its ProjectionGroup
 
@@ -159,8 +161,7 @@ class MergedProjections:
         members = _groups(expert)
         if not members:
             raise ValueError(f"the action expert of {type(model).__name__} has none of the projection groups {GROUPS}")
-        if scope == "all":
-            # SigLIP's modules are other classes (SiglipAttention / SiglipMLP): only the language model matches
+        if scope == "all":  # the language model's Gemma groups and SigLIP's attention (GROUPS, by class)
             members = _groups(model.paligemma_with_expert.paligemma) + members
         self.scope = scope
         self.groups = [ProjectionGroup(m) for m in members]
