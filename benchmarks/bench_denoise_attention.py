@@ -179,12 +179,13 @@ def median_us(fn: Callable[[], Any], device: torch.device, repeats: int) -> floa
 
 
 def measure(prefix: int, args: argparse.Namespace, dtype: torch.dtype, device: torch.device) -> dict[str, Any]:
-    """Every form of :data:`FORMS` over one prefix length: ``{form: {"us", "max_diff"}}`` plus ``P`` and ``L``."""
+    """Every form of ``args.forms`` (default :data:`FORMS`) over one prefix length: ``{form: {"us", "max_diff"}}``
+    plus ``P`` and ``L``."""
     query, key, value, mask = attention_inputs(args.batch, args.heads, prefix, args.suffix, args.head_dim, dtype,
                                                device)
     reference = eager(query, key, value, mask)
     row: dict[str, Any] = {"P": prefix, "L": prefix + args.suffix}
-    for form in FORMS:
+    for form in args.forms:
         if form == "fused_best":
             row[form], row["fused_config"] = fused_best(query, key, value, mask, reference, args, device)
             continue
@@ -197,23 +198,37 @@ def measure(prefix: int, args: argparse.Namespace, dtype: torch.dtype, device: t
 
 def fused_best(query: Tensor, key: Tensor, value: Tensor, mask: Tensor, reference: Tensor, args: argparse.Namespace,
                device: torch.device) -> tuple[dict[str, Any], str]:
-    """The fastest of ``args.fused_configs`` on these inputs: ``({"us", "max_diff"}, its config)``."""
+    """The fastest of ``args.fused_configs`` on these inputs: ``({"us", "max_diff", "sweep"}, its config)``;
+    ``sweep`` maps every config tried to its time (``best_overall_config`` picks one config for all lengths)."""
     best: tuple[float, str, float] | None = None
+    sweep: dict[str, float] = {}
     for config in args.fused_configs:
         out = fused(query, key, value, mask, config)
         us = median_us(lambda config=config: fused(query, key, value, mask, config), device, args.rep)
+        sweep[config] = round(us, 2)
         if best is None or us < best[0]:
             best = (us, config, float((out.float() - reference.float()).abs().max()))
-    return {"us": round(best[0], 2), "max_diff": best[2]}, best[1]
+    return {"us": round(best[0], 2), "max_diff": best[2], "sweep": sweep}, best[1]
 
 
-def results_table(results: list[dict[str, Any]]) -> dict[str, Any]:
+def best_overall_config(results: list[dict[str, Any]]) -> str | None:
+    """The one fused configuration with the least total time over every measured prefix length (each length's
+    call runs 180 times a call alike), or None without a sweep. What ``fuse_attention`` should launch with
+    (``GEOSCAFFOLD_EXPERT_ATTENTION_CONFIG``)."""
+    sweeps = [r["fused_best"]["sweep"] for r in results if "sweep" in r.get("fused_best", {})]
+    if not sweeps:
+        return None
+    common = set(sweeps[0]).intersection(*sweeps[1:])
+    return min(sorted(common), key=lambda config: sum(s[config] for s in sweeps))
+
+
+def results_table(results: list[dict[str, Any]], forms: tuple[str, ...] = FORMS) -> dict[str, Any]:
     """``columns`` / ``rows`` of the results, as ``benchmarks/report.py`` renders a results file: one row per
-    prefix length, per form its median us and max |diff| to eager."""
-    columns = ["shape", "method", "B", "keys L"] + [f"{form} {unit}" for form in FORMS for unit in ("us", "diff")] + [
+    prefix length, per form of ``forms`` its median us and max |diff| to eager."""
+    columns = ["shape", "method", "B", "keys L"] + [f"{form} {unit}" for form in forms for unit in ("us", "diff")] + [
         "fused_best config"]
     rows = [[r["shape"], r["method"], r["batch"], r["L"],
-             *(v for form in FORMS for v in (r[form]["us"], float(f"{r[form]['max_diff']:.2g}"))),
+             *(v for form in forms for v in (r[form]["us"], float(f"{r[form]['max_diff']:.2g}"))),
              r.get("fused_config", "-")] for r in results]
     return {"columns": columns, "rows": rows}
 
@@ -231,29 +246,41 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fused-configs", default=",".join(FUSED_CONFIGS),
                         help="block_m x block_n x splits x num_warps [x value_split] of the fused kernel fused_best "
                              "tries (0: default)")
+    parser.add_argument("--forms", default=",".join(FORMS),
+                        help="comma-separated forms to time (default: all); the eager reference is computed anyway")
     args = parser.parse_args(argv)
     args.fused_configs = args.fused_configs.split(",")
+    args.forms = tuple(args.forms.split(","))
+    unknown = sorted(set(args.forms) - set(FORMS))
+    if unknown:
+        parser.error(f"--forms: unknown {unknown}; choose from {FORMS}")
     device = torch.device(args.device)
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
     from geoscaffold_kernels.provenance import provenance
 
     header = provenance(device, command=["python", "benchmarks/bench_denoise_attention.py",
                                          *(argv if argv is not None else sys.argv[1:])])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"attention_{_slug(header['card']) if device.type == 'cuda' else 'cpu'}.json"
     results = []
     for shape, method, prefix in prefix_lengths([float(r) for r in args.ratios.split(",")]):
         results.append({"shape": shape, "method": method, "batch": args.batch,
                         **measure(prefix, args, dtype, device)})
         row = results[-1]
         print(f"{shape:15s} {method:32s} L={row['L']:5d} "
-              + " ".join(f"{form}={row[form]['us']:7.2f}us(d{row[form]['max_diff']:.1e})" for form in FORMS))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"attention_{_slug(header['card']) if device.type == 'cuda' else 'cpu'}.json"
-    path.write_text(json.dumps({
-        "title": "the action expert's attention over the prefix alone, by form (median us per call; max |diff| "
-                 "to eager)", **header, "dtype": str(dtype).removeprefix("torch."), "heads": args.heads,
-        "head_dim": args.head_dim, "suffix": args.suffix, "forms": list(FORMS), "results": results,
-        **results_table(results)}, indent=1))
+              + " ".join(f"{form}={row[form]['us']:7.2f}us(d{row[form]['max_diff']:.1e})" for form in args.forms)
+              + (f" fused_config={row['fused_config']}" if "fused_config" in row else ""), flush=True)
+        # after every prefix length: a step cut short by its time limit (session 49) still leaves what it measured
+        path.write_text(json.dumps({
+            "title": "the action expert's attention over the prefix alone, by form (median us per call; max "
+                     "|diff| to eager)", **header, "dtype": str(dtype).removeprefix("torch."), "heads": args.heads,
+            "head_dim": args.head_dim, "suffix": args.suffix, "forms": list(args.forms),
+            "best_overall_config": best_overall_config(results), "results": results,
+            **results_table(results, args.forms)}, indent=1))
+    overall = best_overall_config(results)
+    if overall is not None:
+        print(f"best overall fused config: {overall}")
     print(f"\nwrote {path}")
     return 0
 

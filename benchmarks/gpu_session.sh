@@ -12,6 +12,8 @@
 #   breakdown  where the pruned prefill spends time beyond the ideal loop (diagnostic)
 #   pybench the pytest-benchmark suite benchmarks/test_bench_select.py (pytest_benchmark.json)
 #   fastpath  GPU tests of the whole-call graph and lerobot's compile_model with pruning (tests/test_gpu_fast_path.py)
+#   attn_best  the fused attention's launch sweep at R = 0.8's prefix lengths (OUT/sweep/), then e2e_attn with its
+#           best_overall_config (GEOSCAFFOLD_EXPERT_ATTENTION_CONFIG)
 #   attn_kernel  the fused expert attention kernel against its reference on CUDA (tests/test_expert_attention.py,
 #           one process; bf16 at pi0.5's shapes included)
 #   e2e     whole action call per engine (eager, our whole-call graph) x method (e2e_<card>.json)
@@ -187,6 +189,12 @@ run_step() {
                   --shapes "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" --batches 1 \
                   --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/merged_all/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -40; done ;;
+    attn_best) step attn_sweep 120 python benchmarks/bench_denoise_attention.py --out "$out/sweep" --rep 60 --ratios 0.8 \
+                 --forms eager_cat,fused,fused_best
+               best=$(python -c "import json,sys; print(json.load(open(sys.argv[1])).get('best_overall_config') or '')" \
+                        "$out"/sweep/attention_*.json 2>/dev/null)
+               echo "   best overall fused config: ${best:-none}"
+               [[ -n "$best" ]] && GEOSCAFFOLD_EXPERT_ATTENTION_CONFIG="$best" run_step e2e_attn ;;
     attn_kernel) step attn_kernel 120 python -m pytest -q -rfE -p no:cacheprovider tests/test_expert_attention.py ;;
     attention) step attention 150 python benchmarks/bench_denoise_attention.py --out "$out" --rep 100 ;;
     gemms) step gemms 240 python benchmarks/bench_expert_gemms.py --out "$out" --rep 100 ${GEOSCAFFOLD_GEMMS_ARGS---autotune} ;;

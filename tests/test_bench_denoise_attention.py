@@ -65,6 +65,19 @@ def test_cpu_run_writes_every_form(tmp_path: Path) -> None:
         assert row[4] == result["eager"]["us"]
 
 
+def test_forms_restrict_what_is_timed(tmp_path: Path) -> None:
+    """--forms: only those forms are timed and tabled (the GPU sweep's quick rerun), an unknown one is named."""
+    assert bench.main(["--device", "cpu", "--out", str(tmp_path), "--head-dim", "16", "--rep", "30",
+                       "--ratios", "0.8", "--forms", "eager_cat,fused_best", "--fused-configs", "64x32x1x8"]) == 0
+    data = json.loads((tmp_path / "attention_cpu.json").read_text())
+    assert data["forms"] == ["eager_cat", "fused_best"]
+    assert all("eager" not in row and "fused" not in row and row["fused_best"]["max_diff"] < 1e-4
+               for row in data["results"])
+    assert data["columns"][4:6] == ["eager_cat us", "eager_cat diff"] and len(data["columns"]) == 9
+    with pytest.raises(SystemExit):
+        bench.main(["--device", "cpu", "--out", str(tmp_path), "--forms", "eager,flash"])
+
+
 def test_results_render_in_the_report(tmp_path: Path) -> None:
     """report.py refuses a results file without columns / rows (session 47: the first GPU file had none)."""
     import report

@@ -24,8 +24,10 @@ from geoscaffold_kernels import expert_attention as kernel_module
 from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
 from geoscaffold_kernels.integrations.lerobot.fused_attention import (
     ATTENTION_NAME,
+    CONFIG_VARIABLE,
     FusedExpertAttention,
     fused_expert_attention,
+    launch_options,
     stash_prefix,
 )
 from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
@@ -99,6 +101,36 @@ def _spy(module, note):
 
     module.forward = forward
     return lambda: module.__dict__.pop("forward")
+
+
+def test_the_launch_configuration_comes_from_the_environment(monkeypatch):
+    """GEOSCAFFOLD_EXPERT_ATTENTION_CONFIG reaches every launch (0: the launcher's default); a malformed value
+    raises naming the variable when the block is entered, before any call."""
+    seen: list[dict] = []
+    original = kernel_module.expert_attention
+
+    def recording(*args, **kwargs):
+        seen.append({k: kwargs.get(k) for k in ("block_m", "block_n", "splits", "num_warps", "value_split")})
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(kernel_module, "expert_attention", recording)
+    policy = tiny_policy("pi05")
+    batch = batch_for(policy, seed=32)
+    monkeypatch.setenv(CONFIG_VARIABLE, "32x64x0x4")  # (the tiny model's head dim 16 allows no value_split)
+    with torch.no_grad():
+        want = sample(policy, batch)
+        with FusedExpertAttention(policy).active(), prefix_read_in_place(policy.model):
+            got = sample(policy, batch)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert seen and all(s == {"block_m": 32, "block_n": 64, "splits": None, "num_warps": 4, "value_split": 1}
+                        for s in seen)
+    assert launch_options("") == {} and launch_options("64x32x1x8")["value_split"] == 1
+    assert launch_options("64x64x0x4x2") == {"block_m": 64, "block_n": 64, "splits": None, "num_warps": 4,
+                                             "value_split": 2}
+    for bad in ("64x32", "64x32x1x8x2x2", "big"):
+        monkeypatch.setenv(CONFIG_VARIABLE, bad)
+        with pytest.raises(ValueError, match=CONFIG_VARIABLE), FusedExpertAttention(policy).active():
+            pass
 
 
 def test_the_capture_option_routes_through_fused_attention():

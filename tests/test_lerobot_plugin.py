@@ -200,7 +200,9 @@ def test_cuda_graph_fields_capture_the_whole_call(checkpoints, tmp_path):
     assert together.graphs.encode_images_together and together.graphs.blocks is None
     assert not policy.graphs.merge_projections and not together.graphs.merge_projections
     merged = load(wrapped, cuda_graph=True, cuda_graph_merge_projections=True)
-    assert merged.graphs.merge_projections and merged.graphs.projections is None  # stacked at the first capture
+    assert merged.graphs.merge_projections == "expert" and merged.graphs.projections is None  # at the first capture
+    merged_all = load(wrapped, cuda_graph=True, cuda_graph_merge_projections="all")
+    assert merged_all.graphs.merge_projections == "all"
     policy.save_pretrained(tmp_path)
     assert json.loads((tmp_path / "config.json").read_text())["cuda_graph"] is True
 
@@ -235,8 +237,10 @@ def test_config_errors_name_the_field():
             config_cls(cuda_graph=True, cuda_graph_images_together=1)
         with pytest.raises(ValueError, match="cuda_graph_merge_projections needs cuda_graph"):
             config_cls(cuda_graph_merge_projections=True)
-        with pytest.raises(TypeError, match="cuda_graph_merge_projections"):
+        with pytest.raises(ValueError, match="cuda_graph_merge_projections"):
             config_cls(cuda_graph=True, cuda_graph_merge_projections="yes")
+        with pytest.raises(TypeError, match="cuda_graph_merge_projections"):
+            config_cls(cuda_graph=True, cuda_graph_merge_projections=1)
         with pytest.raises(ValueError, match="cuda_graph or compile_model"):
             config_cls(cuda_graph=True, compile_model=True)
         assert not config_cls().pruning_enabled

@@ -118,6 +118,10 @@ def test_the_whole_call_graph_fields_reach_a_served_checkpoint(stock, tmp_path, 
     assert main(["wrap-checkpoint", str(first), str(second), "--no-cuda-graph", "--no-compile-blocks",
                  "--no-images-together", "--no-merge-projections", "--force"]) == 0
     assert [_config(second)[k] for k in GRAPH] == [False, False, False, False]
+    assert main(["wrap-checkpoint", str(first), str(second), "--cuda-graph", "--merge-all-projections",
+                 "--force"]) == 0
+    assert _config(second)["cuda_graph_merge_projections"] == "all" and "merged (all)" in capsys.readouterr().out
+    assert PreTrainedConfig.from_pretrained(str(second), local_files_only=True).cuda_graph_merge_projections == "all"
     assert main(["wrap-checkpoint", str(stock), str(tmp_path / "y"), "--merge-projections"]) == 2
     assert "cuda_graph_merge_projections needs cuda_graph" in capsys.readouterr().err
     assert main(["wrap-checkpoint", str(stock), str(tmp_path / "z"), "--images-together"]) == 2

@@ -108,10 +108,14 @@ def _language_layers(policy):
 
 @pytest.mark.parametrize(("kind", "pruning"), [("pi05", "unpruned"), ("pi05", "geoscaffold"),
                                                ("pi05", "drop_padding"), ("pi0", "unpruned")])
-def test_scope_all_merges_the_language_models_groups_too(kind, pruning):
+def test_scope_all_merges_the_language_models_groups_too(kind, pruning, monkeypatch):
     """scope="all": the prefill's q / k / v and gate / up and the vision tower's q / k / v (biases stacked too)
     run as one GEMM each as well (the pruned prefill's anchor query recomputation included: its stacked GEMM
     replaces the q GEMM one for one), and the actions equal lerobot's to rounding."""
+    from geoscaffold_kernels.integrations.lerobot import merged_projections
+
+    # (the fixture's B * P rows pass the real limit: without one, every group here merges)
+    monkeypatch.setattr(merged_projections, "LANGUAGE_MLP_MAX_ROWS", None)
     policy = copy.deepcopy(tiny_policy(kind))
     model = policy.model
     inputs = _inputs(policy, 24)
@@ -148,6 +152,33 @@ def test_scope_all_merges_the_language_models_groups_too(kind, pruning):
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="scope"):
         MergedProjections(policy, scope="vlm")
+
+
+def test_above_max_rows_the_language_models_gate_up_run_apart(monkeypatch):
+    """LANGUAGE_MLP_MAX_ROWS: a prefill longer than it runs the language model's gate / up apart (slower
+    stacked at ~1000 rows), its q / k / v still stacked; the expert's groups have no limit."""
+    from geoscaffold_kernels.integrations.lerobot import merged_projections
+
+    policy = copy.deepcopy(tiny_policy("pi05"))
+    inputs = _inputs(policy, 25)
+    with torch.no_grad():
+        plain, limited = _Gemms(), _Gemms()
+        with plain:
+            want = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        monkeypatch.setattr(merged_projections, "LANGUAGE_MLP_MAX_ROWS", 3)  # below the fixture's prefix
+        merged = MergedProjections(policy, scope="all")
+        limits = {g.max_rows for g in merged.groups}
+        assert limits == {None, 3}
+        assert all((g.max_rows == 3) == (type(g.members[0]).__name__ == "Linear" and g.members[0] in
+                                          [layer.mlp.gate_proj for layer in _language_layers(policy)])
+                   for g in merged.groups)
+        with merged.active(), limited:
+            got = policy.model.sample_actions(**inputs, num_steps=NUM_STEPS)
+        merged.undo()
+    expected = (3 * len(_expert_layers(policy)) * NUM_STEPS + 2 * len(_language_layers(policy))
+                + 2 * len(_tower_layers(policy)) * _slots(inputs))
+    assert plain.count - limited.count == expected
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
 def test_a_member_called_out_of_turn_computes_its_own():

@@ -68,6 +68,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="with --cuda-graph: record the action expert's q/k/v and gate/up projections as one GEMM each",
     )
     p.add_argument(
+        "--merge-all-projections",
+        action="store_true",
+        help="with --cuda-graph: merge the prefill language model's and SigLIP's q/k/v (and gate/up) too "
+             "(cuda_graph_merge_projections='all')",
+    )
+    p.add_argument(
         "--hardlink",
         action="store_true",
         help="hard links instead of absolute symlinks (same filesystem; survives SRC moving)",
@@ -97,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
             cuda_graph=args.cuda_graph,
             cuda_graph_compile_blocks=args.compile_blocks,
             cuda_graph_images_together=args.images_together,
-            cuda_graph_merge_projections=args.merge_projections,
+            cuda_graph_merge_projections="all" if args.merge_all_projections else args.merge_projections,
             **{k: v for k, v in fields.items() if v is not None},
         )
     except (FileNotFoundError, FileExistsError, ValueError, TypeError, OSError) as error:
@@ -113,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
         f"layer {config['pruning_layer']}{', whole-call CUDA graph' if config['cuda_graph'] else ''}"
         f"{' with compiled blocks' if config['cuda_graph_compile_blocks'] else ''}"
         f"{', images encoded together' if config.get('cuda_graph_images_together') else ''}"
-        f"{', projections merged' if config.get('cuda_graph_merge_projections') else ''} "
+        f"{', projections merged' if config.get('cuda_graph_merge_projections') else ''}"
+        f"{' (all)' if config.get('cuda_graph_merge_projections') == 'all' else ''} "
         f"(weights linked from {args.src.resolve()})"
     )
     print(

@@ -34,15 +34,20 @@ configurations for the tuning. Calls outside a recording run lerobot's attention
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Iterator
 from typing import Any
 
 from torch import Tensor
 
 ATTENTION_NAME = "geoscaffold_fused_expert"  # the key in transformers' AttentionInterface
+# block_m x block_n x splits x num_warps [x value_split] of the kernel's launches (0: the launcher's default),
+# e.g. the best_overall_config of benchmarks/bench_denoise_attention.py on the card; unset: every default
+CONFIG_VARIABLE = "GEOSCAFFOLD_EXPERT_ATTENTION_CONFIG"
 # One dict per active recording (a stack: contexts may nest), layer index -> (prefix keys, prefix values) that
 # PrefixKV left for that layer's attention call.
 _stashes: list[dict[int, tuple[Tensor, Tensor]]] = []
+_options: dict[str, int | None] = {}  # launch_options() of the innermost active block
 
 
 def fused_implementation() -> str | None:
@@ -57,6 +62,26 @@ def stash_prefix(layer_idx: int, keys: Tensor, values: Tensor) -> bool:
         return False
     _stashes[-1][layer_idx] = (keys, values)
     return True
+
+
+def launch_options(config: str | None = None) -> dict[str, int | None]:
+    """``expert_attention`` keyword arguments from ``config`` (default: the environment's
+    :data:`CONFIG_VARIABLE`): ``"64x32x1x8"`` or ``"64x32x0x4x2"`` (``block_m x block_n x splits x num_warps
+    [x value_split]``, 0 for the launcher's default); ``{}`` when unset. Raises ``ValueError`` naming the
+    variable for anything else."""
+    if config is None:
+        config = os.environ.get(CONFIG_VARIABLE, "")
+    if not config:
+        return {}
+    fields = config.lower().split("x")
+    if len(fields) not in (4, 5) or not all(f.isdigit() for f in fields):
+        raise ValueError(f"{CONFIG_VARIABLE} must be block_m x block_n x splits x num_warps [x value_split] "
+                         f"(integers, 0: default), e.g. 64x32x1x8; got {config!r}")
+    values = [int(f) for f in fields]
+    options: dict[str, int | None] = dict(zip(("block_m", "block_n", "splits", "num_warps"),
+                                              (v or None for v in values[:4])))
+    options["value_split"] = values[4] if len(values) == 5 and values[4] else 1
+    return options
 
 
 def fused_expert_attention(module: Any, query: Tensor, key: Tensor, value: Tensor, attention_mask: Tensor | None,
@@ -88,7 +113,7 @@ def fused_expert_attention(module: Any, query: Tensor, key: Tensor, value: Tenso
                                        dropout=dropout, **kwargs)
     prefix_key, prefix_value = prefix if prefix is not None else (key[..., :0, :], value[..., :0, :])
     out = expert_attention(query, prefix_key, prefix_value, key, value, attention_mask,
-                           module.scaling if scaling is None else scaling)
+                           module.scaling if scaling is None else scaling, **_options)
     return out, None
 
 
@@ -117,12 +142,16 @@ class FusedExpertAttention:
 
     @contextlib.contextmanager
     def active(self) -> Iterator[None]:
-        """Inside the block, our denoise step's expert layers (and our prefix reader) use the fused kernel."""
+        """Inside the block, our denoise step's expert layers (and our prefix reader) use the fused kernel,
+        launched as :data:`CONFIG_VARIABLE` says (read here, on entry: a bad value raises before any call)."""
+        global _options
+        outer, _options = _options, launch_options()
         _stashes.append({})
         try:
             yield
         finally:
             _stashes.pop()
+            _options = outer
 
     def __repr__(self) -> str:
         return f"FusedExpertAttention({ATTENTION_NAME!r})"

@@ -23,7 +23,8 @@ Which Linears (``scope``): ``"expert"`` (the default) merges the action expert's
 ``"all"`` also the prefill language model's (PaliGemma's Gemma: q / k / v, gate / up of every decoder layer)
 and the vision tower's (SigLIP: q / k / v, with their biases). A pruned prefill runs the language model's at
 150-350 rows, where a GEMM is bound by reading its 8-67 MB weight and cuBLAS's pick for the narrower problem
-reads it below the card's bandwidth (``benchmarks/bench_expert_gemms.py --model vlm``); SigLIP's three float32
+reads it below the card's bandwidth (``benchmarks/bench_expert_gemms.py --model vlm``); an unpruned prefill's
+~1000 rows run the stacked gate / up slower, so above :data:`LANGUAGE_MLP_MAX_ROWS` rows they run apart; SigLIP's three float32
 q / k / v GEMMs per layer were 0.87 ms of an H100 call (``results/profile_h100.json``). Under ``compile_blocks=True`` the MLPs are compiled
 blocks; dynamo traces the routing (one graph, the stacked weight an input, no graph break). The anchor layer's
 query recomputation (``prefill.anchor_selection``) calls ``q_proj`` on a tensor of its own: as the group's first
@@ -49,6 +50,10 @@ from .seam import resolve_model
 GROUPS = (("GemmaAttention", ("q_proj", "k_proj", "v_proj")), ("GemmaMLP", ("gate_proj", "up_proj")),
           ("SiglipAttention", ("q_proj", "k_proj", "v_proj")))
 SCOPES = ("expert", "all")  # whose projections MergedProjections stacks (module docstring)
+# Above this many rows the language model's gate / up run apart: on an H100 (session 49,
+# results/gemms_vlm_h100.json) the stacked [32768, 2048] GEMM took 56.0 us against 2 x 29.8 apart at 162 rows,
+# 117.9 against 118.7 at 560 and 221.7 against 199.5 at 968 (an unpruned 3-slot prefill: 0.4 ms slower a call)
+LANGUAGE_MLP_MAX_ROWS = 512
 _GROUP = "_geoscaffold_projection_group"  # instance attribute of a routed Linear: its ProjectionGroup
 
 
@@ -60,10 +65,13 @@ class ProjectionGroup:
         weight: ``[sum of out_features, in_features]`` (each member's weight is a row view of it).
         bias: ``[sum of out_features]`` or None (all members with a bias, or none).
         splits: each member's ``out_features``.
+        max_rows: above this many input rows (all dims but the last) every member runs its own GEMM (on its
+            view of the stack): where the stacked problem is slower (None: always stacked).
     """
 
-    def __init__(self, members: list[nn.Linear]) -> None:
+    def __init__(self, members: list[nn.Linear], max_rows: int | None = None) -> None:
         self.members = members
+        self.max_rows = max_rows
         self.splits = [m.out_features for m in members]
         first = members[0]
         self.weight = torch.cat([m.weight.detach() for m in members])
@@ -101,6 +109,8 @@ class ProjectionGroup:
     def call(self, index: int, linear: nn.Linear, x: Tensor) -> Tensor:
         """``linear(x)`` for member ``index``: the first member runs the stacked GEMM and keeps the other slices
         for this ``x``; a later member takes its slice when called on the same ``x`` next, else runs its own."""
+        if self.max_rows is not None and x.numel() > self.max_rows * x.shape[-1]:  # static shapes: no sync
+            return torch.nn.functional.linear(x, linear.weight, linear.bias)
         if index == 0:
             parts = torch.nn.functional.linear(x, self.weight, self.bias).split(self.splits, dim=-1)
             self._input, self._parts, self._next = x, parts, 1
@@ -114,9 +124,11 @@ class ProjectionGroup:
         return torch.nn.functional.linear(x, linear.weight, linear.bias)
 
 
-def _groups(expert: nn.Module) -> list[list[nn.Linear]]:
+def _groups(root: nn.Module, mlp_max_rows: int | None = None) -> list[tuple[list[nn.Linear], int | None]]:
+    """Every group of :data:`GROUPS` under ``root``, each with its ``max_rows`` (``mlp_max_rows`` for the
+    MLPs' gate / up, None for the rest)."""
     found = []
-    for module in expert.modules():
+    for module in root.modules():
         for class_name, names in GROUPS:
             if type(module).__name__ != class_name:
                 continue
@@ -124,7 +136,7 @@ def _groups(expert: nn.Module) -> list[list[nn.Linear]]:
             if not all(type(m) is nn.Linear for m in members):
                 continue
             if len({(m.in_features, m.weight.dtype, m.weight.device, m.bias is None) for m in members}) == 1:
-                found.append(members)
+                found.append((members, mlp_max_rows if class_name == "GemmaMLP" else None))
     return found
 
 
@@ -162,9 +174,9 @@ class MergedProjections:
         if not members:
             raise ValueError(f"the action expert of {type(model).__name__} has none of the projection groups {GROUPS}")
         if scope == "all":  # the language model's Gemma groups and SigLIP's attention (GROUPS, by class)
-            members = _groups(model.paligemma_with_expert.paligemma) + members
+            members = _groups(model.paligemma_with_expert.paligemma, LANGUAGE_MLP_MAX_ROWS) + members
         self.scope = scope
-        self.groups = [ProjectionGroup(m) for m in members]
+        self.groups = [ProjectionGroup(m, max_rows) for m, max_rows in members]
         self._views = [view for group in self.groups for view in group._views]  # one flat list: checked per replay
 
     def intact(self) -> bool:

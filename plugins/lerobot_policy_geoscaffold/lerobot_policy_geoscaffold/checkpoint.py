@@ -62,7 +62,7 @@ def wrap_checkpoint(
     cuda_graph: bool | None = None,
     cuda_graph_compile_blocks: bool | None = None,
     cuda_graph_images_together: bool | None = None,
-    cuda_graph_merge_projections: bool | None = None,
+    cuda_graph_merge_projections: bool | str | None = None,
     **pruning: Any,
 ) -> Path:
     """Write DST: SRC's checkpoint as the plugin type, with the given pruning fields.

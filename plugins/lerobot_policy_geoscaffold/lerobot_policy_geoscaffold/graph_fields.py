@@ -18,21 +18,26 @@ class GraphFields:
     (another GEMM shape may pick another kernel), a 1.18x faster B = 1 call on an H200 (README).
     ``cuda_graph_merge_projections`` records the action expert's q / k / v and gate / up projections as one GEMM
     each (``merge_projections``; equal to rounding, 540 fewer kernels in a 10-step call: 1.7 ms off a B = 1 call on
-    an H100, README). It is an alternative to lerobot's ``compile_model``, not an addition: the graph would shadow
+    an H100, README); ``"all"`` also the prefill language model's and SigLIP's (``merge_projections="all"``:
+    0.3-0.5 ms more off a pruned B = 1 call on an H100, README). It is an alternative to lerobot's ``compile_model``, not an addition: the graph would shadow
     the compiled call, so giving both is an error.
     """
 
     cuda_graph: bool = False
     cuda_graph_compile_blocks: bool = False
     cuda_graph_images_together: bool = False
-    cuda_graph_merge_projections: bool = False
+    cuda_graph_merge_projections: bool | str = False  # True / "expert", "all"
 
     def validate_graph_fields(self) -> None:
         """Raise TypeError / ValueError naming the field."""
-        for name in ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together",
-                     "cuda_graph_merge_projections"):
+        for name in ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        merge = self.cuda_graph_merge_projections
+        if not isinstance(merge, (bool, str)):
+            raise TypeError(f"cuda_graph_merge_projections must be a bool, 'expert' or 'all', got {merge!r}")
+        if isinstance(merge, str) and merge not in ("expert", "all"):
+            raise ValueError(f"cuda_graph_merge_projections must be a bool, 'expert' or 'all', got {merge!r}")
         if self.cuda_graph_compile_blocks and not self.cuda_graph:
             raise ValueError("cuda_graph_compile_blocks needs cuda_graph=true")
         for name in ("cuda_graph_images_together", "cuda_graph_merge_projections"):
