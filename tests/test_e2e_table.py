@@ -506,4 +506,5 @@ def test_graph_engine_names_map_to_capture_options():
         "compile_blocks": True, "encode_images_together": True, "precompute_time_conditioning": True,
         "merge_projections": True, "fuse_attention": False}
     assert options("graph+blocks+images+time+merged+attn")["fuse_attention"] is True
+    assert options("graph+blocks+images+time+merged_all")["merge_projections"] == "all"
     assert options("graph+blocks+images+time+merged+autotune")["compile_blocks"] == "max-autotune-no-cudagraphs"
