@@ -19,8 +19,9 @@ in these forms, replayed from a CUDA graph like the whole-call graph replays the
 - ``splitk``: the split-K Triton prototype of ``benchmarks/splitk_gemm.py``, the fastest of its ``CONFIGS``
   (``splitk_config`` says which; on a CPU only under ``TRITON_INTERPRET=1``);
 - ``floor``: a device copy of the weight's bytes (read and written: twice a GEMM's weight traffic);
-- ``read``: a float32 sum over the weight (its bytes read once, nothing written: the floor of a kernel whose only
-  traffic is the weights; added in session 49, after session 48 compared with ``floor`` alone).
+- ``read``: the weight's bytes read once and nothing written (a Triton kernel of wide loads summed per block):
+  the floor of a kernel whose only traffic is the weights. Added in session 49; that session's files have
+  ``torch.sum`` there, which is below bandwidth at these sizes (their notes say so).
 
 ``--model vlm`` times the prefill language model's projections instead (Gemma 2B), at ``--rows`` row counts
 (a pruned prefill's prefix: 150 rows for 2 cameras at R = 0.8, 162 for 3 slots with ``drop_padding``).
@@ -55,7 +56,7 @@ from torch import Tensor
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_denoise_attention import median_us
 from bench_policy import _slug
-from splitk_gemm import CONFIGS, splitk_linear
+from splitk_gemm import CONFIGS, read_partial_sums, splitk_linear
 
 # (name, in_features, out_features) of pi0.5's action expert; the *_merged rows are merge_projections' stacks
 PROJECTIONS = (
@@ -105,16 +106,28 @@ def weight_floor(weights: list[Tensor]) -> Callable[[], None]:
     return copy_all
 
 
-def weight_read(weights: list[Tensor]) -> Callable[[], None]:
-    """A float32 sum over each weight: reads the weights' bytes once and writes nothing (the floor of a kernel
-    whose only traffic is the weights; :func:`weight_floor`'s copy also writes them)."""
-    total = torch.empty((), device=weights[0].device, dtype=torch.float32)
+def weight_read(weights: list[Tensor], block: int = 8192) -> Callable[[], None]:
+    """Each weight read once and written nowhere: the floor of a kernel whose only traffic is the weights
+    (:func:`weight_floor`'s copy also writes them). On a GPU (or under ``TRITON_INTERPRET=1``) one Triton
+    launch per weight of wide loads summed per block (``splitk_gemm.read_partial_sums``); elsewhere
+    ``torch.sum``. Session 49's first ``read`` column was ``torch.sum`` on the GPU too, which runs below the card's
+    bandwidth at these sizes (2.3 TB/s at 67 MB on an H100)."""
+    device = weights[0].device
+    if device.type == "cuda" or os.environ.get("TRITON_INTERPRET") == "1":
+        partial = torch.empty(-(-weights[0].numel() // block), device=device, dtype=torch.float32)
 
-    def read_all() -> None:
+        def read_all() -> None:
+            for weight in weights:
+                read_partial_sums(weight, partial, block)
+
+        return read_all
+    total = torch.empty((), device=device, dtype=torch.float32)
+
+    def sum_all() -> None:
         for weight in weights:
             torch.sum(weight, dim=(0, 1), dtype=torch.float32, out=total)
 
-    return read_all
+    return sum_all
 
 
 def per_weight_us(fn: Callable[[Tensor, Tensor], Tensor], x: Tensor, weights: list[Tensor], device: torch.device,

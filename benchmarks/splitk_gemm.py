@@ -46,6 +46,27 @@ def splitk_partial_kernel(x_ptr, weight_ptr, partial_ptr, M, N, K, stride_xm, st
              mask=(offs_m[:, None] < M) & (offs_n[None, :] < N))
 
 
+@triton.jit
+def read_partial_sums_kernel(x_ptr, partial_ptr, numel, BLOCK: tl.constexpr):
+    """``partial[p] = sum(x[p*BLOCK : (p+1)*BLOCK])`` in float32: every byte of ``x`` read once, one float
+    written per ``BLOCK`` elements (the read floor of a weight-bound GEMM)."""
+    offsets = tl.program_id(0).to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
+    values = tl.load(x_ptr + offsets, mask=offsets < numel, other=0.0)
+    tl.store(partial_ptr + tl.program_id(0), tl.sum(values.to(tl.float32), axis=0))
+
+
+def read_partial_sums(x: Tensor, partial: Tensor, block: int = 8192) -> Tensor:
+    """Launch :func:`read_partial_sums_kernel` over contiguous ``x`` into ``partial``
+    (``[cdiv(x.numel(), block)]`` float32, allocated once by the caller so a timed loop only reads)."""
+    if not x.is_contiguous():
+        raise ValueError("x must be contiguous")
+    programs = triton.cdiv(x.numel(), block)
+    if partial.numel() < programs or partial.dtype != torch.float32:
+        raise ValueError(f"partial must be float32 with at least {programs} elements")
+    read_partial_sums_kernel[(programs,)](x, partial, x.numel(), BLOCK=block, num_warps=8)
+    return partial
+
+
 def splitk_linear(x: Tensor, weight: Tensor, block_n: int = 64, split: int = 2) -> Tensor:
     """``x @ weight^T`` by :func:`splitk_partial_kernel` and a float32 sum over the slices.
 

@@ -66,6 +66,21 @@ def test_splitk_prototype_equals_nn_linear(rows: int, in_features: int, out_feat
     torch.testing.assert_close(splitk_linear(x, weight, block_n, split), x @ weight.t(), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("numel, block", [(1000, 256), (256, 256), (7, 64)])
+def test_read_kernel_reads_every_element_once(numel: int, block: int, monkeypatch) -> None:
+    """The read floor's kernel (interpreted on a CPU) sums each block of the weight: every element counted
+    once, the tail masked."""
+    monkeypatch.setenv("TRITON_INTERPRET", "1")
+    from splitk_gemm import read_partial_sums
+
+    x = torch.arange(numel, dtype=torch.float32)
+    partial = torch.full((-(-numel // block),), float("nan"))
+    read_partial_sums(x, partial, block)
+    torch.testing.assert_close(partial, torch.stack([c.sum() for c in x.split(block)]))
+    with pytest.raises(ValueError, match="partial"):
+        read_partial_sums(x, torch.zeros(1), block if numel > block else 1)
+
+
 def test_splitk_prototype_names_bad_operands() -> None:
     from splitk_gemm import splitk_linear
 
