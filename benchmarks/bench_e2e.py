@@ -18,6 +18,9 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
   q / k / v and gate / up as one GEMM each; ``integrations/lerobot/merged_projections.py``);
 - ``+merged_all`` (``graph+blocks+images+time+merged_all``): with ``merge_projections="all"`` (the prefill language
   model's q / k / v and gate / up stacked too: weight-bound GEMMs at a pruned prefix's row count);
+- ``+kv`` (``graph+blocks+images+time+merged_all+kv``): with ``suffix_in_place=True`` too (each expert layer's
+  ``[prefix, suffix]`` keys / values built once per call, later steps' suffix written into them;
+  ``integrations/lerobot/suffix_in_place.py``);
 - ``+autotune`` (``graph+blocks+images+time+merged+autotune``): the blocks compiled in
   ``"max-autotune-no-cudagraphs"`` (``compile_blocks="max-autotune-no-cudagraphs"``: inductor times its Triton
   GEMM templates against cuBLAS for every GEMM inside a compiled block and records the fastest; ``capture_s``
@@ -95,7 +98,8 @@ PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "com
 # pass False, so that their rows mean what they meant when recorded)
 GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time", "graph+blocks+images+time",
                  "graph+blocks+images+time+merged", "graph+blocks+images+time+merged+autotune",
-                 "graph+blocks+images+time+merged+attn", "graph+blocks+images+time+merged_all")
+                 "graph+blocks+images+time+merged+attn", "graph+blocks+images+time+merged_all",
+                 "graph+blocks+images+time+merged_all+kv")
 # how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
 # engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
 PREFIX_CACHE = {"eager": "lerobot's copy", **dict.fromkeys(GRAPH_ENGINES, "in place"), "compile": "lerobot's copy"}
@@ -118,7 +122,7 @@ def graph_options(engine: str) -> dict[str, bool | str]:
     return {"compile_blocks": blocks, "encode_images_together": "+images" in engine,
             "precompute_time_conditioning": "+time" in engine,
             "merge_projections": "all" if "+merged_all" in engine else "+merged" in engine,
-            "fuse_attention": "+attn" in engine}
+            "fuse_attention": "+attn" in engine, "suffix_in_place": "+kv" in engine}
 
 
 def _row_key(method: str) -> tuple[str, str]:
@@ -161,14 +165,16 @@ def _since(before: dict[str, float]) -> dict[str, float]:
 
 def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
                   iters: int, blocks: Any = None, in_place: bool = False, images_together: bool = False,
-                  time_table: bool = False, merged: bool | str = False, fused: bool = False) -> dict[str, float]:
+                  time_table: bool = False, merged: bool | str = False, fused: bool = False,
+                  suffix: bool = False) -> dict[str, float]:
     """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise), recorded
     with ``blocks`` (a ``CompiledBlocks``) active when given, an unpruned denoise reading the prefix cache in
     place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``), the encode as
     one vision-tower pass with ``images_together`` (``encode_images_together``), and the denoise stage reading
     the recorded time conditioning with ``time_table`` (``precompute_time_conditioning``) and the action expert's
     projections stacked with ``merged`` (``merge_projections``; stacked for these graphs, separated after) and its
-    attention fused with ``fused`` (``fuse_attention``)."""
+    attention fused with ``fused`` (``fuse_attention``) and the suffix written in place with ``suffix``
+    (``suffix_in_place``)."""
     from lerobot.policies.common.vla_utils import clone_past_key_values
 
     from geoscaffold_kernels.integrations.lerobot.fused_attention import FusedExpertAttention
@@ -177,6 +183,7 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
     from geoscaffold_kernels.integrations.lerobot.merged_projections import MergedProjections
     from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
     from geoscaffold_kernels.integrations.lerobot.seam import pruning_handle
+    from geoscaffold_kernels.integrations.lerobot.suffix_in_place import suffix_written_in_place
     from geoscaffold_kernels.integrations.lerobot.time_conditioning import TimeConditioningTable
     from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
@@ -190,7 +197,8 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
         with images_encoded_together(model, views) if images_together else contextlib.nullcontext():
             encode, prefix, _, keep_a = record_graph(runner.encode, device)
         prefill, cache, _, keep_b = record_graph(lambda: runner.prefill(prefix), device)
-        with prefix_read_in_place(model) if in_place else contextlib.nullcontext():
+        with (prefix_read_in_place(model) if in_place else contextlib.nullcontext(),
+              suffix_written_in_place() if suffix else contextlib.nullcontext()):
             table = TimeConditioningTable(model) if time_table else None
             denoise, _, _, keep_c = record_graph(lambda: runner.denoise(prefix[1], cache), device,
                                                  time_table=table if table is not None and table.linears else None)
@@ -255,7 +263,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                                          in_place=handle is None and graphs.prefix_in_place,
                                          images_together=graphs.encode_images_together,
                                          time_table=graphs.precompute_time_conditioning,
-                                         merged=graphs.merge_projections, fused=graphs.fuse_attention))
+                                         merged=graphs.merge_projections, fused=graphs.fuse_attention,
+                                         suffix=graphs.suffix_in_place))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 before = _dynamo_snapshot()
                 t0 = time.perf_counter()
@@ -492,7 +501,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: graph, graph+blocks, graph+blocks+images, graph+time, graph+blocks+images+time, graph+blocks+images+time+merged, graph+blocks+images+time+merged+autotune, graph+blocks+images+time+merged+attn, graph+blocks+images+time+merged_all)")
+    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: graph, graph+blocks, graph+blocks+images, graph+time, graph+blocks+images+time, graph+blocks+images+time+merged, graph+blocks+images+time+merged+autotune, graph+blocks+images+time+merged+attn, graph+blocks+images+time+merged_all, graph+blocks+images+time+merged_all+kv)")
     parser.add_argument("--compile-modes", default="reduce-overhead", help="comma list of lerobot compile_mode")
     parser.add_argument("--shapes", default=",".join(SHAPES))
     parser.add_argument("--batches", default="1,8")

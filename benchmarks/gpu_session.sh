@@ -12,6 +12,8 @@
 #   breakdown  where the pruned prefill spends time beyond the ideal loop (diagnostic)
 #   pybench the pytest-benchmark suite benchmarks/test_bench_select.py (pytest_benchmark.json)
 #   fastpath  GPU tests of the whole-call graph and lerobot's compile_model with pruning (tests/test_gpu_fast_path.py)
+#   e2e_kv  +merged_all against +merged_all+kv (suffix_in_place=True: each expert layer's [prefix, suffix] keys and
+#           values built once per call), B = 1, the same three methods, shapes as e2e_merged_all, OUT/kv/
 #   attn_best  the fused attention's launch sweep at R = 0.8's prefix lengths (OUT/sweep/), then e2e_attn with its
 #           best_overall_config (GEOSCAFFOLD_EXPERT_ATTENTION_CONFIG)
 #   attn_kernel  the fused expert attention kernel against its reference on CUDA (tests/test_expert_attention.py,
@@ -189,6 +191,11 @@ run_step() {
                   --shapes "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" --batches 1 \
                   --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
                 for file in "$out"/merged_all/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -40; done ;;
+    e2e_kv) step e2e_kv 330 python benchmarks/bench_e2e.py --out "$out/kv" \
+                  --engines graph+blocks+images+time+merged_all,graph+blocks+images+time+merged_all+kv \
+                  --shapes "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" --batches 1 \
+                  --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
+            for file in "$out"/kv/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -40; done ;;
     attn_best) step attn_sweep 120 python benchmarks/bench_denoise_attention.py --out "$out/sweep" --rep 60 --ratios 0.8 \
                  --forms eager_cat,fused,fused_best
                best=$(python -c "import json,sys; print(json.load(open(sys.argv[1])).get('best_overall_config') or '')" \

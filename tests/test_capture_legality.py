@@ -99,7 +99,8 @@ def _capture_on_fake_cuda(policy: Any, inputs: dict[str, Any], time_table: Any =
                                      "geoscaffold+drop_padding", "unpruned+prefix_in_place+images_together",
                                      "geoscaffold+drop_padding+images_together", "unpruned+prefix_in_place+time",
                                      "geoscaffold+drop_padding+images_together+time", "unpruned+prefix_in_place+time+merged",
-                                     "geoscaffold+time+merged"])
+                                     "geoscaffold+time+merged", "unpruned+prefix_in_place+time+merged+kv",
+                                     "geoscaffold+drop_padding+time+kv"])
 def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning: str) -> None:
     from geoscaffold_kernels.integrations.lerobot.images_together import images_encoded_together
     from geoscaffold_kernels.integrations.lerobot.prefix_in_place import prefix_read_in_place
@@ -108,6 +109,9 @@ def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning:
     policy = copy.deepcopy(tiny_policy())
     batch = batch_for(policy)
     handle = None
+    from geoscaffold_kernels.integrations.lerobot.suffix_in_place import suffix_written_in_place
+
+    pruning, kv = pruning.removesuffix("+kv"), pruning.endswith("+kv")  # suffix_in_place=True
     pruning, merge = pruning.removesuffix("+merged"), pruning.endswith("+merged")
     pruning, timed = pruning.removesuffix("+time"), pruning.endswith("+time")
     pruning, together = pruning.removesuffix("+images_together"), pruning.endswith("+images_together")
@@ -124,7 +128,7 @@ def test_the_whole_call_needs_no_host_sync_and_every_constant_is_served(pruning:
     # encode_images_together=True: installed after the pruning seam, as WholeCallGraph does while recording
     encoding = (images_encoded_together(policy.model, plan.views if plan is not None else None) if together
                 else contextlib.nullcontext())
-    with reading, encoding:
+    with reading, encoding, suffix_written_in_place() if kv else contextlib.nullcontext():
         table = TimeConditioningTable(policy.model) if timed else None  # precompute_time_conditioning=True
         constants, forbidden, warm, captured = _capture_on_fake_cuda(policy, batch["model_inputs"], table, merge)
 

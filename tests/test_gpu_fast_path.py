@@ -136,6 +136,33 @@ def test_whole_call_graph_merges_projections(pruning):
 
 
 @pytest.mark.parametrize("pruning", ["none", "geoscaffold", "drop_padding"])
+def test_whole_call_graph_writes_the_suffix_in_place_bit_for_bit(pruning):
+    """suffix_in_place=True: replays of new observations equal the same graph without it bit for bit (the
+    attention reads the same keys and values), and both equal the eager call."""
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+
+    policy = _policy()
+    model = policy.model
+    handle = None
+    if pruning == "drop_padding":
+        handle = enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
+    elif pruning != "none":
+        handle = enable_pruning(policy, ratio=0.8)
+    first, second = _inputs(policy, 13), _inputs(policy, 14)
+    with capture_sample_actions(policy) as graphs:
+        model.sample_actions(**first, num_steps=3)
+        concatenated = model.sample_actions(**second, num_steps=3)
+    with capture_sample_actions(policy, suffix_in_place=True) as graphs:
+        model.sample_actions(**first, num_steps=3)
+        written = model.sample_actions(**second, num_steps=3)
+        assert graphs.stats.last == "replay" and not graphs.failures, graphs.failures
+        assert torch.equal(written, concatenated)
+        torch.testing.assert_close(written, graphs._eager(**second, num_steps=3), atol=1e-5, rtol=0)
+    if handle is not None:
+        handle.disable()
+
+
+@pytest.mark.parametrize("pruning", ["none", "geoscaffold", "drop_padding"])
 def test_whole_call_graph_fuses_the_expert_attention(pruning, monkeypatch):
     """fuse_attention=True: the graph records the fused expert attention (every expert layer of every step, the
     prefix read where it lies), replays of new observations equal the eager call to float32 rounding, and the

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from .fused_attention import fused_implementation, stash_prefix
+from .suffix_in_place import joined_keys_values
 from .tensors import attn_implementation, final_norm, gather_mask, input_dtype, mask_for
 
 
@@ -34,7 +35,8 @@ class PrefixKV:
     returns that layer's ``[B, Hkv, P_l + S, Dh]`` prefix + suffix keys and values and stores nothing, so
     the shared prefix cache is never grown or written and every denoise step reads the same one. Under
     :class:`~.fused_attention.FusedExpertAttention` it hands the prefix to the fused attention call instead and
-    returns the suffix's alone (no concatenation).
+    returns the suffix's alone (no concatenation); under :func:`~.suffix_in_place.suffix_written_in_place` the
+    concatenation is built in the call's first step and later steps write their suffix into it.
     """
 
     def __init__(self, cache: Any) -> None:
@@ -45,6 +47,9 @@ class PrefixKV:
         layer = self.layers[layer_idx]
         if stash_prefix(layer_idx, layer.keys, layer.values):  # the fused attention reads the prefix where it is
             return key_states, value_states
+        joined = joined_keys_values(layer, key_states, value_states)  # the call's kept concatenation, if recording
+        if joined is not None:
+            return joined
         return torch.cat([layer.keys, key_states], dim=-2), torch.cat([layer.values, value_states], dim=-2)
 
 

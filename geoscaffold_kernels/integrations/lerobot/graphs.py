@@ -73,6 +73,7 @@ from .merged_projections import MergedProjections
 from .padding import DropPlan, plan_for_batch
 from .prefix_in_place import prefix_read_in_place
 from .seam import pruning_handle, resolve_model
+from .suffix_in_place import suffix_written_in_place
 from .time_conditioning import TimeConditioningTable
 
 _MISSING = object()
@@ -256,6 +257,10 @@ class WholeCallGraph:
             step, one or two launches instead of 6-7). Equal to the eager call to bfloat16 rounding (another order
             of the softmax sums; the weights are not rounded before the value product). Experimental: slower than
             the compiled eager attention on an H200 so far (README, session 48), so off by default.
+        suffix_in_place: record denoise steps that build each expert layer's ``[prefix, suffix]`` keys and
+            values once per call and write later steps' suffix into them (:mod:`.suffix_in_place`: bit for bit
+            the concatenation, which copies the whole prefix per layer and step), wherever our prefix reader runs
+            (pruned calls; unpruned ones with ``prefix_in_place``). Opt-in until timed on a GPU (session 49).
 
     Attributes:
         stats: a :class:`GraphStats`.
@@ -265,7 +270,8 @@ class WholeCallGraph:
     def __init__(self, policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
                  compile_blocks: bool | str | CompiledBlocks = False, prefix_in_place: bool = True,
                  encode_images_together: bool = False, precompute_time_conditioning: bool = True,
-                 merge_projections: bool = False, fuse_attention: bool = False) -> None:
+                 merge_projections: bool | str = False, fuse_attention: bool = False,
+                 suffix_in_place: bool = False) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
         if not isinstance(compile_blocks, (bool, str, CompiledBlocks)):
@@ -275,6 +281,8 @@ class WholeCallGraph:
             raise ValueError(f"compile_blocks must be one of the modes {BLOCK_MODES} (or a bool), got {compile_blocks!r}")
         if not isinstance(prefix_in_place, bool):
             raise TypeError(f"prefix_in_place must be a bool, got {type(prefix_in_place).__name__}")
+        if not isinstance(suffix_in_place, bool):
+            raise TypeError(f"suffix_in_place must be a bool, got {type(suffix_in_place).__name__}")
         if not isinstance(encode_images_together, bool):
             raise TypeError(f"encode_images_together must be a bool, got {type(encode_images_together).__name__}")
         if not isinstance(merge_projections, (bool, str)):
@@ -295,6 +303,7 @@ class WholeCallGraph:
         self.max_graphs = max_graphs
         self.check_plan = check_plan
         self.prefix_in_place = prefix_in_place
+        self.suffix_in_place = suffix_in_place
         self.encode_images_together = encode_images_together
         self.precompute_time_conditioning = precompute_time_conditioning
         self.blocks = (compile_blocks if isinstance(compile_blocks, CompiledBlocks)
@@ -479,7 +488,8 @@ class WholeCallGraph:
               images_encoded_together(self.model, encoded_views(handle, plan))
               if self.encode_images_together else contextlib.nullcontext(),
               self.projections.active() if self.projections is not None else contextlib.nullcontext(),
-              self.attention.active() if self.attention is not None else contextlib.nullcontext()):
+              self.attention.active() if self.attention is not None else contextlib.nullcontext(),
+              suffix_written_in_place() if self.suffix_in_place else contextlib.nullcontext()):
             return self._record(args, kwargs, device, table)
 
     def _record(self, args: tuple, kwargs: dict, device: torch.device, time_table: TimeConditioningTable | None
@@ -567,10 +577,12 @@ def _summary(key: Any) -> str:
 def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool = True,
                            compile_blocks: bool | str | CompiledBlocks = False, prefix_in_place: bool = True,
                            encode_images_together: bool = False, precompute_time_conditioning: bool = True,
-                           merge_projections: bool = False, fuse_attention: bool = False) -> WholeCallGraph:
+                           merge_projections: bool | str = False, fuse_attention: bool = False,
+                           suffix_in_place: bool = False) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
     shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
     return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks,
                           prefix_in_place=prefix_in_place, encode_images_together=encode_images_together,
                           precompute_time_conditioning=precompute_time_conditioning,
-                          merge_projections=merge_projections, fuse_attention=fuse_attention)
+                          merge_projections=merge_projections, fuse_attention=fuse_attention,
+                          suffix_in_place=suffix_in_place)
