@@ -149,6 +149,14 @@ seed_e2e() {
     [[ -f "$file" && ! -f "$out/$(basename "$file")" ]] && cp "$file" "$out/"; done; return 0
 }
 keep_e2e() { mkdir -p .gpu_state && cp "$out"/e2e_*.json .gpu_state/ 2>/dev/null; e2e_targets; }
+compare() {  # compare <step> <limit> <dir> <engines> <shapes>: engines timed in one process at B = 1 over
+  # unpruned / GeoScaffold R = 0.8 / + drop_padding, in a fresh file OUT/<dir>/, then its tables
+  local name=$1 limit=$2 dir=$3 engines=$4 shapes=$5 file
+  step "$name" "$limit" python benchmarks/bench_e2e.py --out "$out/$dir" --engines "$engines" --shapes "$shapes" \
+    --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
+  for file in "$out/$dir"/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -40; done
+  return 0
+}
 run_step() {
   case $1 in
     tune) step tune 120 python benchmarks/tune_kernel.py --out "$out" --budget-s "${GEOSCAFFOLD_TUNE_S:-100}"
@@ -170,32 +178,18 @@ run_step() {
     e2e_blocks) seed_e2e; step e2e_blocks 540 python benchmarks/bench_e2e.py --out "$out" --resume --engines graph+blocks \
                   --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding
                 keep_e2e ;;
-    e2e_images) step e2e_images 240 python benchmarks/bench_e2e.py --out "$out/images" --engines graph+blocks,graph+blocks+images \
-                  --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
-                for file in "$out"/images/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
-    e2e_time) step e2e_time 330 python benchmarks/bench_e2e.py --out "$out/time" \
-                  --engines graph+blocks+images,graph+blocks+images+time,graph+blocks+images+time+merged \
-                  --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
-                for file in "$out"/time/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
-    e2e_autotune) step e2e_autotune 450 python benchmarks/bench_e2e.py --out "$out/autotune" \
-                  --engines graph+blocks+images+time+merged,graph+blocks+images+time+merged+autotune \
-                  --shapes slots3_text200 --batches 1 --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
-                for file in "$out"/autotune/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
-    e2e_attn) step e2e_attn 330 python benchmarks/bench_e2e.py --out "$out/attn" \
-                  --engines graph+blocks+images+time+merged,graph+blocks+images+time+merged+attn \
-                  --shapes "${GEOSCAFFOLD_ATTN_SHAPES:-slots3_text200}" --batches 1 \
-                  --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
-                for file in "$out"/attn/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -30; done ;;
-    e2e_merged_all) step e2e_merged_all 420 python benchmarks/bench_e2e.py --out "$out/merged_all" \
-                  --engines graph+blocks+images+time+merged,graph+blocks+images+time+merged_all \
-                  --shapes "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" --batches 1 \
-                  --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
-                for file in "$out"/merged_all/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -40; done ;;
-    e2e_kv) step e2e_kv 330 python benchmarks/bench_e2e.py --out "$out/kv" \
-                  --engines graph+blocks+images+time+merged_all,graph+blocks+images+time+merged_all+kv \
-                  --shapes "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" --batches 1 \
-                  --methods unpruned,geoscaffold@0.8,geoscaffold@0.8+drop_padding
-            for file in "$out"/kv/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -40; done ;;
+    e2e_images) compare e2e_images 240 images graph+blocks,graph+blocks+images slots3_text200 ;;
+    e2e_time) compare e2e_time 330 time graph+blocks+images,graph+blocks+images+time,graph+blocks+images+time+merged \
+                slots3_text200 ;;
+    e2e_autotune) compare e2e_autotune 450 autotune \
+                    graph+blocks+images+time+merged,graph+blocks+images+time+merged+autotune slots3_text200 ;;
+    e2e_attn) compare e2e_attn 330 attn graph+blocks+images+time+merged,graph+blocks+images+time+merged+attn \
+                "${GEOSCAFFOLD_ATTN_SHAPES:-slots3_text200}" ;;
+    e2e_merged_all) compare e2e_merged_all 420 merged_all \
+                      graph+blocks+images+time+merged,graph+blocks+images+time+merged_all \
+                      "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" ;;
+    e2e_kv) compare e2e_kv 330 kv graph+blocks+images+time+merged_all,graph+blocks+images+time+merged_all+kv \
+              "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" ;;
     attn_best) step attn_sweep 120 python benchmarks/bench_denoise_attention.py --out "$out/sweep" --rep 60 --ratios 0.8 \
                  --forms eager_cat,fused,fused_best
                best=$(python -c "import json,sys; print(json.load(open(sys.argv[1])).get('best_overall_config') or '')" \

@@ -37,17 +37,25 @@ def _inputs(policy, seed, masked=(1,)):
     return make_batch(policy, 2, 3, masked, (7, 15), seed=seed, max_length=24)["model_inputs"]
 
 
+def _enable(policy, pruning: str):
+    """``enable_pruning`` at R = 0.8 for ``pruning`` (a method, or ``drop_padding``: GeoScaffold with a pinned
+    plan keeping slots 0 and 2 and 24 text tokens), None for ``"none"``."""
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, enable_pruning
+
+    if pruning == "none":
+        return None
+    if pruning == "drop_padding":
+        return enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
+    return enable_pruning(policy, ratio=0.8, method=pruning)
+
+
 @pytest.mark.parametrize("pruning", ["none", "geoscaffold", "fastv", "drop_padding"])
 def test_whole_call_graph_replays_equal_eager(pruning):
-    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions
 
     policy = _policy()
     model = policy.model
-    handle = None
-    if pruning == "drop_padding":
-        handle = enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
-    elif pruning != "none":
-        handle = enable_pruning(policy, ratio=0.8, method=pruning)
+    handle = _enable(policy, pruning)
     with capture_sample_actions(policy) as graphs:
         for seed in (1, 2, 3):
             inputs = _inputs(policy, seed)
@@ -139,15 +147,11 @@ def test_whole_call_graph_merges_projections(pruning):
 def test_whole_call_graph_writes_the_suffix_in_place_bit_for_bit(pruning):
     """suffix_in_place=True: replays of new observations equal the same graph without it bit for bit (the
     attention reads the same keys and values), and both equal the eager call."""
-    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions
 
     policy = _policy()
     model = policy.model
-    handle = None
-    if pruning == "drop_padding":
-        handle = enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
-    elif pruning != "none":
-        handle = enable_pruning(policy, ratio=0.8)
+    handle = _enable(policy, pruning)
     first, second = _inputs(policy, 13), _inputs(policy, 14)
     with capture_sample_actions(policy) as graphs:
         model.sample_actions(**first, num_steps=3)
@@ -168,16 +172,12 @@ def test_whole_call_graph_fuses_the_expert_attention(pruning, monkeypatch):
     prefix read where it lies), replays of new observations equal the eager call to float32 rounding, and the
     expert's attention setting is lerobot's again outside the recording."""
     from geoscaffold_kernels import expert_attention as module
-    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions
 
     policy = _policy()
     model = policy.model
     expert = model.paligemma_with_expert.gemma_expert.model
-    handle = None
-    if pruning == "drop_padding":
-        handle = enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
-    elif pruning != "none":
-        handle = enable_pruning(policy, ratio=0.8)
+    handle = _enable(policy, pruning)
     calls = []
     original = module.expert_attention
 
