@@ -19,7 +19,7 @@ class GraphFields:
     ``cuda_graph_merge_projections`` records the action expert's q / k / v and gate / up projections as one GEMM
     each (``merge_projections``; equal to rounding, 540 fewer kernels in a 10-step call: 1.7 ms off a B = 1 call on
     an H100, README); ``"all"`` also the prefill language model's and SigLIP's (``merge_projections="all"``:
-    0.3-0.5 ms more off a pruned B = 1 call on an H100, README). It is an alternative to lerobot's ``compile_model``, not an addition: the graph would shadow
+    0.3 ms more off the pruned B = 1 calls' encode and prefill on an H100, README). It is an alternative to lerobot's ``compile_model``, not an addition: the graph would shadow
     the compiled call, so giving both is an error.
     """
 
