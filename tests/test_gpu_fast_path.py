@@ -143,6 +143,31 @@ def test_whole_call_graph_merges_projections(pruning):
         handle.disable()
 
 
+def test_a_pinned_plans_check_waits_behind_the_replay_and_still_refuses_a_misfit():
+    """With a pinned drop_padding plan the fit check is read after the replay is enqueued (pinned flag + event);
+    a batch whose masked camera is live still runs eagerly and raises, and the next fitting batch replays and
+    equals the eager call."""
+    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions
+
+    policy = _policy()
+    model = policy.model
+    handle = _enable(policy, "drop_padding")
+    first, second = _inputs(policy, 15), _inputs(policy, 16)
+    live = _inputs(policy, 16, masked=())
+    with capture_sample_actions(policy) as graphs:
+        model.sample_actions(**first, num_steps=3)
+        assert graphs.stats.last == "capture" and graphs._fits_event is None  # read before a capture
+        got = model.sample_actions(**second, num_steps=3)
+        assert graphs.stats.last == "replay" and graphs._fits_event is not None
+        torch.testing.assert_close(got, graphs._eager(**second, num_steps=3), atol=1e-5, rtol=0)
+        with pytest.raises(ValueError, match="does not fit"):
+            model.sample_actions(**live, num_steps=3)
+        assert graphs.stats.last.startswith("eager: the batch does not fit") and graphs.stats.replays == 1
+        again = model.sample_actions(**second, num_steps=3)
+        assert graphs.stats.last == "replay" and torch.equal(again, got)
+    handle.disable()
+
+
 @pytest.mark.parametrize("pruning", ["none", "geoscaffold", "drop_padding"])
 def test_whole_call_graph_writes_the_suffix_in_place_bit_for_bit(pruning):
     """suffix_in_place=True: replays of new observations equal the same graph without it bit for bit (the

@@ -20,7 +20,9 @@ usual by ``torch.manual_seed``), never the previous call's.
 
 ``drop_padding`` composes: with a pinned plan the graph is captured for it and each call checks on the host
 that the batch fits it (``check_plan=True``, one small read; a batch that does not fit runs eagerly and so
-raises like any eager call). Without a pinned plan each call reads its plan (the host read that eager
+raises like any eager call). On a GPU that read waits behind the replay's launch, not before it: the check's
+flag is copied to pinned memory behind an event, the replay is enqueued, and the host then waits for the event
+alone, so the GPU never idles for it; a replay that turns out to have run on a misfit batch is discarded. Without a pinned plan each call reads its plan (the host read that eager
 ``drop_padding`` does anyway) and replays the graph captured for that plan.
 
 Why capture is a few seconds, not minutes: nothing is compiled. The eager call is run once (warm-up, on the
@@ -76,6 +78,7 @@ from .seam import pruning_handle, resolve_model
 from .suffix_in_place import suffix_written_in_place
 from .time_conditioning import TimeConditioningTable
 
+_MISFIT = "the batch does not fit the pinned drop_padding plan"
 _MISSING = object()
 _RTC_ARGUMENTS = ("inference_delay", "prev_chunk_left_over", "execution_horizon")
 
@@ -313,6 +316,9 @@ class WholeCallGraph:
         self.failures: dict[Any, str] = {}
         self._graphs: OrderedDict[Any, _Captured] = OrderedDict()
         self._pool: Any = None
+        # pinned host flag and event of a pinned plan's check, made at the first replay that needs them
+        self._fits_host: Tensor | None = None
+        self._fits_event: Any = None
         self._hinted = False
         # The uncompiled method, also under lerobot's compile_model=True (whose torch.compile'd attribute is
         # shadowed, and restored by disable()).
@@ -358,34 +364,48 @@ class WholeCallGraph:
     # -- calls ----------------------------------------------------------------------------------------
     def __call__(self, *args: Any, **kwargs: Any) -> Tensor:
         why = self._eager_reason(args, kwargs)
+        fits: Tensor | None = None
         if why is None:
             tensors: list[Tensor] = []
             try:
+                pruning_key, fits = self._pruning_key(args, kwargs)
                 key = (_flatten(args, tensors), _flatten(sorted(kwargs.items()), tensors), _arithmetic_key(),
-                       *self._pruning_key(args, kwargs))
+                       *pruning_key)
             except TypeError as error:
                 why = str(error)
-            except _DoesNotFit:
-                why = "the batch does not fit the pinned drop_padding plan"
         if why is not None:
             return self._run_eagerly(why, args, kwargs)
+        captured = self._graphs.get(key)
+        # what a replay would find stale (host-side checks): weights changed since the capture, or parameters
+        # replaced under a stack
+        stale_table = captured is not None and captured.time_table is not None and captured.time_table.stale()
+        stale_stack = captured is not None and self.projections is not None and not self.projections.intact()
+        if fits is not None and (captured is None or stale_table or stale_stack or key in self.failures
+                                 or fits.device.type != "cuda"):
+            # no replay to enqueue first (or no device to overlap with): read the check now, before a capture
+            if not bool(fits):
+                return self._run_eagerly(_MISFIT, args, kwargs)
+            fits = None
         if key in self.failures:
             return self._run_eagerly(f"capture failed earlier: {self.failures[key]}", args, kwargs)
-        captured = self._graphs.get(key)
         if captured is None:
             return self._capture(key, args, kwargs, tensors)
-        if captured.time_table is not None and captured.time_table.stale():  # weights changed since the capture
+        if stale_table:
             del self._graphs[key]
             self.stats.recaptures += 1
             return self._capture(key, args, kwargs, tensors)
-        if self.projections is not None and not self.projections.intact():  # parameters replaced: a stale stack
+        if stale_stack:
             self._graphs.clear()
             self.stats.recaptures += 1
             return self._capture(key, args, kwargs, tensors)
         self._graphs.move_to_end(key)
+        checked = self._read_back(fits) if fits is not None else None
         for static, value in zip(captured.inputs, tensors):
             static.copy_(value)
         captured.graph.replay()
+        if checked is not None and not checked():
+            # the replay ran on a batch its plan drops live tokens of: discarded, and the eager call refuses it
+            return self._run_eagerly(_MISFIT, args, kwargs)
         captured.replays += 1
         self.stats.replays += 1
         self.stats.last = "replay"
@@ -401,20 +421,41 @@ class WholeCallGraph:
             return "called inside another capture / compile"
         return None
 
-    def _pruning_key(self, args: tuple, kwargs: dict) -> tuple:
-        """The pruning state a graph bakes in: handle, config, drop plan (read per batch if not pinned)."""
+    def _pruning_key(self, args: tuple, kwargs: dict) -> tuple[tuple, Tensor | None]:
+        """The pruning state a graph bakes in (handle, config, drop plan: read per batch if not pinned), and for
+        a pinned plan with ``check_plan`` whether the batch fits it: a ``[]`` bool on the device, not read yet."""
         handle = pruning_handle(self.model)
         if handle is None:
-            return (None,)
+            return (None,), None
         plan = handle.pinned_drop_plan
         img_masks = args[1] if len(args) > 1 else kwargs.get("img_masks")
         text_masks = args[3] if len(args) > 3 else kwargs.get("masks", kwargs.get("lang_masks"))
+        fits = None
         if handle.config.drop_padding and img_masks is not None and isinstance(text_masks, Tensor):
             if plan is None:  # the per-batch plan (the host read eager drop_padding does anyway)
                 plan = plan_for_batch(img_masks, text_masks, handle.config.tokens_per_view)
-            elif self.check_plan and not bool(plan.fits(img_masks, text_masks)):
-                raise _DoesNotFit
-        return (id(handle), handle.config, plan)
+            elif self.check_plan:
+                fits = plan.fits(img_masks, text_masks)
+        return (id(handle), handle.config, plan), fits
+
+    def _read_back(self, fits: Tensor) -> Callable[[], bool]:
+        """Start copying ``fits`` to the host behind an event, before the replay is enqueued; the returned
+        function waits for that event alone (not for the replay queued after it) and gives the value. The
+        host read a pinned plan's check needs then never keeps the replay from being queued: read before it,
+        the host waited for the GPU to drain (behind a previous call still running, all of it) and only then
+        launched the copies and the replay, the GPU idle meanwhile."""
+        if self._fits_host is None:
+            self._fits_host = torch.empty((), dtype=torch.bool, pin_memory=True)
+            self._fits_event = torch.cuda.Event()
+        self._fits_host.copy_(fits, non_blocking=True)
+        self._fits_event.record()
+        host, event = self._fits_host, self._fits_event
+
+        def checked() -> bool:
+            event.synchronize()
+            return bool(host)
+
+        return checked
 
     def _run_eagerly(self, why: str, args: tuple, kwargs: dict) -> Tensor:
         self.stats.eager_calls += 1
@@ -554,10 +595,6 @@ def _full_fp32_matmuls() -> bool:
     if precision == "none":
         precision = torch.backends.fp32_precision
     return precision != "tf32"
-
-
-class _DoesNotFit(Exception):
-    """The batch does not fit the pinned drop plan: run eagerly (which raises the clear error)."""
 
 
 def _summary(key: Any) -> str:
