@@ -69,6 +69,7 @@ from __future__ import annotations
 import argparse
 import base64
 import contextlib
+import dataclasses
 import json
 import signal
 import statistics
@@ -163,16 +164,41 @@ def _since(before: dict[str, float]) -> dict[str, float]:
             for k, v in _dynamo_snapshot().items()}
 
 
-def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
-                  iters: int, blocks: Any = None, in_place: bool = False, images_together: bool = False,
-                  time_table: bool = False, merged: bool | str = False, fused: bool = False,
-                  suffix: bool = False) -> dict[str, float]:
-    """Each stage of ``sample_actions`` replayed from its own CUDA graph (encode, prefill, denoise), recorded
+@dataclasses.dataclass
+class StageGraphs:
+    """The three stages of one row's call, each captured in its own CUDA graph (:func:`record_stage_graphs`),
+    and lerobot's per-step prefix cache copy on the row's cache (``clone``). ``undo()`` un-stacks the merged
+    projections the recording stacked."""
+
+    encode: Any
+    prefill: Any
+    denoise: Any
+    clone: Any
+    keep: list[Any]
+    projections: Any = None
+
+    def replay_call(self) -> None:
+        """The three stages back to back: what the row's whole call runs, as separate graphs."""
+        self.encode.replay()
+        self.prefill.replay()
+        self.denoise.replay()
+
+    def undo(self) -> None:
+        if self.projections is not None:
+            self.projections.undo()
+            self.projections = None
+
+
+def record_stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
+                        blocks: Any = None, in_place: bool = False, images_together: bool = False,
+                        time_table: bool = False, merged: bool | str = False, fused: bool = False,
+                        suffix: bool = False) -> StageGraphs:
+    """Each stage of ``sample_actions`` captured in its own CUDA graph (encode, prefill, denoise), recorded
     with ``blocks`` (a ``CompiledBlocks``) active when given, an unpruned denoise reading the prefix cache in
     place with ``in_place`` (as the row's whole-call graph recorded it: ``prefix_in_place``), the encode as
     one vision-tower pass with ``images_together`` (``encode_images_together``), and the denoise stage reading
     the recorded time conditioning with ``time_table`` (``precompute_time_conditioning``) and the action expert's
-    projections stacked with ``merged`` (``merge_projections``; stacked for these graphs, separated after) and its
+    projections stacked with ``merged`` (``merge_projections``; stacked until ``undo()``) and its
     attention fused with ``fused`` (``fuse_attention``) and the suffix written in place with ``suffix``
     (``suffix_in_place``)."""
     from lerobot.policies.common.vla_utils import clone_past_key_values
@@ -205,14 +231,30 @@ def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: to
     # lerobot clones the whole prefix cache in every denoise step (clone_past_key_values): what that copy costs
     # on this row's cache, which a pruned denoise step (and an unpruned graph's, with prefix_in_place) skips
     clone, _, _, keep_d = record_graph(lambda: clone_past_key_values(cache), device)
-    out = {"encode_ms": _median_ms(encode.replay, device, iters), "prefill_ms": _median_ms(prefill.replay, device,
-                                                                                            max(iters, 20)),
-           "denoise_ms": _median_ms(denoise.replay, device, iters),
-           "cache_clone_ms": _median_ms(clone.replay, device, max(iters, 20)) * num_steps}
-    del keep_a, keep_b, keep_c, keep_d
-    if projections is not None:
-        projections.undo()
-    return out
+    return StageGraphs(encode, prefill, denoise, clone, [keep_a, keep_b, keep_c, keep_d, prefix, cache],
+                       projections)
+
+
+def _stage_graphs(model: Any, inputs: dict[str, Any], num_steps: int, device: torch.device,
+                  iters: int, **options: Any) -> dict[str, float]:
+    """Each stage's median milliseconds, replayed from its own CUDA graph (:func:`record_stage_graphs` with
+    ``options``), and ``cache_clone_ms``: lerobot's per-step prefix cache copy times ``num_steps``."""
+    stages = record_stage_graphs(model, inputs, num_steps, device, **options)
+    try:
+        return {"encode_ms": _median_ms(stages.encode.replay, device, iters),
+                "prefill_ms": _median_ms(stages.prefill.replay, device, max(iters, 20)),
+                "denoise_ms": _median_ms(stages.denoise.replay, device, iters),
+                "cache_clone_ms": _median_ms(stages.clone.replay, device, max(iters, 20)) * num_steps}
+    finally:
+        stages.undo()
+
+
+def stage_options(graphs: Any, pruned: bool) -> dict[str, Any]:
+    """:func:`record_stage_graphs` options that record the stages as ``graphs`` (a ``WholeCallGraph``) recorded
+    its whole call (``pruned``: a pruning handle is enabled)."""
+    return {"blocks": graphs.blocks, "in_place": not pruned and graphs.prefix_in_place,
+            "images_together": graphs.encode_images_together, "time_table": graphs.precompute_time_conditioning,
+            "merged": graphs.merge_projections, "fused": graphs.fuse_attention, "suffix": graphs.suffix_in_place}
 
 
 def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_steps: int, device: torch.device,
@@ -259,12 +301,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
                     actions = replayed
                 finally:
                     graphs.disable()
-                row.update(_stage_graphs(model, inputs, num_steps, device, iters, graphs.blocks,
-                                         in_place=handle is None and graphs.prefix_in_place,
-                                         images_together=graphs.encode_images_together,
-                                         time_table=graphs.precompute_time_conditioning,
-                                         merged=graphs.merge_projections, fused=graphs.fuse_attention,
-                                         suffix=graphs.suffix_in_place))
+                row.update(_stage_graphs(model, inputs, num_steps, device, iters,
+                                         **stage_options(graphs, pruned=handle is not None)))
             else:  # compile:<mode>: model.sample_actions is lerobot's torch.compile'd attribute
                 before = _dynamo_snapshot()
                 t0 = time.perf_counter()

@@ -11,6 +11,12 @@ the kernels that take longest.
 
     python benchmarks/profile_call.py --out OUT                                 # GPU: full pi0.5, B = 1, 3 slots
     python benchmarks/profile_call.py --size tiny --device cpu --out /tmp/x     # CPU smoke: the eager call's ops
+    python benchmarks/profile_call.py --out OUT --stages --methods geoscaffold@0.8+drop_padding  # whole vs stages
+
+``--stages`` also profiles each method's stages as ``bench_e2e`` times them (each its own CUDA graph, recorded as
+the whole call was) and lists the kernels whose time differs most between the whole call and its stages: where a
+row's total exceeds its stage sum (the ``drop_padding`` rows by 0.6-1.1 ms, sessions 47-49) it says whether the
+extra time is kernels, and which, or gaps between them (wall against busy time).
 
 On a CPU nothing is captured: it profiles the eager call's aten ops (the same classes), which is what the CI
 test runs. Writes ``<out>/profile_<card>.json`` and prints the same numbers as tables.
@@ -93,19 +99,63 @@ def _events(prof: Any, cuda: bool) -> list[tuple[str, float, int]]:
     return out
 
 
-def profile_method(policy: Any, inputs: dict[str, Any], method: str, engine: str, num_steps: int, replays: int,
-                   device: torch.device) -> dict[str, Any]:
-    """Capture ``method``'s call in ``engine`` (a CUDA device) or run it eagerly (CPU), then profile ``replays``
-    calls; the :func:`summarize` numbers."""
+def _profile(call: Any, replays: int, device: torch.device) -> tuple[list[tuple[str, float, int]], float, float]:
+    """``replays`` calls of ``call`` under ``torch.profiler``: its events, the wall milliseconds per call back to
+    back (queued behind each other), and the median of calls timed alone as the benchmark times them (start
+    event, call, end event, wait: any host work before the GPU's first kernel counts)."""
     from torch.profiler import ProfilerActivity, profile
 
+    from geoscaffold_kernels.lerobot_tools.timing import measure
+
+    cuda = device.type == "cuda"
+    for _ in range(3):  # capture (CUDA), then warm replays
+        call()
+    alone_ms = measure(call, device=device, warmup=1, iters=max(replays, 5))
+    activities = [ProfilerActivity.CPU, ProfilerActivity.CUDA] if cuda else [ProfilerActivity.CPU]
+    with profile(activities=activities) as prof:
+        if cuda:
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        for _ in range(replays):
+            call()
+        if cuda:
+            torch.cuda.synchronize(device)
+        wall_ms = (time.perf_counter() - t0) * 1000.0 / replays
+    return _events(prof, cuda), wall_ms, alone_ms
+
+
+def kernel_differences(whole: list[tuple[str, float, int]], stages: list[tuple[str, float, int]], replays: int,
+                       top: int = 25) -> list[dict[str, Any]]:
+    """Per kernel name, its count and microseconds per call in the whole call and in its stages, the ``top``
+    names whose time differs most first (``delta_us``: whole minus stages). Where the whole call's total exceeds
+    its stages' sum, these say whether the extra time is kernels (which) or gaps between them."""
+    table: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0.0, 0.0, 0.0])
+    for events, offset in ((whole, 0), (stages, 2)):
+        for name, us, count in events:
+            table[name][offset] += count / replays
+            table[name][offset + 1] += us / replays
+    rows = [{"name": name[:120], "class": kernel_class(name), "count_whole": round(cw, 1), "count_stages": round(cs, 1),
+             "us_whole": round(uw, 1), "us_stages": round(us, 1), "delta_us": round(uw - us, 1)}
+            for name, (cw, uw, cs, us) in table.items()]
+    return sorted(rows, key=lambda row: (-abs(row["delta_us"]), row["name"]))[:top]
+
+
+def profile_method(policy: Any, inputs: dict[str, Any], method: str, engine: str, num_steps: int, replays: int,
+                   device: torch.device, stages: bool = False) -> dict[str, Any]:
+    """Capture ``method``'s call in ``engine`` (a CUDA device) or run it eagerly (CPU), then profile ``replays``
+    calls; the :func:`summarize` numbers. With ``stages`` also its three stages as the benchmark times them
+    (each its own CUDA graph recorded as the whole call was, replayed back to back; on a CPU the eager stages)
+    and the kernels that differ between the two (:func:`kernel_differences`)."""
+    from bench_e2e import record_stage_graphs, stage_options
+
     from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner
 
     model = policy.model
     name, ratio, drop = _parse_method(method)
     handle = enable_pruning(policy, ratio=ratio, method=name, drop_padding=drop) if name != "unpruned" else None
     cuda = device.type == "cuda"
-    graphs = None
+    graphs = recorded = None
     try:
         with torch.no_grad():
             if drop:  # pin the plan one eager call reads, as a user does before a capture
@@ -113,27 +163,35 @@ def profile_method(policy: Any, inputs: dict[str, Any], method: str, engine: str
                 handle.pin_drop_plan(handle.last_drop_plan)
             if cuda:
                 graphs = capture_sample_actions(policy, **graph_options(engine))
-            call = lambda: model.sample_actions(**inputs, num_steps=num_steps)
-            for _ in range(3):  # capture (CUDA), then warm replays
-                call()
+            events, wall_ms, alone_ms = _profile(lambda: model.sample_actions(**inputs, num_steps=num_steps),
+                                                 replays, device)
             if graphs is not None and graphs.failures:
                 raise RuntimeError(f"capture failed: {graphs.failures}")
-            activities = [ProfilerActivity.CPU, ProfilerActivity.CUDA] if cuda else [ProfilerActivity.CPU]
-            with profile(activities=activities) as prof:
-                if cuda:
-                    torch.cuda.synchronize(device)
-                t0 = time.perf_counter()
-                for _ in range(replays):
-                    call()
-                if cuda:
-                    torch.cuda.synchronize(device)
-                wall_ms = (time.perf_counter() - t0) * 1000.0 / replays
+            result = {"method": method, **summarize(events, replays, wall_ms), "alone_ms": round(alone_ms, 3)}
+            if stages:
+                if graphs is not None:
+                    options = stage_options(graphs, pruned=handle is not None)
+                    graphs.disable()
+                    graphs = None
+                    recorded = record_stage_graphs(model, inputs, num_steps, device, **options)
+                    call = recorded.replay_call
+                else:
+                    runner = StageRunner(model, inputs, num_steps)
+
+                    def call() -> torch.Tensor:
+                        prefix = runner.encode()
+                        return runner.denoise(prefix[1], runner.prefill(prefix))
+
+                stage_events, stage_wall, stage_alone = _profile(call, replays, device)
+                result["stages"] = {**summarize(stage_events, replays, stage_wall), "alone_ms": round(stage_alone, 3)}
+                result["differences"] = kernel_differences(events, stage_events, replays)
     finally:
+        if recorded is not None:
+            recorded.undo()
         if graphs is not None:
             graphs.disable()
         if handle is not None:
             handle.disable()
-    result = {"method": method, **summarize(_events(prof, cuda), replays, wall_ms)}
     if not result["kernels"]:  # CUPTI reports a graph's kernels on recent drivers; say so where it did not
         result["note"] = "no kernels in the profile: the profiler did not see inside the graph replays"
     return result
@@ -151,6 +209,16 @@ def report_tables(results: list[dict[str, Any]], top: int = 12) -> list[dict[str
                        "columns": ["kernel", "class", "a call", "us a call", "us each"],
                        "rows": [[e["name"][:80], kernel_class(e["name"]), e["count"], e["us"], e["mean_us"]]
                                 for e in result["top"][:top]]})
+        if "stages" in result:
+            staged = result["stages"]
+            tables.append({
+                "title": f"Whole call against its stages, {result['method']}: {result['alone_ms']} against "
+                         f"{staged['alone_ms']} ms timed alone, busy {result['busy_ms']} against {staged['busy_ms']} ms, "
+                         f"{result['kernels']} against {staged['kernels']} kernels",
+                "columns": ["kernel", "class", "a call (whole)", "a call (stages)", "us (whole)", "us (stages)",
+                            "us more in the whole call"],
+                "rows": [[e["name"][:80], e["class"], e["count_whole"], e["count_stages"], e["us_whole"],
+                          e["us_stages"], e["delta_us"]] for e in result["differences"][:top]]})
     return tables
 
 
@@ -165,6 +233,15 @@ def print_summary(result: dict[str, Any]) -> None:
     print("| kernel | a call | us a call | us each |\n|---|---:|---:|---:|")
     for entry in result["top"]:
         print(f"| `{entry['name'][:90]}` | {entry['count']} | {entry['us']} | {entry['mean_us']} |")
+    if "stages" in result:
+        staged = result["stages"]
+        print(f"\n   whole call {result['alone_ms']} ms timed alone, {result['wall_ms']} back to back, busy "
+              f"{result['busy_ms']}, {result['kernels']} kernels; its stages {staged['alone_ms']} / {staged['wall_ms']} "
+              f"/ {staged['busy_ms']}, {staged['kernels']} kernels")
+        print("| kernel | whole: a call | stages: a call | whole us | stages us | delta us |\n|---|---:|---:|---:|---:|---:|")
+        for entry in result["differences"]:
+            print(f"| `{entry['name'][:80]}` | {entry['count_whole']} | {entry['count_stages']} | {entry['us_whole']} "
+                  f"| {entry['us_stages']} | {entry['delta_us']} |")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,6 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default="unpruned,geoscaffold@0.8")
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--replays", type=int, default=5)
+    parser.add_argument("--stages", action="store_true",
+                        help="also profile each method's three stages as bench_e2e times them and list the kernels "
+                             "that differ between the whole call and its stages")
     args = parser.parse_args(argv)
     if args.replays < 1:
         parser.error(f"--replays must be at least 1, got {args.replays}")
@@ -193,7 +273,8 @@ def main(argv: list[str] | None = None) -> int:
                                          *(argv if argv is not None else sys.argv[1:])])
     results = []
     for method in args.methods.split(","):
-        results.append(profile_method(policy, inputs, method, args.engine, args.steps, args.replays, device))
+        results.append(profile_method(policy, inputs, method, args.engine, args.steps, args.replays, device,
+                                      stages=args.stages))
         print_summary(results[-1])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -201,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     path.write_text(json.dumps({
         "title": "one whole action call, profiled: device kernels by class (CPU: the eager call's aten ops)",
         **header, "engine": args.engine if device.type == "cuda" else "eager", "shape": args.shape, "batch": args.batch,
-        "size": args.size, "steps": args.steps, "replays": args.replays, "results": results,
+        "size": args.size, "steps": args.steps, "replays": args.replays, "stages": args.stages, "results": results,
         "tables": report_tables(results)}, indent=1))
     print(f"\nwrote {path}")
     return 0

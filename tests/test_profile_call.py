@@ -70,3 +70,33 @@ def test_profile_call_runs_on_the_cpu(tmp_path, capsys):
 def test_profile_call_rejects_no_replays(tmp_path):
     with pytest.raises(SystemExit):
         main(["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--replays", "0"])
+
+
+def test_kernel_differences_per_call_largest_first():
+    from benchmarks.profile_call import kernel_differences
+
+    whole = [("nvjet_gemm", 40.0, 4), ("CatArrayBatchedCopy", 10.0, 2), ("triton_poi_fused_add_0", 6.0, 2)]
+    stages = [("nvjet_gemm", 38.0, 4), ("triton_poi_fused_add_0", 6.0, 2), ("elementwise_kernel", 4.0, 2)]
+    rows = kernel_differences(whole, stages, replays=2)
+    assert [row["name"] for row in rows] == ["CatArrayBatchedCopy", "elementwise_kernel", "nvjet_gemm",
+                                             "triton_poi_fused_add_0"]
+    assert rows[0] == {"name": "CatArrayBatchedCopy", "class": "copy", "count_whole": 1.0, "count_stages": 0.0,
+                       "us_whole": 5.0, "us_stages": 0.0, "delta_us": 5.0}
+    assert rows[1]["delta_us"] == -2.0 and rows[2]["delta_us"] == 1.0 and rows[3]["delta_us"] == 0.0
+
+
+def test_profile_call_stages_on_the_cpu_dispatch_the_whole_calls_ops(tmp_path):
+    # on a CPU the stages run eagerly as bench_e2e's StageRunner runs them: the same aten ops as the whole call
+    # (the arithmetic the GPU's whole-call-against-stages table rests on), pruned with a pinned drop plan too
+    assert main(["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--steps", "2", "--replays", "1",
+                 "--methods", "unpruned,geoscaffold@0.8+drop_padding", "--stages"]) == 0
+    data = json.loads((tmp_path / "profile_cpu.json").read_text())
+    assert data["stages"] is True
+    for result in data["results"]:
+        assert result["stages"]["kernels"] == result["kernels"] > 0
+        assert all(row["count_whole"] == row["count_stages"] for row in result["differences"])
+        assert result["alone_ms"] > 0 and result["stages"]["alone_ms"] > 0
+    from benchmarks.report import load_results
+
+    titles = [t["title"] for t in load_results(tmp_path)]
+    assert sum(title.startswith("Whole call against its stages") for title in titles) == 2
