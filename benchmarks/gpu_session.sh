@@ -36,7 +36,9 @@
 #           model's q / k / v and gate / up stacked too), B = 1, the same three methods, in a fresh file OUT/merged_all/
 #           (GEOSCAFFOLD_MERGED_SHAPES: shapes, default cams2_text48,slots3_text200; both timed in one process)
 #   profile the captured whole call's kernels by class (GEMM, inductor, copies, ...) per call, unpruned and R = 0.8
-#           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop)
+#           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop;
+#           GEOSCAFFOLD_PROFILE_ARGS="... --stages" also profiles each method's stages and lists the kernels that
+#           differ between the whole call and them)
 #   attention  the action expert's attention over each prefix length alone, by form: as lerobot runs it, keys padded
 #           to a multiple of 8 / 64, query heads folded, SDPA (benchmarks/bench_denoise_attention.py:
 #           attention_<card>.json; a diagnostic)
