@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -99,10 +100,12 @@ def _events(prof: Any, cuda: bool) -> list[tuple[str, float, int]]:
     return out
 
 
-def _profile(call: Any, replays: int, device: torch.device) -> tuple[list[tuple[str, float, int]], float, float]:
+def _profile(call: Any, replays: int, device: torch.device
+             ) -> tuple[list[tuple[str, float, int]], float, float, float]:
     """``replays`` calls of ``call`` under ``torch.profiler``: its events, the wall milliseconds per call back to
-    back (queued behind each other), and the median of calls timed alone as the benchmark times them (start
-    event, call, end event, wait: any host work before the GPU's first kernel counts)."""
+    back (queued behind each other), the median of calls timed alone as the benchmark times them (start
+    event, call, end event, wait: any host work before the GPU's first kernel counts), and the median host
+    milliseconds until a call made on an idle GPU returns."""
     from torch.profiler import ProfilerActivity, profile
 
     from geoscaffold_kernels.lerobot_tools.timing import measure
@@ -111,6 +114,15 @@ def _profile(call: Any, replays: int, device: torch.device) -> tuple[list[tuple[
     for _ in range(3):  # capture (CUDA), then warm replays
         call()
     alone_ms = measure(call, device=device, warmup=1, iters=max(replays, 5))
+    host = []  # how long the host takes to return from a call made on an idle GPU (its launch work, and any wait)
+    for _ in range(max(replays, 5)):
+        if cuda:
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        call()
+        host.append((time.perf_counter() - t0) * 1000.0)
+    if cuda:
+        torch.cuda.synchronize(device)
     activities = [ProfilerActivity.CPU, ProfilerActivity.CUDA] if cuda else [ProfilerActivity.CPU]
     with profile(activities=activities) as prof:
         if cuda:
@@ -121,7 +133,7 @@ def _profile(call: Any, replays: int, device: torch.device) -> tuple[list[tuple[
         if cuda:
             torch.cuda.synchronize(device)
         wall_ms = (time.perf_counter() - t0) * 1000.0 / replays
-    return _events(prof, cuda), wall_ms, alone_ms
+    return _events(prof, cuda), wall_ms, alone_ms, statistics.median(host)
 
 
 def kernel_differences(whole: list[tuple[str, float, int]], stages: list[tuple[str, float, int]], replays: int,
@@ -163,11 +175,12 @@ def profile_method(policy: Any, inputs: dict[str, Any], method: str, engine: str
                 handle.pin_drop_plan(handle.last_drop_plan)
             if cuda:
                 graphs = capture_sample_actions(policy, **graph_options(engine))
-            events, wall_ms, alone_ms = _profile(lambda: model.sample_actions(**inputs, num_steps=num_steps),
-                                                 replays, device)
+            events, wall_ms, alone_ms, host_ms = _profile(
+                lambda: model.sample_actions(**inputs, num_steps=num_steps), replays, device)
             if graphs is not None and graphs.failures:
                 raise RuntimeError(f"capture failed: {graphs.failures}")
-            result = {"method": method, **summarize(events, replays, wall_ms), "alone_ms": round(alone_ms, 3)}
+            result = {"method": method, **summarize(events, replays, wall_ms), "alone_ms": round(alone_ms, 3),
+                      "host_ms": round(host_ms, 3)}
             if stages:
                 if graphs is not None:
                     options = stage_options(graphs, pruned=handle is not None)
@@ -182,8 +195,9 @@ def profile_method(policy: Any, inputs: dict[str, Any], method: str, engine: str
                         prefix = runner.encode()
                         return runner.denoise(prefix[1], runner.prefill(prefix))
 
-                stage_events, stage_wall, stage_alone = _profile(call, replays, device)
-                result["stages"] = {**summarize(stage_events, replays, stage_wall), "alone_ms": round(stage_alone, 3)}
+                stage_events, stage_wall, stage_alone, stage_host = _profile(call, replays, device)
+                result["stages"] = {**summarize(stage_events, replays, stage_wall), "alone_ms": round(stage_alone, 3),
+                                    "host_ms": round(stage_host, 3)}
                 result["differences"] = kernel_differences(events, stage_events, replays)
     finally:
         if recorded is not None:
@@ -236,8 +250,9 @@ def print_summary(result: dict[str, Any]) -> None:
     if "stages" in result:
         staged = result["stages"]
         print(f"\n   whole call {result['alone_ms']} ms timed alone, {result['wall_ms']} back to back, busy "
-              f"{result['busy_ms']}, {result['kernels']} kernels; its stages {staged['alone_ms']} / {staged['wall_ms']} "
-              f"/ {staged['busy_ms']}, {staged['kernels']} kernels")
+              f"{result['busy_ms']}, host {result['host_ms']}, {result['kernels']} kernels; its stages "
+              f"{staged['alone_ms']} / {staged['wall_ms']} / {staged['busy_ms']} / {staged['host_ms']}, "
+              f"{staged['kernels']} kernels")
         print("| kernel | whole: a call | stages: a call | whole us | stages us | delta us |\n|---|---:|---:|---:|---:|---:|")
         for entry in result["differences"]:
             print(f"| `{entry['name'][:80]}` | {entry['count_whole']} | {entry['count_stages']} | {entry['us_whole']} "

@@ -95,7 +95,7 @@ def test_profile_call_stages_on_the_cpu_dispatch_the_whole_calls_ops(tmp_path):
     for result in data["results"]:
         assert result["stages"]["kernels"] == result["kernels"] > 0
         assert all(row["count_whole"] == row["count_stages"] for row in result["differences"])
-        assert result["alone_ms"] > 0 and result["stages"]["alone_ms"] > 0
+        assert result["alone_ms"] > 0 and result["stages"]["alone_ms"] > 0 and result["host_ms"] > 0
     from benchmarks.report import load_results
 
     titles = [t["title"] for t in load_results(tmp_path)]
