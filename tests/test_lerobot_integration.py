@@ -210,6 +210,39 @@ def test_pinned_drop_plan_is_the_same_prefill_without_a_host_read(policy, monkey
         handle.pin_drop_plan(plan)
 
 
+def test_a_drop_plan_that_drops_nothing_is_the_plain_pruned_call(policy):
+    """A plan that keeps every camera slot and the whole prompt (2 live cameras and a short prompt, whose
+    rounding keeps it all) runs exactly the pruned call without drop_padding: the same actions bit for bit and
+    the same aten ops, none spent reordering text or gathering the masks of the layers below the anchor."""
+    import collections
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from geoscaffold_kernels.integrations.lerobot import DropPlan
+
+    class Ops(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.counts = collections.Counter()
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.counts[str(func)] += 1
+            return func(*args, **(kwargs or {}))
+
+    batch = batch_for(policy, seed=21, masked=())
+    runs = {}
+    for plan in (None, DropPlan(tuple(range(CAMERAS)), MAX_LENGTH)):
+        with enable_pruning(policy, ratio=0.8, drop_padding=plan is not None, drop_plan=plan), Ops() as ops:
+            runs[plan is None] = sample(policy, batch), ops.counts
+    (plain, plain_ops), (dropped, dropped_ops) = runs[True], runs[False]
+    assert torch.equal(dropped, plain)
+    fit_check = {"aten.new_ones.default", "aten.sum.dim_IntList", "aten.max.default", "aten.le.Scalar",
+                 "aten.bitwise_and.Tensor"}  # the pinned plan's fit flag (a few ops a call, no host read)
+    extra = {op: n for op, n in (dropped_ops - plain_ops).items() if op not in fit_check}
+    assert not extra, extra
+    assert not plain_ops - dropped_ops
+
+
 def test_drop_plan_fits_checks_views_and_text():
     from geoscaffold_kernels.integrations.lerobot import DropPlan
 

@@ -68,7 +68,8 @@ class PrefixLayout:
         num_slots: the policy's camera slots.
         length: ``P``, the prefix length ``embed_prefix`` returned.
         text_len: ``L``, the language tokens' padded length (None if unknown).
-        text_keep: with ``drop_padding``, the text length the prefill keeps (valid tokens first).
+        text_keep: with ``drop_padding``, the text length the prefill keeps (valid tokens first); None when it
+            keeps the whole prompt (nothing to drop: the text runs as it is).
     """
 
     views: tuple[int, ...]

@@ -157,7 +157,10 @@ class PruningHandle:
             views, text_keep = tuple(range(slots)), None
             if self.config.drop_padding and isinstance(text_masks, Tensor):
                 plan = self._drop_plan(img_masks, text_masks, slots)
-                views, text_keep = plan.views, min(plan.text_keep, text_masks.shape[1])
+                views, text_len = plan.views, text_masks.shape[1]
+                # a plan that keeps the whole prompt moves no text: the prefill runs it as the plain pruned one
+                # does (no reordering gathers, no per-layer mask gathers below the anchor), bit for bit
+                text_keep = plan.text_keep if plan.text_keep < text_len else None
                 images, img_masks = [images[v] for v in views], [img_masks[v] for v in views]
             embs, pad_masks, att_masks = original_embed_prefix(images, img_masks, *args, **kwargs)
             text_len = tokens.shape[1] if isinstance(tokens, Tensor) else None
