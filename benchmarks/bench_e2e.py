@@ -69,7 +69,6 @@ from __future__ import annotations
 import argparse
 import base64
 import contextlib
-import dataclasses
 import json
 import signal
 import statistics
@@ -164,18 +163,16 @@ def _since(before: dict[str, float]) -> dict[str, float]:
             for k, v in _dynamo_snapshot().items()}
 
 
-@dataclasses.dataclass
 class StageGraphs:
     """The three stages of one row's call, each captured in its own CUDA graph (:func:`record_stage_graphs`),
-    and lerobot's per-step prefix cache copy on the row's cache (``clone``). ``undo()`` un-stacks the merged
-    projections the recording stacked."""
+    and lerobot's per-step prefix cache copy on the row's cache (``clone``); ``keep``: what the graphs read
+    (constants, static outputs). ``undo()`` un-stacks the merged projections the recording stacked. (A plain
+    class: tests load this script without registering it in ``sys.modules``, which a dataclass needs.)"""
 
-    encode: Any
-    prefill: Any
-    denoise: Any
-    clone: Any
-    keep: list[Any]
-    projections: Any = None
+    def __init__(self, encode: Any, prefill: Any, denoise: Any, clone: Any, keep: list[Any],
+                 projections: Any = None) -> None:
+        self.encode, self.prefill, self.denoise, self.clone = encode, prefill, denoise, clone
+        self.keep, self.projections = keep, projections
 
     def replay_call(self) -> None:
         """The three stages back to back: what the row's whole call runs, as separate graphs."""

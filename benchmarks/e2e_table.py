@@ -52,8 +52,8 @@ GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time",  
                  "graph+blocks+images+time+merged+autotune", "graph+blocks+images+time+merged+attn",
                  "graph+blocks+images+time+merged_all", "graph+blocks+images+time+merged_all+kv")
 METHOD_ORDER = ["unpruned", "fastv", "geoscaffold", "geoscaffold+drop_padding"]
-TABLE4_COLUMNS = ["engine", "method", "R", "encode ms", "prefill ms", "denoise ms", "total ms", "total x",
-                  "prefill x", "compile s", "capture s", "max diff"]
+TABLE4_COLUMNS = ["engine", "method", "R", "encode ms", "prefill ms", "denoise ms", "total ms", "over stages ms",
+                  "total x", "prefill x", "compile s", "capture s", "max diff"]
 TARGET_COLUMNS = ["target", "shape", "B", "engine", "row", "value", "needed", "met"]
 COMPILE_TIME_LIMIT = 1.5
 SAVING_KEPT_MIN = 0.9
@@ -118,14 +118,26 @@ def _groups(rows: list[dict[str, Any]]) -> list[tuple[tuple[str, int], list[dict
                                                   kv[0][0], kv[0][1]))
 
 
+def over_stages(row: dict[str, Any]) -> float | None:
+    """How much longer the whole call took than its three stages timed alone (ms; None where a stage or the
+    total is missing). About 0 unpruned in every graph file; the ``drop_padding`` rows' 0.6-1.1 ms (sessions
+    47-49) is what ``profile_call.py --stages`` looks into."""
+    parts = [_number(row.get(key)) for key in ("total_ms", "encode_ms", "prefill_ms", "denoise_ms")]
+    if any(part is None for part in parts):
+        return None
+    total, *stages = parts
+    return round(total - sum(stages), 2)
+
+
 def table4(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One table per (shape, batch): engine x method, stage times (ms), speedups, compile / capture time."""
     tables = []
     for (shape, batch), group in _groups(rows):
         group = sorted(group, key=lambda r: (_engine_rank(r["engine"]), _method_rank(r)))
         cells = [[r["engine"], r["method"], r.get("ratio"), r.get("encode_ms"), r.get("prefill_ms"),
-                  r.get("denoise_ms"), r.get("total_ms"), r.get("total_speedup"), r.get("prefill_speedup"),
-                  r.get("compile_s"), r.get("capture_s"), r.get("max_diff")] for r in group]
+                  r.get("denoise_ms"), r.get("total_ms"), over_stages(r), r.get("total_speedup"),
+                  r.get("prefill_speedup"), r.get("compile_s"), r.get("capture_s"), r.get("max_diff")]
+                 for r in group]
         tables.append({"title": f"pi0.5 action call, {SHAPE_TITLES.get(shape, shape)}, B={batch} (ms; x: speedup "
                                 "over the same engine unpruned; max diff: actions against it, same noise)",
                        "columns": TABLE4_COLUMNS, "rows": cells})

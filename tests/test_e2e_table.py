@@ -90,6 +90,18 @@ def test_table4_orders_engines_and_methods_and_keeps_failed_rows():
     assert failed[table["columns"].index("total ms")] == "FAILED"
 
 
+def test_over_stages_is_the_total_less_its_three_stages():
+    from benchmarks.e2e_table import over_stages
+
+    row = {"total_ms": 21.2, "encode_ms": 3.96, "prefill_ms": 3.02, "denoise_ms": 13.16}
+    assert over_stages(row) == 1.06
+    assert over_stages({**row, "denoise_ms": None}) is None  # compile rows time the total only
+    assert over_stages({**row, "total_ms": "FAILED"}) is None
+    (table,) = table4(rows_of({**DATA, "rows": [[S, 1, "graph", "unpruned", "-", 3.0, 10.0, 16.5, 30.0, 1.0, 12.0,
+                                                 None]]}))
+    assert table["rows"][0][table["columns"].index("over stages ms")] == 0.5
+
+
 def test_report_shows_an_e2e_file_as_its_table4_and_target_tables(tmp_path):
     (tmp_path / "e2e_h100.json").write_text(json.dumps(DATA))
     tables = load_results(tmp_path)
