@@ -143,10 +143,10 @@ def test_whole_call_graph_merges_projections(pruning):
         handle.disable()
 
 
-def test_a_pinned_plans_check_waits_behind_the_replay_and_still_refuses_a_misfit():
-    """With a pinned drop_padding plan the fit check is read after the replay is enqueued (pinned flag + event);
-    a batch whose masked camera is live still runs eagerly and raises, and the next fitting batch replays and
-    equals the eager call."""
+def test_a_pinned_plans_graph_checks_the_batch_and_still_refuses_a_misfit():
+    """With a pinned drop_padding plan the graph computes the fit flag itself (nothing launched before the
+    replay) and the host reads it once the replay is queued; a batch whose masked camera is live still runs
+    eagerly and raises, and the next fitting batch replays and equals the eager call."""
     from geoscaffold_kernels.integrations.lerobot import capture_sample_actions
 
     policy = _policy()
@@ -156,13 +156,15 @@ def test_a_pinned_plans_check_waits_behind_the_replay_and_still_refuses_a_misfit
     live = _inputs(policy, 16, masked=())
     with capture_sample_actions(policy) as graphs:
         model.sample_actions(**first, num_steps=3)
-        assert graphs.stats.last == "capture" and graphs._fits_event is None  # read before a capture
+        (captured,) = graphs._graphs.values()
+        assert graphs.stats.last == "capture" and captured.fits is not None  # the graph's own flag
         got = model.sample_actions(**second, num_steps=3)
-        assert graphs.stats.last == "replay" and graphs._fits_event is not None
+        assert graphs.stats.last == "replay" and bool(captured.fits)
         torch.testing.assert_close(got, graphs._eager(**second, num_steps=3), atol=1e-5, rtol=0)
         with pytest.raises(ValueError, match="does not fit"):
             model.sample_actions(**live, num_steps=3)
         assert graphs.stats.last.startswith("eager: the batch does not fit") and graphs.stats.replays == 1
+        assert not bool(captured.fits)  # the discarded replay's flag saw the live slot
         again = model.sample_actions(**second, num_steps=3)
         assert graphs.stats.last == "replay" and torch.equal(again, got)
     handle.disable()

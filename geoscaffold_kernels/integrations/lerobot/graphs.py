@@ -18,12 +18,15 @@ Noise: with ``noise`` given it is copied into the graph's input like every other
 Philox offset on every replay, so each replay draws fresh noise from the default CUDA generator (seeded as
 usual by ``torch.manual_seed``), never the previous call's.
 
-``drop_padding`` composes: with a pinned plan the graph is captured for it and each call checks on the host
-that the batch fits it (``check_plan=True``, one small read; a batch that does not fit runs eagerly and so
-raises like any eager call). On a GPU that read waits behind the replay's launch, not before it: the check's
-flag is copied to pinned memory behind an event, the replay is enqueued, and the host then waits for the event
-alone, so the GPU never idles for it; a replay that turns out to have run on a misfit batch is discarded. Without a pinned plan each call reads its plan (the host read that eager
-``drop_padding`` does anyway) and replays the graph captured for that plan.
+``drop_padding`` composes: with a pinned plan the graph is captured for it and each call checks that the batch
+fits it (``check_plan=True``; a batch that does not fit runs eagerly and so raises like any eager call). On a
+GPU the check is part of the graph: its first kernels compute the fit flag from the static inputs, and the
+host reads that one flag once the replay and its output copy are queued, so nothing is launched before the
+replay (each small op launched there kept an idle GPU waiting: the whole pinned-plan call measured 0.4-0.9 ms
+longer than the same call without the check, session 50, H200). That read waits for the replay to finish,
+which a caller who moves the actions to the host (``select_action``, a rollout, the policy server) waits for
+anyway; a replay that turns out to have run on a misfit batch is discarded. Without a pinned plan each call reads
+its plan (the host read that eager ``drop_padding`` does anyway) and replays the graph captured for that plan.
 
 Why capture is a few seconds, not minutes: nothing is compiled. The eager call is run once (warm-up, on the
 capture stream) and then recorded. lerobot builds a few small constants with ``torch.tensor(...,
@@ -184,6 +187,7 @@ class _Captured:
     seconds: float
     replays: int = 0
     time_table: TimeConditioningTable | None = None  # what the graph reads instead of computing (None: nothing)
+    fits: Tensor | None = None  # ``[]`` bool the graph writes: whether the batch fits its pinned plan (None: unchecked)
 
 
 @dataclass
@@ -225,8 +229,9 @@ class WholeCallGraph:
     Args:
         policy: a ``PI05Policy`` / ``PI0Policy`` or the inner model.
         max_graphs: graphs kept at once (least recently used first out; each holds its activations).
-        check_plan: with a pinned ``drop_padding`` plan, check on the host before each replay that the batch
-            fits it (a batch that does not runs eagerly, which raises).
+        check_plan: with a pinned ``drop_padding`` plan, check that each batch fits it (a batch that does not
+            runs eagerly, which raises); on a GPU the graph computes the flag and the host reads it after the
+            replay is queued.
         compile_blocks: ``True`` (or a ``torch.compile`` mode, ``"default"`` or ``"max-autotune-no-cudagraphs"``,
             or a :class:`~.blocks.CompiledBlocks` of this model) records inductor-compiled SigLIP layers, Gemma MLPs and RMSNorms instead of their eager
             kernels (:mod:`.blocks`): the first capture per shape then compiles (tens of seconds cold;
@@ -316,9 +321,6 @@ class WholeCallGraph:
         self.failures: dict[Any, str] = {}
         self._graphs: OrderedDict[Any, _Captured] = OrderedDict()
         self._pool: Any = None
-        # pinned host flag and event of a pinned plan's check, made at the first replay that needs them
-        self._fits_host: Tensor | None = None
-        self._fits_event: Any = None
         self._hinted = False
         # The uncompiled method, also under lerobot's compile_model=True (whose torch.compile'd attribute is
         # shadowed, and restored by disable()).
@@ -364,11 +366,11 @@ class WholeCallGraph:
     # -- calls ----------------------------------------------------------------------------------------
     def __call__(self, *args: Any, **kwargs: Any) -> Tensor:
         why = self._eager_reason(args, kwargs)
-        fits: Tensor | None = None
+        check = None
         if why is None:
             tensors: list[Tensor] = []
             try:
-                pruning_key, fits = self._pruning_key(args, kwargs)
+                pruning_key, check = self._pruning_key(args, kwargs)
                 key = (_flatten(args, tensors), _flatten(sorted(kwargs.items()), tensors), _arithmetic_key(),
                        *pruning_key)
             except TypeError as error:
@@ -380,12 +382,13 @@ class WholeCallGraph:
         # replaced under a stack
         stale_table = captured is not None and captured.time_table is not None and captured.time_table.stale()
         stale_stack = captured is not None and self.projections is not None and not self.projections.intact()
-        if fits is not None and (captured is None or stale_table or stale_stack or key in self.failures
-                                 or fits.device.type != "cuda"):
-            # no replay to enqueue first (or no device to overlap with): read the check now, before a capture
-            if not bool(fits):
+        if check is not None and (captured is None or stale_table or stale_stack or key in self.failures
+                                  or captured.fits is None):
+            # no graph that checks the batch itself (a capture comes, or the inputs are not on a GPU): read now
+            plan, img_masks, text_masks = check
+            if not bool(plan.fits(img_masks, text_masks)):
                 return self._run_eagerly(_MISFIT, args, kwargs)
-            fits = None
+            check = None  # checked: nothing left to read after a replay
         if key in self.failures:
             return self._run_eagerly(f"capture failed earlier: {self.failures[key]}", args, kwargs)
         if captured is None:
@@ -399,17 +402,17 @@ class WholeCallGraph:
             self.stats.recaptures += 1
             return self._capture(key, args, kwargs, tensors)
         self._graphs.move_to_end(key)
-        checked = self._read_back(fits) if fits is not None else None
         for static, value in zip(captured.inputs, tensors):
             static.copy_(value)
         captured.graph.replay()
-        if checked is not None and not checked():
+        output = captured.output.clone()  # the static output is overwritten by the next replay
+        if check is not None and not bool(captured.fits):  # the one read, after everything is queued
             # the replay ran on a batch its plan drops live tokens of: discarded, and the eager call refuses it
             return self._run_eagerly(_MISFIT, args, kwargs)
         captured.replays += 1
         self.stats.replays += 1
         self.stats.last = "replay"
-        return captured.output.clone()  # the static output is overwritten by the next replay
+        return output
 
     def _eager_reason(self, args: tuple, kwargs: dict) -> str | None:
         if any(kwargs.get(name) is not None for name in _RTC_ARGUMENTS):
@@ -421,41 +424,27 @@ class WholeCallGraph:
             return "called inside another capture / compile"
         return None
 
-    def _pruning_key(self, args: tuple, kwargs: dict) -> tuple[tuple, Tensor | None]:
+    def _pruning_key(self, args: tuple, kwargs: dict) -> tuple[tuple, tuple[DropPlan, Any, Tensor] | None]:
         """The pruning state a graph bakes in (handle, config, drop plan: read per batch if not pinned), and for
-        a pinned plan with ``check_plan`` whether the batch fits it: a ``[]`` bool on the device, not read yet."""
+        a pinned plan with ``check_plan`` what its fit check needs: ``(plan, img_masks, text_masks)`` (nothing
+        computed yet: a graph that checks the batch itself needs no op before its replay)."""
         handle = pruning_handle(self.model)
         if handle is None:
             return (None,), None
         plan = handle.pinned_drop_plan
-        img_masks = args[1] if len(args) > 1 else kwargs.get("img_masks")
-        text_masks = args[3] if len(args) > 3 else kwargs.get("masks", kwargs.get("lang_masks"))
-        fits = None
+        img_masks, text_masks = _masks_of(args, kwargs)
+        check = None
         if handle.config.drop_padding and img_masks is not None and isinstance(text_masks, Tensor):
             if plan is None:  # the per-batch plan (the host read eager drop_padding does anyway)
                 plan = plan_for_batch(img_masks, text_masks, handle.config.tokens_per_view)
             elif self.check_plan:
-                fits = plan.fits(img_masks, text_masks)
-        return (id(handle), handle.config, plan), fits
+                check = (plan, img_masks, text_masks)
+        return (id(handle), handle.config, plan), check
 
-    def _read_back(self, fits: Tensor) -> Callable[[], bool]:
-        """Start copying ``fits`` to the host behind an event, before the replay is enqueued; the returned
-        function waits for that event alone (not for the replay queued after it) and gives the value. The
-        host read a pinned plan's check needs then never keeps the replay from being queued: read before it,
-        the host waited for the GPU to drain (behind a previous call still running, all of it) and only then
-        launched the copies and the replay, the GPU idle meanwhile."""
-        if self._fits_host is None:
-            self._fits_host = torch.empty((), dtype=torch.bool, pin_memory=True)
-            self._fits_event = torch.cuda.Event()
-        self._fits_host.copy_(fits, non_blocking=True)
-        self._fits_event.record()
-        host, event = self._fits_host, self._fits_event
-
-        def checked() -> bool:
-            event.synchronize()
-            return bool(host)
-
-        return checked
+    def _checks_in_graph(self, device: torch.device) -> bool:
+        """Whether a pinned plan's graph computes its fit flag itself (on a GPU; elsewhere the host checks
+        before each call: there is no launch to spare)."""
+        return device.type == "cuda"
 
     def _run_eagerly(self, why: str, args: tuple, kwargs: dict) -> Tensor:
         self.stats.eager_calls += 1
@@ -481,12 +470,21 @@ class WholeCallGraph:
         if self.merge_projections and (self.projections is None or not self.projections.intact()):
             # stack the parameters the model holds now
             self.projections = MergedProjections(self.model, scope=self.merge_projections)
+        fits = check = None
+        if (handle is not None and isinstance(plan, DropPlan) and plan == pinned_before and self.check_plan
+                and self._checks_in_graph(inputs[0].device)):
+            img_masks, text_masks = _masks_of(static_args, static_kwargs)
+            if img_masks is not None and isinstance(text_masks, Tensor):
+                fits = torch.ones((), dtype=torch.bool, device=text_masks.device)
+
+                def check() -> None:  # recorded: the graph's first kernels write the flag from its static inputs
+                    fits.copy_(plan.fits(img_masks, text_masks))
         try:
             if handle is not None and isinstance(plan, DropPlan):
                 handle._pinned_plan = plan  # the graph bakes this plan in (restored below)
             try:
                 graph, output, warm, constants = self._record_under_seams(handle, plan, static_args, static_kwargs,
-                                                                          inputs[0].device, table)
+                                                                          inputs[0].device, table, check)
             except Exception as error:  # one more try below, without the table (ours to leave out)
                 if table is None:
                     raise
@@ -499,7 +497,7 @@ class WholeCallGraph:
                               RuntimeWarning, stacklevel=3)
                 table = None
                 graph, output, warm, constants = self._record_under_seams(handle, plan, static_args, static_kwargs,
-                                                                          inputs[0].device, None)
+                                                                          inputs[0].device, None, check)
         except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager for this key
             if inputs[0].device.type == "cuda":
                 torch.cuda.synchronize()
@@ -511,7 +509,7 @@ class WholeCallGraph:
             if handle is not None:
                 handle._pinned_plan = pinned_before
         seconds = time.perf_counter() - started
-        self._graphs[key] = _Captured(graph, inputs, output, constants, seconds, time_table=table)
+        self._graphs[key] = _Captured(graph, inputs, output, constants, seconds, time_table=table, fits=fits)
         while len(self._graphs) > self.max_graphs:
             self._graphs.popitem(last=False)
         self.stats.captures.append((_summary(key), seconds))
@@ -519,7 +517,8 @@ class WholeCallGraph:
         return warm  # the warm-up ran on these very inputs: it is this call's answer
 
     def _record_under_seams(self, handle: Any, plan: Any, args: tuple, kwargs: dict, device: torch.device,
-                            table: TimeConditioningTable | None) -> tuple[Any, Tensor, Tensor, Any]:
+                            table: TimeConditioningTable | None, check: Callable[[], None] | None = None
+                            ) -> tuple[Any, Tensor, Tensor, Any]:
         """:meth:`_record` with every seam a capture records under entered (blocks, prefix in place, images
         together, merged projections, fused attention)."""
         # a pruned handle reads its prefix in place itself; an unpruned graph does so only while recording
@@ -531,13 +530,20 @@ class WholeCallGraph:
               self.projections.active() if self.projections is not None else contextlib.nullcontext(),
               self.attention.active() if self.attention is not None else contextlib.nullcontext(),
               suffix_written_in_place() if self.suffix_in_place else contextlib.nullcontext()):
-            return self._record(args, kwargs, device, table)
+            return self._record(args, kwargs, device, table, check)
 
-    def _record(self, args: tuple, kwargs: dict, device: torch.device, time_table: TimeConditioningTable | None
-                ) -> tuple[Any, Tensor, Tensor, Any]:
+    def _record(self, args: tuple, kwargs: dict, device: torch.device, time_table: TimeConditioningTable | None,
+                check: Callable[[], None] | None = None) -> tuple[Any, Tensor, Tensor, Any]:
+        """Capture the eager call on the static inputs, ``check`` (a pinned plan's fit flag) recorded first."""
         if self._pool is None:
             self._pool = torch.cuda.graph_pool_handle()
-        return record_graph(lambda: self._eager(*args, **kwargs), device, pool=self._pool, time_table=time_table)
+
+        def call() -> Tensor:
+            if check is not None:
+                check()
+            return self._eager(*args, **kwargs)
+
+        return record_graph(call, device, pool=self._pool, time_table=time_table)
 
     def _capturable(self, tensor: Tensor) -> bool:
         return tensor.device.type == "cuda"
@@ -547,6 +553,13 @@ class WholeCallGraph:
         blocks = ", compiled blocks" if self.blocks is not None else ""
         return (f"WholeCallGraph({'enabled' if self.enabled else 'disabled'}, {len(self._graphs)} graphs, "
                 f"{s.replays} replays, {s.eager_calls} eager calls{blocks})")
+
+
+def _masks_of(args: tuple, kwargs: dict) -> tuple[Any, Any]:
+    """``sample_actions``' ``img_masks`` and text masks (pi0.5 ``masks``, pi0 ``lang_masks``), positional or not."""
+    img_masks = args[1] if len(args) > 1 else kwargs.get("img_masks")
+    text_masks = args[3] if len(args) > 3 else kwargs.get("masks", kwargs.get("lang_masks"))
+    return img_masks, text_masks
 
 
 def encoded_views(handle: Any, plan: Any) -> tuple[int, ...] | None:
