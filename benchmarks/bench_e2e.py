@@ -374,8 +374,9 @@ def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine
         return
     rounds = args.eager_rounds if engine == "eager" else 1
     if rounds <= 1:
+        iters = max(args.iters, args.graph_iters) if engine in GRAPH_ENGINES else args.iters
         for method in methods:
-            yield method, *_try_row(policy, inputs, label, engine, method, device, args, args.iters,
+            yield method, *_try_row(policy, inputs, label, engine, method, device, args, iters,
                                     new_inputs=new_inputs)
         return
     # about the device time of one --iters run per method: the first round warms up, later ones only time
@@ -543,6 +544,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--iters", type=int, default=5)
+    parser.add_argument("--graph-iters", type=int, default=30,
+                        help="at least this many timed calls per total and per stage in a graph engine's row (a replay "
+                             "is 20-60 ms at B = 1: seconds a row; medians of 5 left one-process rows 0.5-0.9 ms apart "
+                             "where their stages agreed, session 50)")
     parser.add_argument("--eager-rounds", type=int, default=3,
                         help="interleaved rounds of the eager engine's methods (each round times a stage --iters / rounds "
                              "times)")
