@@ -23,6 +23,9 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
   ``integrations/lerobot/suffix_in_place.py``);
 - ``+split`` (``graph+blocks+images+time+merged_all+split``): ``merged_all`` captured with ``split_stages=True`` (three
   graphs split where the stages meet, replayed in order from one pool; ``integrations/lerobot/segments.py``);
+- ``+cat`` (``graph+blocks+images+time+merged_all+cat``, ``...+cat+split``): with ``concat_prefix_in_one_kernel=True``
+  (the prefix's image features and language embeddings concatenated by one kernel instead of one copy per input;
+  ``integrations/lerobot/prefix_concat.py``);
 - ``+autotune`` (``graph+blocks+images+time+merged+autotune``): the blocks compiled in
   ``"max-autotune-no-cudagraphs"`` (``compile_blocks="max-autotune-no-cudagraphs"``: inductor times its Triton
   GEMM templates against cuBLAS for every GEMM inside a compiled block and records the fastest; ``capture_s``
@@ -101,7 +104,8 @@ PRECISION_BEFORE_IT_WAS_RECORDED = {"eager": "highest", "graph": "highest", "com
 GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time", "graph+blocks+images+time",
                  "graph+blocks+images+time+merged", "graph+blocks+images+time+merged+autotune",
                  "graph+blocks+images+time+merged+attn", "graph+blocks+images+time+merged_all",
-                 "graph+blocks+images+time+merged_all+kv", "graph+blocks+images+time+merged_all+split")
+                 "graph+blocks+images+time+merged_all+kv", "graph+blocks+images+time+merged_all+split",
+                 "graph+blocks+images+time+merged_all+cat", "graph+blocks+images+time+merged_all+cat+split")
 # how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
 # engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
 PREFIX_CACHE = {"eager": "lerobot's copy", **dict.fromkeys(GRAPH_ENGINES, "in place"), "compile": "lerobot's copy"}
@@ -125,7 +129,7 @@ def graph_options(engine: str) -> dict[str, bool | str]:
             "precompute_time_conditioning": "+time" in engine,
             "merge_projections": "all" if "+merged_all" in engine else "+merged" in engine,
             "fuse_attention": "+attn" in engine, "suffix_in_place": "+kv" in engine,
-            "split_stages": "+split" in engine}
+            "split_stages": "+split" in engine, "concat_prefix_in_one_kernel": "+cat" in engine}
 
 
 def _row_key(method: str) -> tuple[str, str]:
@@ -540,7 +544,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--engines", default="eager,graph", help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: graph, graph+blocks, graph+blocks+images, graph+time, graph+blocks+images+time, graph+blocks+images+time+merged, graph+blocks+images+time+merged+autotune, graph+blocks+images+time+merged+attn, graph+blocks+images+time+merged_all, graph+blocks+images+time+merged_all+kv, graph+blocks+images+time+merged_all+split)")
+    parser.add_argument("--engines", default="eager,graph",
+                        help="comma list of eager, compile and the graph engines (GRAPH_ENGINES: "
+                             + ", ".join(GRAPH_ENGINES) + ")")
     parser.add_argument("--compile-modes", default="reduce-overhead", help="comma list of lerobot compile_mode")
     parser.add_argument("--shapes", default=",".join(SHAPES))
     parser.add_argument("--batches", default="1,8")

@@ -220,12 +220,17 @@ def kernel_differences(whole: list[tuple[str, float, int]], stages: list[tuple[s
 
 @contextlib.contextmanager
 def _graphs_kept_for_dumps() -> Iterator[None]:
-    """Inside the block every ``torch.cuda.CUDAGraph`` made keeps its nodes for ``debug_dump`` (debug mode)."""
+    """Inside the block every ``torch.cuda.CUDAGraph`` made keeps its nodes for ``debug_dump``: ``keep_graph=True``
+    (debug mode alone no longer keeps them in torch 2.11: session 52's dump found none) and debug mode. Such a graph
+    is instantiated at its first replay instead of at the end of its capture."""
     real = torch.cuda.CUDAGraph
 
     class DumpableGraph(real):  # type: ignore[misc, valid-type]
-        def __init__(self, *args: Any, **kwargs: Any) -> None:
-            super().__init__(*args, **kwargs)
+        def __new__(cls, keep_graph: bool = False) -> Any:
+            return super().__new__(cls, True)
+
+        def __init__(self, keep_graph: bool = False) -> None:
+            super().__init__(True)
             self.enable_debug_mode()
 
     torch.cuda.CUDAGraph = DumpableGraph
@@ -242,6 +247,8 @@ def _dump_graph(graphs: Any, path: Path) -> dict[str, Any]:
     (captured,) = graphs._graphs.values()
     dot = path.with_suffix("")
     captured.graph.debug_dump(str(dot))
+    if not dot.exists():  # torch only warns when the graph kept no nodes
+        return {"error": "debug_dump wrote no file (the graph kept no nodes)"}
     text = dot.read_text(errors="replace")
     path.write_bytes(gzip.compress(text.encode()))
     dot.unlink()

@@ -8,6 +8,7 @@
   ``precompute_time_conditioning=True``) bit for bit against a graph that computes it, and recaptured on new weights;
   ``merge_projections=True`` (stacked q / k / v and gate / up) to rounding; ``fuse_attention=True`` (the
   expert's attention as one fused kernel) to rounding; ``split_stages=True`` (three graphs) bit for bit;
+  ``concat_prefix_in_one_kernel=True`` (the prefix concatenated by one kernel) bit for bit;
 - lerobot's own ``compile_model=True`` in every ``compile_mode``, with pruning enabled after construction:
   no error (cudagraph trees included), one graph across observations, actions equal the eager pruned call;
 - ``geoscaffold demo`` on CUDA times every configuration's whole call from the graph (``--cuda-graph``);
@@ -64,6 +65,13 @@ def test_whole_call_graph_replays_equal_eager(pruning):
             torch.testing.assert_close(got, want, atol=1e-5, rtol=0)
         assert not graphs.failures, graphs.failures
         assert len(graphs.stats.captures) == 1 and graphs.stats.replays == 2
+        from geoscaffold_kernels.lerobot_tools.inputs import make_batch
+
+        # other prompt lengths, so other pad masks: the denoise steps' masks (built once a call) are the replay's
+        other = make_batch(policy, 2, 3, (1,), (20, 4), seed=6, max_length=24)["model_inputs"]
+        got = model.sample_actions(**other, num_steps=3)
+        assert graphs.stats.last == "replay"
+        torch.testing.assert_close(got, graphs._eager(**other, num_steps=3), atol=1e-5, rtol=0)
         assert graphs.stats.captures[0][1] < 20
         inputs = _inputs(policy, 4)
         inputs.pop("noise")
@@ -72,8 +80,6 @@ def test_whole_call_graph_replays_equal_eager(pruning):
         assert graphs.stats.last == "replay"
         assert not torch.equal(a, b)  # fresh noise on every replay
         policy.reset()
-        from geoscaffold_kernels.lerobot_tools.inputs import make_batch
-
         observation = make_batch(policy, 1, 3, (1,), (9,), seed=5, max_length=24)["observation"]
         if pruning == "drop_padding":  # select_action packs present cameras first: camera 2 runs in slot 1
             handle.pin_drop_plan(DropPlan((0, 1), 24))
@@ -221,6 +227,21 @@ def test_whole_call_graph_split_into_stages_bit_for_bit(pruning):
         one, two = model.sample_actions(**drawn, num_steps=3), model.sample_actions(**drawn, num_steps=3)
         assert graphs.stats.last == "replay" and not torch.equal(one, two)
     assert "embed_prefix" not in model.__dict__ or handle is not None  # the split's shadows are gone
+    if handle is not None:
+        handle.disable()
+
+
+@pytest.mark.parametrize("pruning", ["none", "geoscaffold", "drop_padding"])
+def test_whole_call_graph_concatenates_the_prefix_in_one_kernel_bit_for_bit(pruning):
+    """concat_prefix_in_one_kernel=True on a bfloat16 policy (float32 image features, bfloat16 language): replays
+    of new observations equal the default capture bit for bit, and the eager call."""
+    policy = _policy(dtype="bfloat16")
+    handle = _enable(policy, pruning)
+    default, one_kernel, graphs, second = _against_the_default(policy, (19, 20), concat_prefix_in_one_kernel=True)
+    with graphs:
+        assert torch.equal(one_kernel, default)
+        torch.testing.assert_close(one_kernel, graphs._eager(**second, num_steps=3), atol=1e-5, rtol=0)
+    assert "embed_language_tokens" not in policy.model.paligemma_with_expert.__dict__
     if handle is not None:
         handle.disable()
 

@@ -112,3 +112,74 @@ def test_unpruned_caches_still_take_lerobots_path():
     lengths = [layer.keys.shape[-2] for layer in cache.layers]
     assert seen[0]["cache_lengths"] == lengths  # lerobot's real clone
     assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("kind", ["pi05", "pi0"])
+def test_lerobot_builds_the_same_step_mask_every_step_of_a_call(kind):
+    """What lets a pruned call build its per-layer masks once (PrunedPrefix.step_masks): every denoise step of a
+    call hands the expert the same mask and the same pad-mask tensor. Fails if lerobot makes them step-dependent."""
+    policy = tiny_policy(kind)
+    model = policy.model
+    inputs = batch_for(policy, seed=73)["model_inputs"]
+    masks, pads = [], []
+    denoise_step = model.denoise_step
+
+    def spy(*args, **kwargs):
+        pads.append(kwargs["prefix_pad_masks"] if "prefix_pad_masks" in kwargs else args[0])
+        return denoise_step(*args, **kwargs)
+
+    pwe = model.paligemma_with_expert
+    forward = pwe.forward
+
+    def spy_forward(**kwargs):
+        if kwargs["inputs_embeds"][0] is None:  # a denoise step's expert call
+            masks.append(kwargs["attention_mask"])
+        return forward(**kwargs)
+
+    model.denoise_step, pwe.forward = spy, spy_forward
+    try:
+        with torch.no_grad():
+            model.sample_actions(**inputs, num_steps=4)
+    finally:
+        del model.denoise_step, pwe.forward
+    assert len(masks) == 4 and len(pads) == 4
+    assert all(torch.equal(mask, masks[0]) for mask in masks[1:])
+    assert all(pad is pads[0] for pad in pads[1:])
+
+
+@pytest.mark.parametrize("drop", [False, True])
+def test_a_pruned_call_builds_its_step_masks_once_and_acts_the_same(drop, monkeypatch):
+    from geoscaffold_kernels.integrations.lerobot import denoise
+    from geoscaffold_kernels.integrations.lerobot.prefill import PrunedPrefix
+
+    policy = tiny_policy("pi05")
+    inputs = batch_for(policy, seed=74)["model_inputs"]
+    built = []
+    layer_masks = denoise.layer_masks
+
+    def counting(*args, **kwargs):
+        built.append(1)
+        return layer_masks(*args, **kwargs)
+
+    monkeypatch.setattr(denoise, "layer_masks", counting)
+    with torch.no_grad(), enable_pruning(policy, ratio=0.8, drop_padding=drop):
+        once = policy.model.sample_actions(**inputs, num_steps=4)
+        assert len(built) == 1
+        policy.model.sample_actions(**inputs, num_steps=4)
+        assert len(built) == 2  # a new call, a new prefix: its own masks
+        built.clear()
+        monkeypatch.setattr(PrunedPrefix, "step_masks", lambda self, pad_masks: None)  # built every step
+        every_step = policy.model.sample_actions(**inputs, num_steps=4)
+        assert len(built) == 4
+    assert torch.equal(once, every_step)
+
+
+def test_step_masks_are_fresh_for_another_pad_mask_tensor():
+    from geoscaffold_kernels.integrations.lerobot.prefill import PrunedPrefix
+
+    pruned = PrunedPrefix(layer_cols=[None], fillers=0)
+    pads = torch.ones(1, 4, dtype=torch.bool)
+    first = pruned.step_masks(pads)
+    first["key"] = [torch.zeros(1)]
+    assert pruned.step_masks(pads) is first  # the same call's later steps
+    assert pruned.step_masks(pads.clone()) == {}  # another tensor (equal values or not): built again

@@ -144,22 +144,29 @@ def test_dump_graph_keeps_nodes_during_the_capture_and_summarizes_the_dump(tmp_p
     from benchmarks.profile_call import _dump_graph, _graphs_kept_for_dumps
 
     class FakeGraph:  # stands in for torch.cuda.CUDAGraph on a machine without CUDA
-        def __init__(self):
-            self.debug = False
+        def __new__(cls, keep_graph=False):
+            return super().__new__(cls)
+
+        def __init__(self, keep_graph=False):
+            self.debug, self.keep_graph = False, keep_graph
 
         def enable_debug_mode(self):
             self.debug = True
 
         def debug_dump(self, path):
-            assert self.debug, "debug_dump needs the nodes kept"
+            if not self.keep_graph:  # as torch 2.11: without keep_graph the nodes are gone, nothing is written
+                return
+            assert self.debug, "debug_dump needs debug mode"
             with open(path, "w") as handle:
                 handle.write(DOT)
 
     monkeypatch.setattr(torch.cuda, "CUDAGraph", FakeGraph)
     with _graphs_kept_for_dumps():
         graph = torch.cuda.CUDAGraph()  # what record_graph makes inside the block
-        assert isinstance(graph, FakeGraph) and graph.debug
+        assert isinstance(graph, FakeGraph) and graph.debug and graph.keep_graph
     assert torch.cuda.CUDAGraph is FakeGraph and not FakeGraph().debug  # restored after the block
+    lost = types.SimpleNamespace(_graphs={"key": types.SimpleNamespace(graph=FakeGraph())})
+    assert "error" in _dump_graph(lost, tmp_path / "lost.dot.gz")  # a graph that kept nothing: said, not raised
     graphs = types.SimpleNamespace(_graphs={"key": types.SimpleNamespace(graph=graph)})
     path = tmp_path / "graph_geoscaffold_0_8.dot.gz"
     summary = _dump_graph(graphs, path)

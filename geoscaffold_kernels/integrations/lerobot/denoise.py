@@ -68,7 +68,8 @@ def is_stand_in_clone(cache: Any, depth: int) -> bool:
 
 def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, position_ids: Tensor,
                    cache: Any, layer_cols: list[Tensor | None], adarms_cond: Tensor | None,
-                   implementation: str | None, fillers: bool = False) -> Tensor:
+                   implementation: str | None, fillers: bool = False,
+                   call_masks: dict[tuple, list[Tensor]] | None = None) -> Tensor:
     """Run the action expert on the suffix against a per-layer pruned prefix cache.
 
     Args:
@@ -82,6 +83,12 @@ def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, p
         adarms_cond: ``[B, De]`` the pi0.5 time condition, or None (pi0).
         implementation: attention implementation to run under (None: the expert config's).
         fillers: whether ``layer_cols`` holds filler columns ``P`` (``PrefillResult.fillers > 0``).
+        call_masks: the call's per-layer masks (:meth:`~.prefill.PrunedPrefix.step_masks`): built from the
+            first step's ``attention_mask`` and read by every later step of the call, which saves each step's
+            gathers and concatenations (2-3 kernels a step). lerobot's step mask is a function of the prefix's
+            pad mask and of the suffix's masks, which do not depend on the step (``embed_suffix``: all valid, a
+            fixed attention pattern), so every step's is the same (``tests/test_lerobot_denoise_cache.py``
+            checks that lerobot still builds them so). None builds them every step.
 
     Returns: ``[B, S, De]`` final-norm suffix hidden states.
     """
@@ -90,21 +97,31 @@ def pruned_denoise(expert: Any, suffix_embeds: Tensor, attention_mask: Tensor, p
     hidden = input_dtype(layers, suffix_embeds)
     implementation = fused_implementation() or implementation  # the fused kernel while a graph records with it
     name = implementation or expert.config._attn_implementation
-    mask = mask_for(name, attention_mask, hidden)
-    prefix_mask, suffix_mask = mask[..., :prefix_len], mask[..., prefix_len:]
-    if fillers:  # column P: masked for every suffix query
-        prefix_mask = torch.nn.functional.pad(prefix_mask, (0, 1), value=torch.finfo(mask.dtype).min)
-    # Layers share a handful of column sets (one below the anchor, one from it): build each mask once.
-    layer_mask, previous = mask, None
+    key = (name, hidden.dtype, attention_mask.dtype, tuple(attention_mask.shape))
+    masks = call_masks.get(key) if call_masks is not None else None
+    if masks is None:
+        masks = layer_masks(mask_for(name, attention_mask, hidden), prefix_len, layer_cols, fillers)
+        if call_masks is not None:
+            call_masks[key] = masks
     position_embeddings = expert.rotary_emb(hidden, position_ids)
     with attn_implementation(expert.config, implementation):
-        for i, layer in enumerate(layers):
-            cols = layer_cols[i]
-            if i == 0 or cols is not previous:
-                layer_mask = mask if cols is None else torch.cat(
-                    [gather_mask(prefix_mask, None, cols), suffix_mask], dim=-1)
-                previous = cols
+        for layer, layer_mask in zip(layers, masks, strict=True):
             hidden = layer(hidden, attention_mask=layer_mask, position_ids=position_ids,
                            past_key_values=cache, use_cache=False, position_embeddings=position_embeddings,
                            adarms_cond=adarms_cond)
     return final_norm(expert.norm, hidden, adarms_cond)
+
+
+def layer_masks(mask: Tensor, prefix_len: int, layer_cols: list[Tensor | None], fillers: bool) -> list[Tensor]:
+    """Per layer, the step mask ``[B, 1, S, P + S]`` with its prefix columns gathered to that layer's kept
+    positions ``[B, 1, S, P_l + S]`` (``mask`` itself where the layer holds all ``P``)."""
+    prefix_mask, suffix_mask = mask[..., :prefix_len], mask[..., prefix_len:]
+    if fillers:  # column P: masked for every suffix query
+        prefix_mask = torch.nn.functional.pad(prefix_mask, (0, 1), value=torch.finfo(mask.dtype).min)
+    # Layers share a handful of column sets (one below the anchor, one from it): build each mask once.
+    masks: list[Tensor] = []
+    for i, cols in enumerate(layer_cols):
+        if i == 0 or cols is not layer_cols[i - 1]:
+            built = mask if cols is None else torch.cat([gather_mask(prefix_mask, None, cols), suffix_mask], dim=-1)
+        masks.append(built)
+    return masks

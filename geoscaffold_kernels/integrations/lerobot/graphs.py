@@ -83,6 +83,7 @@ from .images_together import images_encoded_together
 from .merged_projections import SCOPES as MERGE_SCOPES
 from .merged_projections import MergedProjections
 from .padding import DropPlan, plan_for_batch
+from .prefix_concat import prefix_concatenated_in_one_kernel
 from .prefix_in_place import prefix_read_in_place
 from .seam import pruning_handle, resolve_model
 from .segments import SegmentedGraph, StageSplitter, stage_boundaries
@@ -326,6 +327,10 @@ class WholeCallGraph:
             same memory, bit for bit the one graph's actions, launched in three pieces so the GPU starts on the
             encode while the host launches the rest. Opt-in until timed in a whole call (the stages replayed as
             separate graphs took 0.3-1.0 ms less than the one graph on session 51's H200s).
+        concat_prefix_in_one_kernel: record ``embed_prefix`` with the language embeddings handed over in the
+            image features' float32 (:mod:`.prefix_concat`), so its ``torch.cat`` is one kernel instead of a
+            fallback of one copy per input (at B = 1 two or three device-to-device memcpy nodes, which the
+            driver may run on a copy engine between kernels). Bit for bit the same prefix. Opt-in until timed.
 
     Attributes:
         stats: a :class:`GraphStats`.
@@ -336,7 +341,8 @@ class WholeCallGraph:
                  compile_blocks: bool | str | CompiledBlocks = False, prefix_in_place: bool = True,
                  encode_images_together: bool = False, precompute_time_conditioning: bool = True,
                  merge_projections: bool | str = False, fuse_attention: bool = False,
-                 suffix_in_place: bool = False, split_stages: bool = False) -> None:
+                 suffix_in_place: bool = False, split_stages: bool = False,
+                 concat_prefix_in_one_kernel: bool = False) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
         if not isinstance(compile_blocks, (bool, str, CompiledBlocks)):
@@ -350,6 +356,9 @@ class WholeCallGraph:
             raise TypeError(f"suffix_in_place must be a bool, got {type(suffix_in_place).__name__}")
         if not isinstance(split_stages, bool):
             raise TypeError(f"split_stages must be a bool, got {type(split_stages).__name__}")
+        if not isinstance(concat_prefix_in_one_kernel, bool):
+            raise TypeError("concat_prefix_in_one_kernel must be a bool, got "
+                            f"{type(concat_prefix_in_one_kernel).__name__}")
         if not isinstance(encode_images_together, bool):
             raise TypeError(f"encode_images_together must be a bool, got {type(encode_images_together).__name__}")
         if not isinstance(merge_projections, (bool, str)):
@@ -372,6 +381,7 @@ class WholeCallGraph:
         self.prefix_in_place = prefix_in_place
         self.suffix_in_place = suffix_in_place
         self.split_stages = split_stages
+        self.concat_prefix_in_one_kernel = concat_prefix_in_one_kernel
         self.encode_images_together = encode_images_together
         self.precompute_time_conditioning = precompute_time_conditioning
         self.blocks = (compile_blocks if isinstance(compile_blocks, CompiledBlocks)
@@ -597,7 +607,7 @@ class WholeCallGraph:
                             table: TimeConditioningTable | None, check: Callable[[], None] | None = None
                             ) -> tuple[Any, Tensor, Tensor, Any]:
         """:meth:`_record` with every seam a capture records under entered (blocks, prefix in place, images
-        together, merged projections, fused attention)."""
+        together, merged projections, fused attention, suffix in place, prefix concatenation)."""
         # a pruned handle reads its prefix in place itself; an unpruned graph does so only while recording
         in_place = handle is None and self.prefix_in_place
         with (self.blocks.active() if self.blocks is not None else contextlib.nullcontext(),
@@ -606,7 +616,9 @@ class WholeCallGraph:
               if self.encode_images_together else contextlib.nullcontext(),
               self.projections.active() if self.projections is not None else contextlib.nullcontext(),
               self.attention.active() if self.attention is not None else contextlib.nullcontext(),
-              suffix_written_in_place() if self.suffix_in_place else contextlib.nullcontext()):
+              suffix_written_in_place() if self.suffix_in_place else contextlib.nullcontext(),
+              prefix_concatenated_in_one_kernel(self.model) if self.concat_prefix_in_one_kernel
+              else contextlib.nullcontext()):
             return self._record(args, kwargs, device, table, check)
 
     def _record(self, args: tuple, kwargs: dict, device: torch.device, time_table: TimeConditioningTable | None,
@@ -706,11 +718,13 @@ def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool
                            compile_blocks: bool | str | CompiledBlocks = False, prefix_in_place: bool = True,
                            encode_images_together: bool = False, precompute_time_conditioning: bool = True,
                            merge_projections: bool | str = False, fuse_attention: bool = False,
-                           suffix_in_place: bool = False, split_stages: bool = False) -> WholeCallGraph:
+                           suffix_in_place: bool = False, split_stages: bool = False,
+                           concat_prefix_in_one_kernel: bool = False) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
     shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
     return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks,
                           prefix_in_place=prefix_in_place, encode_images_together=encode_images_together,
                           precompute_time_conditioning=precompute_time_conditioning,
                           merge_projections=merge_projections, fuse_attention=fuse_attention,
-                          suffix_in_place=suffix_in_place, split_stages=split_stages)
+                          suffix_in_place=suffix_in_place, split_stages=split_stages,
+                          concat_prefix_in_one_kernel=concat_prefix_in_one_kernel)

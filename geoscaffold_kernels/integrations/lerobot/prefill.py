@@ -92,6 +92,26 @@ class PrunedPrefix:
 
     layer_cols: list[Tensor | None]
     fillers: int
+    # (prefix pad mask, the denoise steps' masks over it): see step_masks; one entry per capture state
+    _step_masks: dict[bool, tuple[Tensor, dict]] = field(default_factory=dict, compare=False, repr=False)
+
+    def step_masks(self, prefix_pad_masks: Tensor) -> dict[tuple, list[Tensor]]:
+        """Where the denoise steps over this cache and ``prefix_pad_masks`` (``[B, P]``, the tensor lerobot
+        passes every step of a call) keep their per-layer masks: ``pruned_denoise``'s ``call_masks``, built by
+        the first step and read by the later ones.
+
+        Another pad-mask tensor gets a fresh one, and so does a CUDA-graph capture: masks built outside a
+        capture would be read by its replays as constants, where the capture's own first step records their
+        construction from each replay's inputs.
+        """
+        # (fake CUDA tensors on a machine without a GPU: tests/test_capture_legality.py)
+        capturing = (prefix_pad_masks.is_cuda and torch.cuda.is_available()
+                     and torch.cuda.is_current_stream_capturing())
+        owner, masks = self._step_masks.get(capturing, (None, None))
+        if owner is not prefix_pad_masks or masks is None:
+            masks = {}
+            self._step_masks[capturing] = (prefix_pad_masks, masks)
+        return masks
 
 
 @dataclass

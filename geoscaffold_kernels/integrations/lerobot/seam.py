@@ -126,6 +126,7 @@ class PruningHandle:
         self._layout: PrefixLayout | None = None  # python ints only
         # set only for the duration of one denoise step: the pruned prefix and its cache, read in place
         self._active: tuple[PrunedPrefix, PrefixKV] | None = None
+        self._active_masks: dict | None = None  # that step's call_masks (PrunedPrefix.step_masks)
         self._saved: list[tuple[Any, str, Any, Any]] = []  # (object, name, previous, ours)
         self._install()
 
@@ -149,6 +150,7 @@ class PruningHandle:
         original_forward = pwe.forward
         original_denoise_step = model.denoise_step
         cache_index = argument_index(original_denoise_step, "past_key_values")
+        pad_index = argument_index(original_denoise_step, "prefix_pad_masks")
 
         def embed_prefix(images: Sequence[Tensor], img_masks: Sequence[Tensor], *args: Any, **kwargs: Any):
             tokens = args[0] if args else kwargs.get("tokens", kwargs.get("lang_tokens"))
@@ -181,7 +183,8 @@ class PruningHandle:
                 cond = adarms_cond[1] if adarms_cond is not None else None
                 suffix = pruned_denoise(pwe.gemma_expert.model, inputs_embeds[1], attention_mask, position_ids,
                                         prefix, pruned.layer_cols, cond,
-                                        self.config.attn_implementation, fillers=pruned.fillers > 0)
+                                        self.config.attn_implementation, fillers=pruned.fillers > 0,
+                                        call_masks=self._active_masks)
                 return [None, suffix], None
             return original_forward(attention_mask=attention_mask, position_ids=position_ids,
                                     past_key_values=past_key_values, inputs_embeds=inputs_embeds,
@@ -192,12 +195,16 @@ class PruningHandle:
             pruned = getattr(cache, PRUNED_CACHE_ATTRIBUTE, None)
             if pruned is None:
                 return original_denoise_step(*args, **kwargs)
+            # compiled: inductor fuses each step's mask gathers, and the call's masks would be state it traces
+            pad_masks = argument_of(args, kwargs, pad_index, "prefix_pad_masks")
+            masks = None if torch.compiler.is_compiling() else pruned.step_masks(pad_masks)
             args, kwargs = replace_argument(args, kwargs, cache_index, "past_key_values", empty_stand_in(cache))
-            outer, self._active = self._active, (pruned, PrefixKV(cache))
+            outer, self._active = (self._active, self._active_masks), (pruned, PrefixKV(cache))
+            self._active_masks = masks
             try:
                 return original_denoise_step(*args, **kwargs)
             finally:
-                self._active = outer
+                self._active, self._active_masks = outer
 
         self._shadow(model, "embed_prefix", embed_prefix)
         self._shadow(pwe, "forward", forward)
