@@ -19,12 +19,17 @@ from typing import Any
 # a node statement: "name" [attributes]; an edge: "a" -> "b". Labels hold no brackets or quotes of their own.
 _NODE = re.compile(r'"?(\w+)"?\s*\[([^\]]*)\]')
 _EDGE = re.compile(r'"?(\w+)"?\s*->\s*"?(\w+)"?')
+# a whole edge statement with its attributes ("a" -> "b" [headlabel=0], as cudaGraphDebugDotPrint writes every edge):
+# removed before nodes are read, or its target would be read as a node whose label is the edge's attributes
+_EDGE_STATEMENT = re.compile(r'"?\w+"?\s*->\s*"?\w+"?\s*(?:\[[^\]]*\])?')
 _LABEL = re.compile(r'label\s*=\s*"((?:[^"\\]|\\.)*)"', re.DOTALL)
 # the node's kind is a word of its own in the label, ahead of its parameters (a kernel named "memsetKernel" is a
 # KERNEL: word boundaries keep the name from matching, and the first kind word wins)
 _KIND = re.compile(r"\b(MEMCPY|MEMSET|KERNEL|EVENT_RECORD|EVENT_WAIT|WAIT_EVENT|EVENT|HOST|EMPTY|MEM_ALLOC|MEM_FREE|"
                    r"CONDITIONAL|CHILD_GRAPH)\b")
 _FUNCTION = re.compile(r"(_Z\w+|\w*[Kk]ernel\w*)")
+# the function as torch 2.11 / CUDA 13's dump writes it: "| {ID | 5 (topoId: 5241) | triton_red_fused_0\<\<\<..."
+_TOPO_FUNCTION = re.compile(r"\(topoId: \d+\) \| ([^\\|}<\s]+)")
 
 
 def _kind(label: str) -> str:
@@ -35,7 +40,7 @@ def _kind(label: str) -> str:
 def _short(label: str, kind: str, width: int = 90) -> str:
     """A node's kind and, for a kernel, its function's name; else its label's parameters on one line."""
     if kind == "KERNEL":
-        found = _FUNCTION.search(label)
+        found = _TOPO_FUNCTION.search(label) or _FUNCTION.search(label)
         return f"KERNEL {found.group(1)[:width] if found else label[:width]}"
     flat = " ".join(label.replace("\\n", " ").replace("|", " ").replace("{", " ").replace("}", " ").split())
     return flat[: width * 2]
@@ -47,7 +52,7 @@ def summarize_dot(text: str, neighbours: int = 1) -> dict[str, Any]:
     (forks)."""
     labels: dict[str, str] = {}
     order: list[str] = []
-    for name, attributes in _NODE.findall(text):
+    for name, attributes in _NODE.findall(_EDGE_STATEMENT.sub("", text)):
         if name in ("node", "edge", "graph"):  # DOT default-attribute statements
             continue
         found = _LABEL.search(attributes)

@@ -59,3 +59,37 @@ def test_summarize_dot_two_hops_and_an_empty_graph():
     assert before[1] == two["not_kernels"][0]["label"] and before[1].startswith("MEMSET")
     assert summarize_dot("digraph dot {}") == {"nodes": 0, "edges": 0, "kinds": {}, "joins": 0, "forks": 0,
                                                "not_kernels": []}
+
+
+# the shape of torch 2.11 / CUDA 13's dump (session 53): record labels with topoId, and every edge with attributes
+DUMP = r'''digraph dot {
+subgraph cluster_4 {
+label="graph_4" graph[style="dashed"];
+"graph_4_node_0"[style="bold" shape="record" label="{KERNEL
+| {ID | 0 (topoId: 2) | triton_red_fused_native_layer_norm_0\<\<\<288,128,768\>\>\>}
+| {cooperative | 0}
+}"];
+
+"graph_4_node_1"[style="solid" style="solid" shape="record" label="{MEMSET
+| {{ID | node handle | dptr | pitch | value | elementSize | width | height} | {1 (topoId: 1) | 0x3 | 0x7F | 0 | 0 | 1 | 4 | 1}}}"];
+
+"graph_4_node_2"[style="bold" shape="record" label="{KERNEL
+| {ID | 2 (topoId: 0) | sm90_xmma_gemm_f32f32_tf32f32_f32_tn_n\<\<\<\{15,8\},384,231424\>\>\>}
+| {cooperative | 0}
+}"];
+
+"graph_4_node_0" -> "graph_4_node_1" [headlabel=0];
+"graph_4_node_1" -> "graph_4_node_2" [headlabel=0];
+}
+}
+'''
+
+
+def test_summarize_dot_reads_edges_with_attributes_and_topo_ids():
+    summary = summarize_dot(DUMP)
+    # an edge's "[headlabel=0]" is not a node statement of its target (it made every target "OTHER" before)
+    assert summary["kinds"] == {"KERNEL": 2, "MEMSET": 1}
+    assert summary["nodes"] == 3 and summary["edges"] == 2 and summary["forks"] == summary["joins"] == 0
+    (memset,) = summary["not_kernels"]
+    assert memset["before"] == ["KERNEL triton_red_fused_native_layer_norm_0"]
+    assert memset["after"] == ["KERNEL sm90_xmma_gemm_f32f32_tf32f32_f32_tn_n"]

@@ -172,3 +172,34 @@ def test_dump_graph_keeps_nodes_during_the_capture_and_summarizes_the_dump(tmp_p
     summary = _dump_graph(graphs, path)
     assert gzip.decompress(path.read_bytes()).decode() == DOT and not (tmp_path / "graph_geoscaffold_0_8.dot").exists()
     assert summary["kinds"] == {"KERNEL": 4, "MEMSET": 1, "MEMCPY": 1}
+
+
+def test_probe_launch_replays_every_segment_of_a_split_graph(monkeypatch):
+    import probe_launch
+
+    from geoscaffold_kernels.integrations.lerobot.segments import SegmentedGraph
+
+    class Counting:
+        def __init__(self) -> None:
+            self.replays = 0
+
+        def replay(self) -> None:
+            self.replays += 1
+
+    first, second = Counting(), Counting()
+    assert probe_launch.segments_of(SegmentedGraph([first, second])) == [first, second]
+    assert probe_launch.segments_of(first) == [first]
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
+    times = probe_launch.launch_times([first, second], torch.device("cpu"), iters=3)
+    assert len(times) == 2 and all(t >= 0 for t in times)
+    assert (first.replays, second.replays) == (3, 3)
+
+
+def test_probe_launch_refuses_a_machine_without_a_gpu(tmp_path, monkeypatch):
+    import probe_launch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(SystemExit):
+        probe_launch.main(["--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        probe_launch.main(["--out", str(tmp_path), "--engines", "graph+nonsense"])

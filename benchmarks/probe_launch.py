@@ -1,0 +1,148 @@
+"""Where a whole-call graph's replay spends host time: its launch, per captured segment, against its GPU time.
+
+A diagnostic for the pruned B = 1 call's extra idle time (benchmarks/NOTES.md, sessions 51-53): under the profiler a
+pruned graph's ``CUDAGraph.replay()`` held the host ~7 ms against ~0.4 ms unpruned, and the device waited at every
+memset node of the image encode meanwhile. Per method (``--methods``) and engine (``--engines``, any of
+``bench_e2e.GRAPH_ENGINES``; a ``+split`` engine replays three graphs, each launched and timed apart) this captures
+the call, then over ``--iters`` replays on an idle GPU, medians of:
+
+- ``launch_ms``: host milliseconds inside ``replay()`` (per segment for a split engine);
+- ``replay_ms``: CUDA-event milliseconds of the replay alone (no host work before its launch);
+- ``call_ms``: ``sample_actions`` as ``bench_e2e.py`` times it (input copies, replay, checks);
+- ``threads``: the Python threads alive after the capture (a thread that wants the GIL while ``replay()`` has
+  released it delays that call's return, not its launch).
+
+Writes ``OUT/launch_<card>.json``. Environment variables that change what the driver does are the caller's to set
+(e.g. ``CUDA_MODULE_LOADING=EAGER``); the file records ``CUDA_MODULE_LOADING`` and ``CUBLAS_WORKSPACE_CONFIG``.
+Usage: ``python benchmarks/probe_launch.py --out OUT [--shape cams2_text48] [--methods ...] [--engines ...]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_e2e import GRAPH_ENGINES, SHAPES, _build, _inputs, _parse_method, graph_options
+from bench_policy import _slug
+
+DEFAULT_ENGINES = "graph+blocks+images+time+merged_all+cat,graph+blocks+images+time+merged_all+cat+split"
+DEFAULT_METHODS = "unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding"
+
+
+def segments_of(graph: Any) -> list[Any]:
+    """The CUDA graphs one replay launches, in order (a ``SegmentedGraph``'s, or the graph itself)."""
+    return list(getattr(graph, "graphs", [graph]))
+
+
+def launch_times(segments: list[Any], device: torch.device, iters: int) -> list[float]:
+    """Per segment, the median host milliseconds of its ``replay()`` call, each replay started on an idle GPU
+    after the segments before it were launched (as a replay runs them)."""
+    samples: list[list[float]] = [[] for _ in segments]
+    for _ in range(iters):
+        torch.cuda.synchronize(device)
+        for index, segment in enumerate(segments):
+            t0 = time.perf_counter()
+            segment.replay()
+            samples[index].append((time.perf_counter() - t0) * 1000.0)
+    torch.cuda.synchronize(device)
+    return [round(statistics.median(s), 3) for s in samples]
+
+
+def probe_method(policy: Any, inputs: dict[str, Any], method: str, engine: str, num_steps: int, iters: int,
+                 device: torch.device) -> dict[str, Any]:
+    """Capture ``method``'s call under ``engine`` and time its launch, its replay and the call."""
+    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
+    from geoscaffold_kernels.lerobot_tools.timing import measure
+
+    model = policy.model
+    name, ratio, drop = _parse_method(method)
+    handle = enable_pruning(policy, ratio=ratio, method=name, drop_padding=drop) if name != "unpruned" else None
+    graphs = None
+    try:
+        with torch.no_grad():
+            if drop:  # pin the plan one eager call reads, as a user does before a capture
+                model.sample_actions(**inputs, num_steps=num_steps)
+                handle.pin_drop_plan(handle.last_drop_plan)
+            graphs = capture_sample_actions(policy, **graph_options(engine))
+            t0 = time.perf_counter()
+            model.sample_actions(**inputs, num_steps=num_steps)
+            torch.cuda.synchronize(device)
+            capture_s = time.perf_counter() - t0
+            if graphs.failures or len(graphs._graphs) != 1:
+                raise RuntimeError(f"no single captured graph: {graphs.failures or len(graphs._graphs)}")
+            (captured,) = graphs._graphs.values()
+            segments = segments_of(captured.graph)
+
+            def call() -> Any:
+                return model.sample_actions(**inputs, num_steps=num_steps)
+
+            call_ms = measure(call, device=device, warmup=2, iters=iters)
+            replay_ms = measure(captured.graph.replay, device=device, warmup=2, iters=iters)
+            launch_ms = launch_times(segments, device, iters)
+            call_again_ms = measure(call, device=device, warmup=1, iters=iters)  # drift check
+            threads = sorted(t.name for t in threading.enumerate() if t is not threading.main_thread())
+    finally:
+        if graphs is not None:
+            graphs.disable()
+        if handle is not None:
+            handle.disable()
+    result = {"engine": engine, "method": method, "segments": len(segments), "capture_s": round(capture_s, 2),
+              "launch_ms": launch_ms, "launch_total_ms": round(sum(launch_ms), 3),
+              "replay_ms": round(replay_ms, 3), "call_ms": round(call_ms, 3), "call_again_ms": round(call_again_ms, 3),
+              "threads": threads}
+    print(f"-- {engine} {method}: launch {launch_ms} ms, replay {result['replay_ms']} ms, call {result['call_ms']} / "
+          f"{result['call_again_ms']} ms, {len(threads)} other threads {threads[:6]}", flush=True)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
+    parser.add_argument("--shape", default="cams2_text48", choices=sorted(SHAPES))
+    parser.add_argument("--engines", default=DEFAULT_ENGINES, help=f"comma list of {', '.join(GRAPH_ENGINES)}")
+    parser.add_argument("--methods", default=DEFAULT_METHODS)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--label", default="", help="a name for this run in the file (e.g. the environment tried)")
+    args = parser.parse_args(argv)
+    engines = args.engines.split(",")
+    unknown = [e for e in engines if e not in GRAPH_ENGINES]
+    if unknown:
+        parser.error(f"unknown engines {unknown}; choose from {', '.join(GRAPH_ENGINES)}")
+    if not torch.cuda.is_available():
+        parser.error("probe_launch.py times CUDA-graph launches: it needs a GPU")
+    device = torch.device("cuda")
+    torch.set_float32_matmul_precision("high")  # as bench_e2e's graph engines
+    policy = _build(args, args.shape, "bfloat16", device, None)
+    inputs, _ = _inputs(policy, args.shape, 1, None)
+    from geoscaffold_kernels.provenance import provenance
+
+    header = provenance(device, command=["python", "benchmarks/probe_launch.py",
+                                         *(argv if argv is not None else sys.argv[1:])])
+    results = [probe_method(policy, inputs, method, engine, args.steps, args.iters, device)
+               for engine in engines for method in args.methods.split(",")]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"launch_{_slug(header['card'])}{'_' + args.label if args.label else ''}.json"
+    path.write_text(json.dumps({
+        "title": "whole-call graph launches: host time inside replay() per segment, replay and call time", **header,
+        "label": args.label, "shape": args.shape, "steps": args.steps, "iters": args.iters,
+        "environment": {name: os.environ.get(name) for name in ("CUDA_MODULE_LOADING", "CUBLAS_WORKSPACE_CONFIG")},
+        "results": results}, indent=1))
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
