@@ -44,6 +44,10 @@
 #           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop;
 #           GEOSCAFFOLD_PROFILE_ARGS="... --stages" also profiles each method's stages and lists the kernels that
 #           differ between the whole call and them)
+#   launch  where a whole-call graph's replay spends host time, without a profiler (benchmarks/probe_launch.py:
+#           host ms before / inside / after each segment's replay() in a call, the replay alone, the call;
+#           launch_<card>.json; GEOSCAFFOLD_LAUNCH_ARGS: its arguments, default 2 cameras, the +cat engine with and
+#           without +split, unpruned / GeoScaffold R = 0.8 / FastV R = 0.8 / + drop_padding)
 #   attention  the action expert's attention over each prefix length alone, by form: as lerobot runs it, keys padded
 #           to a multiple of 8 / 64, query heads folded, SDPA (benchmarks/bench_denoise_attention.py:
 #           attention_<card>.json; a diagnostic)
@@ -74,6 +78,8 @@
 # GEOSCAFFOLD_MERGED_SHAPES: shapes of the e2e_merged_all, e2e_kv, e2e_split and e2e_cat steps (default cams2_text48,slots3_text200).
 # GEOSCAFFOLD_VLM_ROWS: row counts of the gemms_vlm step (default 150,162,560).
 # GEOSCAFFOLD_PROFILE_ARGS: extra arguments of the profile step (e.g. "--engine graph --batch 8").
+# GEOSCAFFOLD_LAUNCH_ARGS: arguments of the launch step (e.g. "--methods unpruned,geoscaffold@0.8 --label eager";
+#   environment variables for the driver, such as CUDA_MODULE_LOADING=EAGER, go before the script's command).
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 # GEOSCAFFOLD_COMPILE_REDO: methods the e2e_compile step compiles again although the file has them (--redo).
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
@@ -214,6 +220,7 @@ graph+blocks+images+time+merged_all+cat,graph+blocks+images+time+merged_all+cat+
     gemms_vlm) step gemms_vlm 200 python benchmarks/bench_expert_gemms.py --out "$out" --rep 100 --model vlm \
                  --rows "${GEOSCAFFOLD_VLM_ROWS:-150,162,560}" --projections qkv_merged,o,gate,up,gate_up_merged,down \
                  --splitk-configs 64x1,64x4 ;;
+    launch) step launch 240 python benchmarks/probe_launch.py --out "$out" ${GEOSCAFFOLD_LAUNCH_ARGS:-} ;;
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \

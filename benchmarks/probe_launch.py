@@ -9,6 +9,9 @@ the call, then over ``--iters`` replays on an idle GPU, medians of:
 - ``launch_ms``: host milliseconds inside ``replay()`` (per segment for a split engine);
 - ``replay_ms``: CUDA-event milliseconds of the replay alone (no host work before its launch);
 - ``call_ms``: ``sample_actions`` as ``bench_e2e.py`` times it (input copies, replay, checks);
+- ``before_launch_ms`` / ``after_launch_ms``: host milliseconds of that call from its entry to the replay's
+  ``replay()`` and from its return to the call's (at B = 1 the GPU idles until the launch, so the first adds to
+  the call's time one for one; the second overlaps the GPU unless the call waits on it);
 - ``threads``: the Python threads alive after the capture (a thread that wants the GIL while ``replay()`` has
   released it delays that call's return, not its launch).
 
@@ -32,8 +35,9 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_e2e import GRAPH_ENGINES, SHAPES, _build, _inputs, _parse_method, graph_options
+from bench_e2e import GRAPH_ENGINES, SHAPES, _build, _inputs
 from bench_policy import _slug
+from profile_call import method_call
 
 DEFAULT_ENGINES = "graph+blocks+images+time+merged_all+cat,graph+blocks+images+time+merged_all+cat+split"
 DEFAULT_METHODS = "unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding"
@@ -58,50 +62,72 @@ def launch_times(segments: list[Any], device: torch.device, iters: int) -> list[
     return [round(statistics.median(s), 3) for s in samples]
 
 
+class TimedReplay:
+    """Stands in for a ``WholeCallGraph``'s captured graph: replays it and records when each ``replay()`` started
+    and returned (``perf_counter`` seconds)."""
+
+    def __init__(self, graph: Any) -> None:
+        self.graph = graph
+        self.spans: list[tuple[float, float]] = []
+
+    def replay(self) -> None:
+        started = time.perf_counter()
+        self.graph.replay()
+        self.spans.append((started, time.perf_counter()))
+
+
+def call_phases(call: Any, timed: TimedReplay, device: torch.device, iters: int) -> dict[str, float]:
+    """Median host milliseconds of ``call()`` on an idle GPU before its replay's launch, inside it, and after it
+    returned (``timed`` must be the graph the call replays, once a call)."""
+    phases: dict[str, list[float]] = {"before_launch_ms": [], "launch_in_call_ms": [], "after_launch_ms": []}
+    for _ in range(iters):
+        torch.cuda.synchronize(device)
+        del timed.spans[:]
+        entered = time.perf_counter()
+        call()
+        returned = time.perf_counter()
+        if len(timed.spans) != 1:
+            raise RuntimeError(f"the call replayed its graph {len(timed.spans)} times, not once")
+        (started, ended), = timed.spans
+        for name, seconds in (("before_launch_ms", started - entered), ("launch_in_call_ms", ended - started),
+                              ("after_launch_ms", returned - ended)):
+            phases[name].append(seconds * 1000.0)
+    torch.cuda.synchronize(device)
+    return {name: round(statistics.median(values), 3) for name, values in phases.items()}
+
+
 def probe_method(policy: Any, inputs: dict[str, Any], method: str, engine: str, num_steps: int, iters: int,
                  device: torch.device) -> dict[str, Any]:
     """Capture ``method``'s call under ``engine`` and time its launch, its replay and the call."""
-    from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
     from geoscaffold_kernels.lerobot_tools.timing import measure
 
-    model = policy.model
-    name, ratio, drop = _parse_method(method)
-    handle = enable_pruning(policy, ratio=ratio, method=name, drop_padding=drop) if name != "unpruned" else None
-    graphs = None
-    try:
-        with torch.no_grad():
-            if drop:  # pin the plan one eager call reads, as a user does before a capture
-                model.sample_actions(**inputs, num_steps=num_steps)
-                handle.pin_drop_plan(handle.last_drop_plan)
-            graphs = capture_sample_actions(policy, **graph_options(engine))
-            t0 = time.perf_counter()
-            model.sample_actions(**inputs, num_steps=num_steps)
-            torch.cuda.synchronize(device)
-            capture_s = time.perf_counter() - t0
-            if graphs.failures or len(graphs._graphs) != 1:
-                raise RuntimeError(f"no single captured graph: {graphs.failures or len(graphs._graphs)}")
-            (captured,) = graphs._graphs.values()
-            segments = segments_of(captured.graph)
-
-            def call() -> Any:
-                return model.sample_actions(**inputs, num_steps=num_steps)
-
-            call_ms = measure(call, device=device, warmup=2, iters=iters)
-            replay_ms = measure(captured.graph.replay, device=device, warmup=2, iters=iters)
-            launch_ms = launch_times(segments, device, iters)
-            call_again_ms = measure(call, device=device, warmup=1, iters=iters)  # drift check
-            threads = sorted(t.name for t in threading.enumerate() if t is not threading.main_thread())
-    finally:
-        if graphs is not None:
-            graphs.disable()
-        if handle is not None:
-            handle.disable()
+    with method_call(policy, inputs, method, engine, num_steps, device) as (call, graphs):
+        t0 = time.perf_counter()
+        call()
+        torch.cuda.synchronize(device)
+        capture_s = time.perf_counter() - t0
+        if graphs.failures or len(graphs._graphs) != 1:
+            raise RuntimeError(f"no single captured graph: {graphs.failures or len(graphs._graphs)}")
+        (captured,) = graphs._graphs.values()
+        segments = segments_of(captured.graph)
+        call_ms = measure(call, device=device, warmup=2, iters=iters)
+        replay_ms = measure(captured.graph.replay, device=device, warmup=2, iters=iters)
+        launch_ms = launch_times(segments, device, iters)
+        call_again_ms = measure(call, device=device, warmup=1, iters=iters)  # drift check
+        timed = TimedReplay(captured.graph)
+        captured.graph = timed
+        try:
+            phases = call_phases(call, timed, device, iters)
+        finally:
+            captured.graph = timed.graph
+        threads = sorted(t.name for t in threading.enumerate() if t is not threading.main_thread())
     result = {"engine": engine, "method": method, "segments": len(segments), "capture_s": round(capture_s, 2),
               "launch_ms": launch_ms, "launch_total_ms": round(sum(launch_ms), 3),
               "replay_ms": round(replay_ms, 3), "call_ms": round(call_ms, 3), "call_again_ms": round(call_again_ms, 3),
-              "threads": threads}
+              **phases, "threads": threads}
     print(f"-- {engine} {method}: launch {launch_ms} ms, replay {result['replay_ms']} ms, call {result['call_ms']} / "
-          f"{result['call_again_ms']} ms, {len(threads)} other threads {threads[:6]}", flush=True)
+          f"{result['call_again_ms']} ms, host before / in / after the launch {phases['before_launch_ms']} / "
+          f"{phases['launch_in_call_ms']} / {phases['after_launch_ms']} ms, {len(threads)} other threads {threads[:6]}", flush=True)
     return result
 
 

@@ -23,6 +23,11 @@ On a GPU each side also gets its idle gaps between kernels (:func:`gap_summary`:
 (kernel before, kernel after) pairs with the most), and each graph its replay timed alone (``replay_alone_ms``: the
 call less its host work before the launch). Every method after the first lists the kernels it launches a
 different number of times than the first (``launched_vs_first``: pruning's own kernels against ``unpruned``).
+Every method's timings without a profiler (``alone_ms``, ``host_ms``, ``replay_alone_ms``, its stages' two) are
+taken before the process's first profiler session (:func:`time_method`). torch keeps CUPTI attached after a
+profiler session where CUDA graphs run (its teardown used to crash them), which can slow every later launch; until
+session 53 the methods after the first were timed so, and the pruned replay holding the host 5-7 ms against 0.4 ms
+unpruned (sessions 51-53) was measured so, while session 51's probe outside that sequence saw 0.65-1.25 ms.
 
 ``--dump-graph`` keeps each whole-call graph's nodes (``CUDAGraph.enable_debug_mode``), writes them to
 ``OUT/graph_<method>.dot.gz`` and lists the nodes that are not kernels (copy-engine memcpys and memsets, host
@@ -120,15 +125,12 @@ def _events(prof: Any, cuda: bool) -> list[tuple[str, float, int]]:
     return out
 
 
-def _profile(call: Any, replays: int, device: torch.device
-             ) -> tuple[list[tuple[str, float, int]], float, float, float, dict[str, Any] | None]:
-    """``replays`` calls of ``call`` under ``torch.profiler``: its events, the wall milliseconds per call back to
-    back (queued behind each other), the median of calls timed alone as the benchmark times them (start
-    event, call, end event, wait: any host work before the GPU's first kernel counts), the median host
-    milliseconds until a call made on an idle GPU returns, and (CUDA) the device's idle gaps
-    (:func:`gap_summary`)."""
-    from torch.profiler import ProfilerActivity, profile
-
+def _timings(call: Any, replays: int, device: torch.device) -> tuple[float, float]:
+    """``call``'s median milliseconds timed alone as the benchmark times them (start event, call, end event, wait:
+    any host work before the GPU's first kernel counts) and its median host milliseconds until a call made on an
+    idle GPU returns. Run before any ``torch.profiler`` session of the process: torch may leave CUPTI attached
+    after one (module docstring), and sessions 51-53 timed the pruned method's host after the unpruned one's
+    profile: 5-7 ms against 0.4."""
     from geoscaffold_kernels.lerobot_tools.timing import measure
 
     cuda = device.type == "cuda"
@@ -147,8 +149,23 @@ def _profile(call: Any, replays: int, device: torch.device
         if python_profile is not None:
             python_profile.disable()
         host.append((time.perf_counter() - t0) * 1000.0)
-    if python_profile is not None:  # where those host milliseconds go (GEOSCAFFOLD_PROFILE_HOST=1)
+    if python_profile is not None:  # where those host milliseconds go (GEOSCAFFOLD_PROFILE_HOST=N)
         pstats.Stats(python_profile).sort_stats("tottime").print_stats(int(os.environ["GEOSCAFFOLD_PROFILE_HOST"]))
+    if cuda:
+        torch.cuda.synchronize(device)
+    return alone_ms, statistics.median(host)
+
+
+def _profile(call: Any, replays: int, device: torch.device
+             ) -> tuple[list[tuple[str, float, int]], float, dict[str, Any] | None]:
+    """``replays`` calls of ``call`` under ``torch.profiler`` (after warm calls): its events, the wall
+    milliseconds per call back to back (queued behind each other) and (CUDA) the device's idle gaps
+    (:func:`gap_summary`)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = device.type == "cuda"
+    for _ in range(3):  # capture (CUDA), then warm replays
+        call()
     if cuda:
         torch.cuda.synchronize(device)
     activities = [ProfilerActivity.CPU, ProfilerActivity.CUDA] if cuda else [ProfilerActivity.CPU]
@@ -162,7 +179,7 @@ def _profile(call: Any, replays: int, device: torch.device
             torch.cuda.synchronize(device)
         wall_ms = (time.perf_counter() - t0) * 1000.0 / replays
     gaps = gap_summary(_kernel_spans(prof), replays) if cuda else None
-    return _events(prof, cuda), wall_ms, alone_ms, statistics.median(host), gaps
+    return _events(prof, cuda), wall_ms, gaps
 
 
 def _kernel_spans(prof: Any) -> list[tuple[float, float, str]]:
@@ -255,73 +272,112 @@ def _dump_graph(graphs: Any, path: Path) -> dict[str, Any]:
     return summarize_dot(text)
 
 
-def profile_method(policy: Any, inputs: dict[str, Any], method: str, engine: str, num_steps: int, replays: int,
-                   device: torch.device, stages: bool = False, dump_dir: Path | None = None) -> dict[str, Any]:
-    """Capture ``method``'s call in ``engine`` (a CUDA device) or run it eagerly (CPU), then profile ``replays``
-    calls; the :func:`summarize` numbers. With ``stages`` also its three stages as the benchmark times them
-    (each its own CUDA graph recorded as the whole call was, replayed back to back; on a CPU the eager stages)
-    and the kernels that differ between the two (:func:`kernel_differences`). With ``dump_dir`` (CUDA) the
-    whole-call graph's nodes go to ``<dump_dir>/graph_<method>.dot.gz`` and their summary to ``result["graph"]``."""
-    from bench_e2e import record_stage_graphs, stage_options
-
+@contextlib.contextmanager
+def method_call(policy: Any, inputs: dict[str, Any], method: str, engine: str, num_steps: int,
+                 device: torch.device, dumping: bool = False) -> Iterator[tuple[Any, Any]]:
+    """``method``'s call (its pruning enabled, a ``drop_padding`` plan pinned; on CUDA captured in ``engine`` at the
+    first call, its graph kept for a dump with ``dumping``) and the ``WholeCallGraph`` (None on a CPU); undone
+    after."""
     from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
-    from geoscaffold_kernels.lerobot_tools.timing import StageRunner, measure
 
     model = policy.model
     name, ratio, drop = _parse_method(method)
     handle = enable_pruning(policy, ratio=ratio, method=name, drop_padding=drop) if name != "unpruned" else None
-    cuda = device.type == "cuda"
-    graphs = recorded = None
+    graphs = None
     try:
         with torch.no_grad():
             if drop:  # pin the plan one eager call reads, as a user does before a capture
                 model.sample_actions(**inputs, num_steps=num_steps)
                 handle.pin_drop_plan(handle.last_drop_plan)
-            if cuda:
+            if device.type == "cuda":
                 graphs = capture_sample_actions(policy, **graph_options(engine))
-            dumping = dump_dir is not None and graphs is not None
-            with _graphs_kept_for_dumps() if dumping else contextlib.nullcontext():
-                events, wall_ms, alone_ms, host_ms, gaps = _profile(
-                    lambda: model.sample_actions(**inputs, num_steps=num_steps), replays, device)
+            with _graphs_kept_for_dumps() if dumping and graphs is not None else contextlib.nullcontext():
+                yield (lambda: model.sample_actions(**inputs, num_steps=num_steps)), graphs
             if graphs is not None and graphs.failures:
                 raise RuntimeError(f"capture failed: {graphs.failures}")
-            result = {"method": method, **summarize(events, replays, wall_ms), "alone_ms": round(alone_ms, 3),
-                      "host_ms": round(host_ms, 3), "_events": events}
-            if gaps is not None:
-                result["gaps"] = gaps
-            if dumping and len(graphs._graphs) == 1:
-                result["graph"] = _dump_graph(graphs, dump_dir / f"graph_{_slug(method)}.dot.gz")
-            if graphs is not None and len(graphs._graphs) == 1:  # the graph alone: no host work before its launch
-                (captured,) = graphs._graphs.values()
-                result["replay_alone_ms"] = round(measure(captured.graph.replay, device=device, warmup=2,
-                                                          iters=max(replays, 10)), 3)
-            if stages:
-                if graphs is not None:
-                    options = stage_options(graphs, pruned=handle is not None)
-                    graphs.disable()
-                    graphs = None
-                    recorded = record_stage_graphs(model, inputs, num_steps, device, **options)
-                    call = recorded.replay_call
-                else:
-                    runner = StageRunner(model, inputs, num_steps)
-
-                    def call() -> torch.Tensor:
-                        prefix = runner.encode()
-                        return runner.denoise(prefix[1], runner.prefill(prefix))
-
-                stage_events, stage_wall, stage_alone, stage_host, stage_gaps = _profile(call, replays, device)
-                result["stages"] = {**summarize(stage_events, replays, stage_wall), "alone_ms": round(stage_alone, 3),
-                                    "host_ms": round(stage_host, 3)}
-                if stage_gaps is not None:
-                    result["stages"]["gaps"] = stage_gaps
-                result["differences"] = kernel_differences(events, stage_events, replays)
     finally:
-        if recorded is not None:
-            recorded.undo()
         if graphs is not None:
             graphs.disable()
         if handle is not None:
             handle.disable()
+
+
+@contextlib.contextmanager
+def _stages_call(policy: Any, inputs: dict[str, Any], method: str, engine: str, num_steps: int,
+                 device: torch.device) -> Iterator[Any]:
+    """``method``'s three stages as ``bench_e2e`` times them, one call: on CUDA each its own graph recorded as the
+    whole call in ``engine`` was (replayed back to back), on a CPU the eager stages."""
+    from bench_e2e import record_stage_graphs, stage_options
+
+    from geoscaffold_kernels.lerobot_tools.timing import StageRunner
+
+    model = policy.model
+    recorded = None
+    with method_call(policy, inputs, method, engine, num_steps, device) as (_, graphs), torch.no_grad():
+        if graphs is not None:
+            options = stage_options(graphs, pruned=method != "unpruned")
+            graphs.disable()  # the stages record with the whole call's options, not under its capture
+            recorded = record_stage_graphs(model, inputs, num_steps, device, **options)
+            try:
+                yield recorded.replay_call
+            finally:
+                recorded.undo()
+        else:
+            runner = StageRunner(model, inputs, num_steps)
+
+            def call() -> torch.Tensor:
+                prefix = runner.encode()
+                return runner.denoise(prefix[1], runner.prefill(prefix))
+
+            yield call
+
+
+def time_method(policy: Any, inputs: dict[str, Any], method: str, engine: str, num_steps: int, replays: int,
+                device: torch.device, stages: bool = False) -> dict[str, Any]:
+    """``method``'s timings outside any profiler (:func:`_timings`): ``alone_ms`` and ``host_ms`` of the whole call,
+    ``replay_alone_ms`` of its graph (CUDA: no host work before the launch) and with ``stages`` the same two of its
+    stages. main() takes them for every method before it profiles any."""
+    from geoscaffold_kernels.lerobot_tools.timing import measure
+
+    with method_call(policy, inputs, method, engine, num_steps, device) as (call, graphs):
+        alone_ms, host_ms = _timings(call, replays, device)
+        timings: dict[str, Any] = {"alone_ms": round(alone_ms, 3), "host_ms": round(host_ms, 3)}
+        if graphs is not None and len(graphs._graphs) == 1:
+            (captured,) = graphs._graphs.values()
+            timings["replay_alone_ms"] = round(measure(captured.graph.replay, device=device, warmup=2,
+                                                       iters=max(replays, 10)), 3)
+    if stages:
+        with _stages_call(policy, inputs, method, engine, num_steps, device) as call:
+            stage_alone, stage_host = _timings(call, replays, device)
+        timings["stages"] = {"alone_ms": round(stage_alone, 3), "host_ms": round(stage_host, 3)}
+    return timings
+
+
+def profile_method(policy: Any, inputs: dict[str, Any], method: str, engine: str, num_steps: int, replays: int,
+                   device: torch.device, stages: bool = False, dump_dir: Path | None = None,
+                   timings: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Capture ``method``'s call in ``engine`` (a CUDA device) or run it eagerly (CPU), then profile ``replays``
+    calls; the :func:`summarize` numbers, with ``timings`` (:func:`time_method`, measured before any profiler ran)
+    merged in. With ``stages`` also its three stages as the benchmark times them (each its own CUDA graph recorded
+    as the whole call was, replayed back to back; on a CPU the eager stages) and the kernels that differ between
+    the two (:func:`kernel_differences`). With ``dump_dir`` (CUDA) the whole-call graph's nodes go to
+    ``<dump_dir>/graph_<method>.dot.gz`` and their summary to ``result["graph"]``."""
+    timings = dict(timings or {})
+    staged_timings = timings.pop("stages", {})
+    with method_call(policy, inputs, method, engine, num_steps, device, dumping=dump_dir is not None) as (call, graphs):
+        events, wall_ms, gaps = _profile(call, replays, device)
+        result = {"method": method, **summarize(events, replays, wall_ms), **timings, "_events": events}
+        if gaps is not None:
+            result["gaps"] = gaps
+        if dump_dir is not None and graphs is not None and len(graphs._graphs) == 1:
+            result["graph"] = _dump_graph(graphs, dump_dir / f"graph_{_slug(method)}.dot.gz")
+    if stages:
+        with _stages_call(policy, inputs, method, engine, num_steps, device) as call:
+            stage_events, stage_wall, stage_gaps = _profile(call, replays, device)
+        result["stages"] = {**summarize(stage_events, replays, stage_wall), **staged_timings}
+        if stage_gaps is not None:
+            result["stages"]["gaps"] = stage_gaps
+        result["differences"] = kernel_differences(events, stage_events, replays)
     if not result["kernels"]:  # CUPTI reports a graph's kernels on recent drivers; say so where it did not
         result["note"] = "no kernels in the profile: the profiler did not see inside the graph replays"
     return result
@@ -435,10 +491,14 @@ def main(argv: list[str] | None = None) -> int:
                                          *(argv if argv is not None else sys.argv[1:])])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    methods = args.methods.split(",")
+    # every method's timings before the first profiler session: CUPTI stays attached after one (see _timings)
+    timings = [time_method(policy, inputs, method, args.engine, args.steps, args.replays, device, stages=args.stages)
+               for method in methods]
     results = []
-    for method in args.methods.split(","):
+    for method, timed in zip(methods, timings, strict=True):
         results.append(profile_method(policy, inputs, method, args.engine, args.steps, args.replays, device,
-                                      stages=args.stages, dump_dir=out if args.dump_graph else None))
+                                      stages=args.stages, dump_dir=out if args.dump_graph else None, timings=timed))
         if len(results) > 1:  # what this method launches that the first does not (pruning's own kernels)
             results[-1]["launched_vs_first"] = kernel_differences(
                 results[-1]["_events"], results[0]["_events"], args.replays, top=40, sides=("method", "first"),

@@ -203,3 +203,27 @@ def test_probe_launch_refuses_a_machine_without_a_gpu(tmp_path, monkeypatch):
         probe_launch.main(["--out", str(tmp_path)])
     with pytest.raises(SystemExit):
         probe_launch.main(["--out", str(tmp_path), "--engines", "graph+nonsense"])
+
+
+def test_probe_launch_splits_a_call_at_its_replay(monkeypatch):
+    import time
+
+    import probe_launch
+
+    class Graph:
+        def replay(self) -> None:
+            time.sleep(0.002)
+
+    timed = probe_launch.TimedReplay(Graph())
+
+    def call() -> None:
+        time.sleep(0.004)  # before the launch
+        timed.replay()
+        time.sleep(0.001)
+
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
+    phases = probe_launch.call_phases(call, timed, torch.device("cpu"), iters=3)
+    assert phases["before_launch_ms"] >= 4.0 and phases["launch_in_call_ms"] >= 2.0
+    assert phases["after_launch_ms"] >= 1.0 and phases["before_launch_ms"] > phases["after_launch_ms"]
+    with pytest.raises(RuntimeError, match="2 times"):
+        probe_launch.call_phases(lambda: (timed.replay(), timed.replay()), timed, torch.device("cpu"), iters=1)
