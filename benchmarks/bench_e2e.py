@@ -26,6 +26,9 @@ fixed per batch (so every row of a batch gets the same noise). Engines:
 - ``+cat`` (``graph+blocks+images+time+merged_all+cat``, ``...+cat+split``): with ``concat_prefix_in_one_kernel=True``
   (the prefix's image features and language embeddings concatenated by one kernel instead of one copy per input;
   ``integrations/lerobot/prefix_concat.py``);
+- ``+layers`` (``graph+blocks+images+time+merged_all+layers``): with ``compile_layers=True`` (every Gemma decoder
+  layer compiled whole but for its attention, so inductor fuses each gated residual into the norm after it;
+  ``integrations/lerobot/blocks.py``);
 - ``+autotune`` (``graph+blocks+images+time+merged+autotune``): the blocks compiled in
   ``"max-autotune-no-cudagraphs"`` (``compile_blocks="max-autotune-no-cudagraphs"``: inductor times its Triton
   GEMM templates against cuBLAS for every GEMM inside a compiled block and records the fastest; ``capture_s``
@@ -105,7 +108,8 @@ GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time", "
                  "graph+blocks+images+time+merged", "graph+blocks+images+time+merged+autotune",
                  "graph+blocks+images+time+merged+attn", "graph+blocks+images+time+merged_all",
                  "graph+blocks+images+time+merged_all+kv", "graph+blocks+images+time+merged_all+split",
-                 "graph+blocks+images+time+merged_all+cat", "graph+blocks+images+time+merged_all+cat+split")
+                 "graph+blocks+images+time+merged_all+cat", "graph+blocks+images+time+merged_all+cat+split",
+                 "graph+blocks+images+time+merged_all+layers")
 # how each engine's unpruned denoise steps read the prefix cache: lerobot's per-step copy, or in place (the graph
 # engines since session 42: capture_sample_actions(prefix_in_place=True)); files from before recorded nothing
 PREFIX_CACHE = {"eager": "lerobot's copy", **dict.fromkeys(GRAPH_ENGINES, "in place"), "compile": "lerobot's copy"}
@@ -129,7 +133,8 @@ def graph_options(engine: str) -> dict[str, bool | str]:
             "precompute_time_conditioning": "+time" in engine,
             "merge_projections": "all" if "+merged_all" in engine else "+merged" in engine,
             "fuse_attention": "+attn" in engine, "suffix_in_place": "+kv" in engine,
-            "split_stages": "+split" in engine, "concat_prefix_in_one_kernel": "+cat" in engine}
+            "split_stages": "+split" in engine, "concat_prefix_in_one_kernel": "+cat" in engine,
+            "compile_layers": "+layers" in engine}
 
 
 def _row_key(method: str) -> tuple[str, str]:

@@ -52,7 +52,7 @@ GRAPH_ENGINES = ("graph", "graph+blocks", "graph+blocks+images", "graph+time",  
                  "graph+blocks+images+time+merged+autotune", "graph+blocks+images+time+merged+attn",
                  "graph+blocks+images+time+merged_all", "graph+blocks+images+time+merged_all+kv",
                  "graph+blocks+images+time+merged_all+split", "graph+blocks+images+time+merged_all+cat",
-                 "graph+blocks+images+time+merged_all+cat+split")
+                 "graph+blocks+images+time+merged_all+cat+split", "graph+blocks+images+time+merged_all+layers")
 METHOD_ORDER = ["unpruned", "fastv", "geoscaffold", "geoscaffold+drop_padding"]
 TABLE4_COLUMNS = ["engine", "method", "R", "encode ms", "prefill ms", "denoise ms", "total ms", "over stages ms",
                   "total x", "prefill x", "compile s", "capture s", "max diff"]
@@ -94,7 +94,8 @@ def _engine_rank(engine: str) -> tuple[int, str]:
              "graph+blocks+images+time+merged+autotune": 7, "graph+blocks+images+time+merged+attn": 8,
              "graph+blocks+images+time+merged_all": 9, "graph+blocks+images+time+merged_all+kv": 10,
              "graph+blocks+images+time+merged_all+split": 11, "graph+blocks+images+time+merged_all+cat": 12,
-             "graph+blocks+images+time+merged_all+cat+split": 13}.get(engine, 14),
+             "graph+blocks+images+time+merged_all+cat+split": 13,
+             "graph+blocks+images+time+merged_all+layers": 14}.get(engine, 15),
             engine)
 
 

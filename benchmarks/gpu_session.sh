@@ -19,6 +19,8 @@
 #   e2e_cat  +merged_all, +merged_all+split, +merged_all+cat (concat_prefix_in_one_kernel=True: the prefix concatenated
 #           by one kernel instead of memcpy nodes) and +merged_all+cat+split, B = 1, the same three methods, shapes as
 #           e2e_merged_all, OUT/cat/
+#   e2e_layers  +merged_all against +merged_all+layers (compile_layers=True: every Gemma decoder layer compiled whole
+#           but for its attention), B = 1, the same three methods, shapes as e2e_merged_all, OUT/layers/
 #   attn_best  the fused attention's launch sweep at R = 0.8's prefix lengths (OUT/sweep/), then e2e_attn with its
 #           best_overall_config (GEOSCAFFOLD_EXPERT_ATTENTION_CONFIG)
 #   attn_kernel  the fused expert attention kernel against its reference on CUDA (tests/test_expert_attention.py,
@@ -75,7 +77,7 @@
 # "e2e_b1 e2e" runs the B = 1 rows first and goes on with the rest (both resume from the same file) in one call.
 # GEOSCAFFOLD_GEMMS_ARGS: arguments of the gemms step (default --autotune; "" skips inductor's tuning, e.g.
 #   "--batches 1").
-# GEOSCAFFOLD_MERGED_SHAPES: shapes of the e2e_merged_all, e2e_kv, e2e_split and e2e_cat steps (default cams2_text48,slots3_text200).
+# GEOSCAFFOLD_MERGED_SHAPES: shapes of the e2e_merged_all, e2e_kv, e2e_split, e2e_cat and e2e_layers steps (default cams2_text48,slots3_text200).
 # GEOSCAFFOLD_VLM_ROWS: row counts of the gemms_vlm step (default 150,162,560).
 # GEOSCAFFOLD_PROFILE_ARGS: extra arguments of the profile step (e.g. "--engine graph --batch 8").
 # GEOSCAFFOLD_LAUNCH_ARGS: arguments of the launch step (e.g. "--methods unpruned,geoscaffold@0.8 --label eager";
@@ -208,6 +210,8 @@ run_step() {
     e2e_cat) compare e2e_cat 450 cat graph+blocks+images+time+merged_all,graph+blocks+images+time+merged_all+split,\
 graph+blocks+images+time+merged_all+cat,graph+blocks+images+time+merged_all+cat+split \
                "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" ;;
+    e2e_layers) compare e2e_layers 360 layers graph+blocks+images+time+merged_all,graph+blocks+images+time+merged_all+layers \
+                  "${GEOSCAFFOLD_MERGED_SHAPES:-cams2_text48,slots3_text200}" ;;
     attn_best) step attn_sweep 120 python benchmarks/bench_denoise_attention.py --out "$out/sweep" --rep 60 --ratios 0.8 \
                  --forms eager_cat,fused,fused_best
                best=$(python -c "import json,sys; print(json.load(open(sys.argv[1])).get('best_overall_config') or '')" \

@@ -514,17 +514,20 @@ def test_graph_engine_names_map_to_capture_options():
     assert options("graph") == {"compile_blocks": False, "encode_images_together": False,
                                 "precompute_time_conditioning": False, "merge_projections": False,
                                 "fuse_attention": False, "suffix_in_place": False, "split_stages": False,
-                                "concat_prefix_in_one_kernel": False}
+                                "concat_prefix_in_one_kernel": False, "compile_layers": False}
     assert options("graph+blocks+images+time+merged") == {
         "compile_blocks": True, "encode_images_together": True, "precompute_time_conditioning": True,
         "merge_projections": True, "fuse_attention": False, "suffix_in_place": False, "split_stages": False,
-        "concat_prefix_in_one_kernel": False}
+        "concat_prefix_in_one_kernel": False, "compile_layers": False}
     split = options("graph+blocks+images+time+merged_all+split")
     assert split["split_stages"] is True and split["merge_projections"] == "all" and not split["suffix_in_place"]
     assert not split["concat_prefix_in_one_kernel"]
     both = options("graph+blocks+images+time+merged_all+cat+split")
     assert both["concat_prefix_in_one_kernel"] is True and both["split_stages"] is True
     assert not options("graph+blocks+images+time+merged_all+cat")["split_stages"]
+    layers = options("graph+blocks+images+time+merged_all+layers")
+    assert layers["compile_layers"] is True and layers["compile_blocks"] is True and layers["merge_projections"] == "all"
+    assert not any(options(engine)["compile_layers"] for engine in _bench_e2e().GRAPH_ENGINES if "+layers" not in engine)
     assert options("graph+blocks+images+time+merged+attn")["fuse_attention"] is True
     assert options("graph+blocks+images+time+merged_all")["merge_projections"] == "all"
     assert options("graph+blocks+images+time+merged_all+kv")["suffix_in_place"] is True

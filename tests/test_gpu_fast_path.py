@@ -314,6 +314,38 @@ def test_whole_call_graph_with_compiled_blocks(pruning, mode):
         handle.disable()
 
 
+@pytest.mark.parametrize("pruning", ["none", "geoscaffold", "drop_padding"])
+def test_whole_call_graph_with_compiled_layers(pruning):
+    """``compile_layers=True``: every Gemma decoder layer compiled whole but for its attention; replays of new
+    observations stay within 1e-4 of the eager call (fused float32 arithmetic), with no graph break but at the
+    attention modules and the time conditioning's split."""
+    from torch._dynamo.utils import counters
+
+    from geoscaffold_kernels.integrations.lerobot import DropPlan, capture_sample_actions, enable_pruning
+
+    policy = _policy()
+    model = policy.model
+    handle = (enable_pruning(policy, ratio=0.8, drop_padding=True, drop_plan=DropPlan((0, 2), 24))
+              if pruning == "drop_padding" else enable_pruning(policy, ratio=0.8) if pruning != "none" else None)
+    counters.clear()
+    try:
+        with capture_sample_actions(policy, compile_blocks=True, compile_layers=True) as graphs:
+            for seed in (1, 2, 3):
+                inputs = _inputs(policy, seed)
+                got = model.sample_actions(**inputs, num_steps=3)
+                torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=3), atol=1e-4, rtol=0)
+            assert not graphs.failures, graphs.failures
+            assert len(graphs.stats.captures) == 1 and graphs.stats.replays == 2 and graphs.blocks.layers
+            breaks = set(counters["graph_break"])
+            assert any("GemmaAttention.forward" in reason for reason in breaks), breaks
+            assert all("torch.compiler.disable" in reason for reason in breaks), breaks
+        assert all(layer._compiled_call_impl is None and "forward" not in layer.self_attn.__dict__
+                   for layer in graphs.blocks.layers)
+    finally:
+        if handle is not None:
+            handle.disable()
+
+
 @pytest.mark.parametrize("pruning", ["none", "drop_padding"])
 def test_whole_call_graph_encodes_images_together(pruning):
     """``encode_images_together=True``: the recorded call runs one vision-tower pass over the slots it encodes (2 of

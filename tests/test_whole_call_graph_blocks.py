@@ -262,3 +262,83 @@ def test_merged_projections_compile_into_the_blocks_once():
         torch.testing.assert_close(got, graphs._eager(**b, num_steps=NUM_STEPS), atol=1e-5, rtol=1e-5)
     added = {reason for reason, n in counters["graph_break"].items() if n > breaks.get(reason, 0)}
     assert all("_routed_class" in reason for reason in added), added  # only the time table's split
+
+
+@pytest.mark.parametrize("kind", ["pi05", "pi0"])
+def test_compiled_layers_stop_at_their_attention_compile_once_and_equal_eager(kind):
+    """compile_layers=True: every Gemma decoder layer of both towers is one compiled block whose graph stops at its
+    attention (a disabled call, the cache's update eager), pruned or not, with no recompile for a new observation;
+    outside the capture nothing of it stays switched on."""
+    from torch._dynamo.utils import counters
+
+    policy = tiny_policy(kind)
+    model = policy.model
+    counting = CountingBackend()
+    blocks = CompiledBlocks(policy, backend=counting, layers=True)
+    pwe = model.paligemma_with_expert
+    towers = (pwe.paligemma.model.language_model.layers, pwe.gemma_expert.model.layers)
+    assert blocks.layers == [layer for tower in towers for layer in tower] and "whole decoder layers" in repr(blocks)
+    inside = []
+    breaks = dict(counters["graph_break"])
+    a, b = _inputs(policy, 41), _inputs(policy, 42)
+    # prefix_in_place=False: ModeReplay's replay runs the eager call again without the seams a capture records
+    # under, and the prefix-in-place seam calls the layers with other keyword arguments (a GPU replay runs no Python)
+    with ModeReplay(policy, compile_blocks=blocks, prefix_in_place=False) as graphs:
+        with blocks.active():
+            inside = [(layer._compiled_call_impl is not None, "forward" in layer.self_attn.__dict__)
+                      for layer in blocks.layers]
+        torch.testing.assert_close(model.sample_actions(**a, num_steps=NUM_STEPS), graphs._eager(**a, num_steps=NUM_STEPS))
+        compiled = counting.compiled
+        torch.testing.assert_close(model.sample_actions(**b, num_steps=NUM_STEPS), graphs._eager(**b, num_steps=NUM_STEPS))
+        assert graphs.stats.last == "replay" and counting.compiled == compiled  # no recompile
+        with enable_pruning(policy, ratio=0.8):
+            torch.testing.assert_close(model.sample_actions(**a, num_steps=NUM_STEPS),
+                                       graphs._eager(**a, num_steps=NUM_STEPS))
+    assert inside and all(compiled_impl and disabled for compiled_impl, disabled in inside)
+    assert all(layer._compiled_call_impl is None and "forward" not in layer.self_attn.__dict__
+               for layer in blocks.layers)
+    added = {reason for reason, n in counters["graph_break"].items() if n > breaks.get(reason, 0)}
+    assert any("GemmaAttention.forward" in reason for reason in added)  # the layers did compile, up to there
+    assert all("torch.compiler.disable" in reason and ("GemmaAttention.forward" in reason or "_routed_class" in reason)
+               for reason in added), added
+
+
+def test_inductor_layers_equal_eager_on_cpu_and_keep_a_users_attention_patch():
+    import copy
+
+    policy = copy.deepcopy(tiny_policy("pi05"))
+    model = policy.model
+    attention = model.paligemma_with_expert.gemma_expert.model.layers[0].self_attn
+    calls = []
+    original = attention.forward
+
+    def patched(*args, **kwargs):  # someone's own instance patch: runs inside the compiled layer, stays after
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    attention.forward = patched
+    with ModeReplay(policy, compile_blocks=True, compile_layers=True) as graphs:
+        assert graphs.blocks.layers and graphs.blocks.mode == "default"
+        for seed in (43, 44):
+            inputs = _inputs(policy, seed)
+            got = model.sample_actions(**inputs, num_steps=NUM_STEPS)
+            torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=NUM_STEPS), atol=1e-5, rtol=1e-5)
+        assert not graphs.failures, graphs.failures
+    assert calls and attention.__dict__["forward"] is patched
+
+
+def test_compile_layers_arguments_are_checked(monkeypatch):
+    from geoscaffold_kernels.integrations.lerobot import blocks as blocks_module
+
+    policy = tiny_policy("pi05")
+    with pytest.raises(TypeError, match="compile_layers must be a bool"):
+        capture_sample_actions(policy, compile_blocks=True, compile_layers="yes")
+    with pytest.raises(ValueError, match="compile_layers=True needs compile_blocks"):
+        capture_sample_actions(policy, compile_layers=True)
+    with pytest.raises(ValueError, match="decides for itself"):
+        capture_sample_actions(policy, compile_blocks=CompiledBlocks(policy, backend="eager"), compile_layers=True)
+    assert "sample_actions" not in policy.model.__dict__
+    assert not CompiledBlocks(policy, backend="eager").layers  # off by default
+    monkeypatch.setattr(blocks_module, "LAYER_CLASSES", ("NoSuchDecoderLayer",))  # another lerobot's layer class
+    with pytest.raises(ValueError, match="no decoder layers"):
+        CompiledBlocks(policy, backend="eager", layers=True)

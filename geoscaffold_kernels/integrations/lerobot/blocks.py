@@ -21,7 +21,15 @@ graphs shared by every layer. This module does that, narrowly:
   records the compiled kernels, and every replay runs them. Calls outside a capture (eager fallbacks, CPU
   tensors, RTC) run the blocks uncompiled, exactly as before;
 - how: each block's ``_compiled_call_impl`` (what ``nn.Module.compile`` sets) holds our compiled callable
-  inside ``active()`` and its previous value outside, so nothing about the module changes between captures.
+  inside ``active()`` and its previous value outside, so nothing about the module changes between captures;
+- whole decoder layers (``layers=True``, opt-in): every Gemma decoder layer of both towers compiled as one block
+  too, its attention module excluded (inside ``active()`` its ``forward`` is a ``torch.compiler.disable``d call:
+  the KV cache's Python object and its update stay eager, as above, and its compiled functions still run
+  compiled). Dynamo then splits each layer at its attention: the input norm before it, and the gated residual,
+  the post-attention norm, the MLP and the second gated residual after it, each part one graph. Apart, those are
+  4 compiled blocks and functions of 1-3 kernels each; together inductor fuses a residual into the norm that
+  follows it. At B = 1 the action expert's 10 steps x 18 layers are launch-bound, so the kernels a layer saves
+  are saved 180 times a call, in pruned and unpruned calls alike (not yet timed on a GPU).
 
 The compiled blocks share dynamo's cache entries by block type and shape (not per layer): one entry per
 (block, shape), e.g. 5 on the tiny test model, 3 more once pruning shortens the prefix. ``active()`` raises
@@ -46,6 +54,9 @@ from .seam import resolve_model
 # Blocks compiled, by class name: lerobot's pi0 / pi0.5 build them from transformers' SigLIP and Gemma classes
 # and its own RMSNorm (``PiGemmaRMSNorm``; ``GemmaRMSNorm`` where a build uses transformers').
 BLOCK_CLASSES = ("SiglipEncoderLayer", "GemmaMLP", "PiGemmaRMSNorm", "GemmaRMSNorm")
+# Decoder layers compiled whole with ``layers=True``, by class name (lerobot 0.6 makes both Gemma towers' layers
+# from one class its ``pi_gemma`` module defines in a function), each with its attention module left out
+LAYER_CLASSES = ("_PiGemmaDecoderLayerBase",)
 # Functions compiled, as (module, attribute): called as globals of their module by transformers' GemmaAttention
 # and lerobot's PiGemma decoder layer (and lerobot's pi0.5 prefill helpers through ``modeling_gemma.<name>``).
 FUNCTION_SEAMS = (
@@ -74,13 +85,15 @@ class CompiledBlocks:
         backend: ``torch.compile`` backend (inductor; the tests pass a counting one).
         functions: also compile the module-level functions of :data:`FUNCTION_SEAMS` (those this install
             has; see the module docstring). ``False``: the blocks only.
+        layers: also compile every decoder layer of :data:`LAYER_CLASSES` whole but for its attention (module
+            docstring). Not bit for bit the blocks apart: fusion changes float rounding.
 
     Raises ``ValueError`` when the model has none of :data:`BLOCK_CLASSES` (not a pi0 / pi0.5 model lerobot 0.6
-    builds).
+    builds), or with ``layers=True`` none of :data:`LAYER_CLASSES` with a ``self_attn``.
     """
 
     def __init__(self, policy: Any, *, mode: str | None = "default",
-                 backend: str | Callable[..., Any] = "inductor", functions: bool = True) -> None:
+                 backend: str | Callable[..., Any] = "inductor", functions: bool = True, layers: bool = False) -> None:
         if mode is not None and mode not in BLOCK_MODES:
             raise ValueError(f"mode must be None or one of {BLOCK_MODES} (not one that makes CUDA graphs inside the "
                              f"whole-call graph), got {mode!r}")
@@ -97,6 +110,12 @@ class CompiledBlocks:
         self.functions = [(module, name, original, torch.compile(original, backend=backend, dynamic=False,
                                                                  **options))
                           for module, name, original in _function_seams()] if functions else []
+        self.layers = [module for module in model.modules()
+                       if type(module).__name__ in LAYER_CLASSES and hasattr(module, "self_attn")] if layers else []
+        if layers and not self.layers:
+            raise ValueError(f"model {type(model).__name__} has no decoder layers {LAYER_CLASSES} to compile whole")
+        self._compiled_layers = [torch.compile(layer._call_impl, backend=backend, dynamic=False, **options)
+                                 for layer in self.layers]
 
     def belongs_to(self, model: torch.nn.Module) -> bool:
         """Whether these are ``model``'s blocks."""
@@ -117,24 +136,33 @@ class CompiledBlocks:
                           stacklevel=3)
             yield
             return
-        previous = [block._compiled_call_impl for block in self.blocks]
+        previous = [block._compiled_call_impl for block in self.blocks + self.layers]
         previous_functions = [getattr(module, name) for module, name, _, _ in self.functions]
+        attentions = [layer.self_attn for layer in self.layers]
+        attention_forwards = [attention.__dict__.get("forward") for attention in attentions]  # a patch of someone's
         limits = torch._dynamo.config.patch(
             recompile_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.recompile_limit),
             accumulated_recompile_limit=max(RECOMPILE_LIMIT, torch._dynamo.config.accumulated_recompile_limit))
         try:
             with limits:
-                for block, compiled in zip(self.blocks, self._compiled):
+                for block, compiled in zip(self.blocks + self.layers, self._compiled + self._compiled_layers):
                     block._compiled_call_impl = compiled
                 for (module, name, original, compiled), now in zip(self.functions, previous_functions):
                     if now is original:  # a function someone patched since stays theirs
                         setattr(module, name, compiled)
+                for attention, own in zip(attentions, attention_forwards):  # the layer's graph stops there
+                    attention.forward = torch.compiler.disable(own or type(attention).forward.__get__(attention))
                 yield
         finally:
-            for block, before in zip(self.blocks, previous):
+            for block, before in zip(self.blocks + self.layers, previous):
                 block._compiled_call_impl = before
             for (module, name, _, _), before in zip(self.functions, previous_functions):
                 setattr(module, name, before)
+            for attention, own in zip(attentions, attention_forwards):
+                if own is None:
+                    attention.__dict__.pop("forward", None)
+                else:
+                    attention.forward = own
 
     def __repr__(self) -> str:
         kinds: dict[str, int] = {}
@@ -142,7 +170,8 @@ class CompiledBlocks:
             kinds[type(block).__name__] = kinds.get(type(block).__name__, 0) + 1
         listed = ", ".join(f"{count} {name}" for name, count in kinds.items())
         functions = "".join(f", {name}" for _, name, _, _ in self.functions)
-        return f"CompiledBlocks({listed}{functions}; mode={self.mode!r})"
+        layers = f", {len(self.layers)} whole decoder layers" if self.layers else ""
+        return f"CompiledBlocks({listed}{functions}{layers}; mode={self.mode!r})"
 
 
 def _function_seams() -> list[tuple[Any, str, Callable[..., Any]]]:

@@ -291,6 +291,9 @@ class WholeCallGraph:
             compiled warm-up. Calls that run eagerly run the blocks uncompiled. ``True`` is ``"default"`` (the
             GEMMs stay cuBLAS's); ``"max-autotune-no-cudagraphs"`` also lets inductor time its Triton GEMM
             templates against cuBLAS per shape and record the fastest (a longer first capture).
+        compile_layers: with ``compile_blocks``, also compile every Gemma decoder layer whole but for its
+            attention (``CompiledBlocks(..., layers=True)``, :mod:`.blocks`): inductor fuses each gated residual
+            into the norm after it, which the blocks apart cannot. Off by default: not yet timed on a GPU.
         prefix_in_place: unpruned graphs record denoise steps that read the prefix cache in place instead of
             lerobot's per-step copy of it (:mod:`.prefix_in_place`: the same keys and values bit for bit, the
             copy pruned graphs always skip). False records lerobot's step as shipped, copy included.
@@ -342,7 +345,7 @@ class WholeCallGraph:
                  encode_images_together: bool = False, precompute_time_conditioning: bool = True,
                  merge_projections: bool | str = False, fuse_attention: bool = False,
                  suffix_in_place: bool = False, split_stages: bool = False,
-                 concat_prefix_in_one_kernel: bool = False) -> None:
+                 concat_prefix_in_one_kernel: bool = False, compile_layers: bool = False) -> None:
         if isinstance(max_graphs, bool) or not isinstance(max_graphs, int) or max_graphs < 1:
             raise ValueError(f"max_graphs must be a positive int, got {max_graphs!r}")
         if not isinstance(compile_blocks, (bool, str, CompiledBlocks)):
@@ -350,6 +353,11 @@ class WholeCallGraph:
                             f"{type(compile_blocks).__name__}")
         if isinstance(compile_blocks, str) and compile_blocks not in BLOCK_MODES:
             raise ValueError(f"compile_blocks must be one of the modes {BLOCK_MODES} (or a bool), got {compile_blocks!r}")
+        if not isinstance(compile_layers, bool):
+            raise TypeError(f"compile_layers must be a bool, got {type(compile_layers).__name__}")
+        if compile_layers and (compile_blocks is False or isinstance(compile_blocks, CompiledBlocks)):
+            raise ValueError("compile_layers=True needs compile_blocks=True or a mode (a CompiledBlocks you pass "
+                             "decides for itself: CompiledBlocks(policy, layers=True))")
         if not isinstance(prefix_in_place, bool):
             raise TypeError(f"prefix_in_place must be a bool, got {type(prefix_in_place).__name__}")
         if not isinstance(suffix_in_place, bool):
@@ -385,8 +393,9 @@ class WholeCallGraph:
         self.encode_images_together = encode_images_together
         self.precompute_time_conditioning = precompute_time_conditioning
         self.blocks = (compile_blocks if isinstance(compile_blocks, CompiledBlocks)
-                       else CompiledBlocks(model, mode=compile_blocks) if isinstance(compile_blocks, str)
-                       else CompiledBlocks(model) if compile_blocks else None)
+                       else CompiledBlocks(model, mode=compile_blocks, layers=compile_layers)
+                       if isinstance(compile_blocks, str)
+                       else CompiledBlocks(model, layers=compile_layers) if compile_blocks else None)
         self.stats = GraphStats()
         self.failures: dict[Any, str] = {}
         self._graphs: OrderedDict[Any, _Captured] = OrderedDict()
@@ -719,7 +728,7 @@ def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool
                            encode_images_together: bool = False, precompute_time_conditioning: bool = True,
                            merge_projections: bool | str = False, fuse_attention: bool = False,
                            suffix_in_place: bool = False, split_stages: bool = False,
-                           concat_prefix_in_one_kernel: bool = False) -> WholeCallGraph:
+                           concat_prefix_in_one_kernel: bool = False, compile_layers: bool = False) -> WholeCallGraph:
     """Replay the whole ``sample_actions`` (encode, prefill, every denoise step) from CUDA graphs, one per
     shape key; see the module docstring. Returns a :class:`WholeCallGraph` (``disable()`` / ``with``)."""
     return WholeCallGraph(policy, max_graphs=max_graphs, check_plan=check_plan, compile_blocks=compile_blocks,
@@ -727,4 +736,4 @@ def capture_sample_actions(policy: Any, *, max_graphs: int = 4, check_plan: bool
                           precompute_time_conditioning=precompute_time_conditioning,
                           merge_projections=merge_projections, fuse_attention=fuse_attention,
                           suffix_in_place=suffix_in_place, split_stages=split_stages,
-                          concat_prefix_in_one_kernel=concat_prefix_in_one_kernel)
+                          concat_prefix_in_one_kernel=concat_prefix_in_one_kernel, compile_layers=compile_layers)
