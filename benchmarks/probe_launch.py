@@ -8,14 +8,24 @@ the call, then over ``--iters`` replays on an idle GPU, medians of:
 
 - ``launch_ms``: host milliseconds inside ``replay()`` (per segment for a split engine);
 - ``replay_ms``: CUDA-event milliseconds of the replay alone (no host work before its launch);
+- ``queued_replay_ms``: the same for a replay launched while the previous one still runs: its launch's host work
+  overlaps that replay, so where it is below ``replay_ms`` the device waits on the launch of an idle-GPU replay;
 - ``call_ms``: ``sample_actions`` as ``bench_e2e.py`` times it (input copies, replay, checks);
 - ``before_launch_ms`` / ``after_launch_ms``: host milliseconds of that call from its entry to the replay's
   ``replay()`` and from its return to the call's (at B = 1 the GPU idles until the launch, so the first adds to
   the call's time one for one; the second overlaps the GPU unless the call waits on it);
+- ``pre_launch_parts_ms``: the host work before the launch piece by piece (each part run alone, ``iters`` times,
+  median): why the call would run eagerly (``eager_reason``), the pruning state (``pruning_key``), the shape key
+  (``key``: the arguments flattened, the math settings) and the input copies (``copies``);
 - ``threads``: the Python threads alive after the capture (a thread that wants the GIL while ``replay()`` has
   released it delays that call's return, not its launch).
 
-Writes ``OUT/launch_<card>.json``. Environment variables that change what the driver does are the caller's to set
+``--blas default,cublaslt`` probes every method and engine once per listed ``torch.backends.cuda.preferred_blas_library``
+(``default``: torch's own; the library is set before each capture, so the graph records its kernels): the image
+encode's TF32 GEMMs run cuBLAS's segment-K kernel with a 4-byte memset of its workspace before each (27 memset
+nodes a graph, the device's largest idle gaps under the profiler), which cuBLASLt's kernels may not need.
+
+Writes ``OUT/launch_<card>[_label].json``. Environment variables that change what the driver does are the caller's to set
 (e.g. ``CUDA_MODULE_LOADING=EAGER``); the file records ``CUDA_MODULE_LOADING`` and ``CUBLAS_WORKSPACE_CONFIG``.
 Usage: ``python benchmarks/probe_launch.py --out OUT [--shape cams2_text48] [--methods ...] [--engines ...]``.
 """
@@ -76,6 +86,50 @@ class TimedReplay:
         self.spans.append((started, time.perf_counter()))
 
 
+def queued_replay_ms(replay: Any, device: torch.device, iters: int) -> float:
+    """Median CUDA-event milliseconds of a ``replay()`` launched while the one before it still runs (its host
+    launch overlaps that replay's device work)."""
+    samples = []
+    for _ in range(iters):
+        torch.cuda.synchronize(device)
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        replay()  # keeps the device busy while the timed replay is launched
+        start.record()
+        replay()
+        end.record()
+        end.synchronize()
+        samples.append(start.elapsed_time(end))
+    return round(statistics.median(samples), 3)
+
+
+def pre_launch_parts(graphs: Any, captured: Any, kwargs: dict[str, Any], device: torch.device,
+                     iters: int) -> dict[str, float]:
+    """Median host milliseconds of each part of ``WholeCallGraph.__call__`` before its replay (``kwargs``: the
+    call's keyword arguments; the graph's own private steps, called as it calls them)."""
+    from geoscaffold_kernels.integrations.lerobot.graphs import _arithmetic_key, _flatten
+
+    def key() -> None:
+        tensors: list[Any] = []
+        _flatten((), tensors), _flatten(sorted(kwargs.items()), tensors), _arithmetic_key()
+
+    tensors: list[Any] = []
+    _flatten(sorted(kwargs.items()), tensors)
+    parts = {"eager_reason": lambda: graphs._eager_reason((), kwargs),
+             "pruning_key": lambda: graphs._pruning_key((), kwargs), "key": key,
+             "copies": lambda: torch._foreach_copy_(captured.inputs, tensors)}
+    times: dict[str, float] = {}
+    for name, part in parts.items():
+        samples = []
+        for _ in range(iters):
+            torch.cuda.synchronize(device)
+            t0 = time.perf_counter()
+            part()
+            samples.append((time.perf_counter() - t0) * 1000.0)
+        times[name] = round(statistics.median(samples), 4)
+    torch.cuda.synchronize(device)
+    return times
+
+
 def call_phases(call: Any, timed: TimedReplay, device: torch.device, iters: int) -> dict[str, float]:
     """Median host milliseconds of ``call()`` on an idle GPU before its replay's launch, inside it, and after it
     returned (``timed`` must be the graph the call replays, once a call)."""
@@ -112,6 +166,7 @@ def probe_method(policy: Any, inputs: dict[str, Any], method: str, engine: str, 
         segments = segments_of(captured.graph)
         call_ms = measure(call, device=device, warmup=2, iters=iters)
         replay_ms = measure(captured.graph.replay, device=device, warmup=2, iters=iters)
+        queued_ms = queued_replay_ms(captured.graph.replay, device, iters)
         launch_ms = launch_times(segments, device, iters)
         call_again_ms = measure(call, device=device, warmup=1, iters=iters)  # drift check
         timed = TimedReplay(captured.graph)
@@ -120,14 +175,15 @@ def probe_method(policy: Any, inputs: dict[str, Any], method: str, engine: str, 
             phases = call_phases(call, timed, device, iters)
         finally:
             captured.graph = timed.graph
+        parts = pre_launch_parts(graphs, captured, {**inputs, "num_steps": num_steps}, device, iters)
         threads = sorted(t.name for t in threading.enumerate() if t is not threading.main_thread())
     result = {"engine": engine, "method": method, "segments": len(segments), "capture_s": round(capture_s, 2),
               "launch_ms": launch_ms, "launch_total_ms": round(sum(launch_ms), 3),
-              "replay_ms": round(replay_ms, 3), "call_ms": round(call_ms, 3), "call_again_ms": round(call_again_ms, 3),
-              **phases, "threads": threads}
-    print(f"-- {engine} {method}: launch {launch_ms} ms, replay {result['replay_ms']} ms, call {result['call_ms']} / "
+              "replay_ms": round(replay_ms, 3), "queued_replay_ms": queued_ms, "call_ms": round(call_ms, 3), "call_again_ms": round(call_again_ms, 3),
+              **phases, "pre_launch_parts_ms": parts, "threads": threads}
+    print(f"-- {engine} {method}: launch {launch_ms} ms, replay {result['replay_ms']} / queued {queued_ms} ms, call {result['call_ms']} / "
           f"{result['call_again_ms']} ms, host before / in / after the launch {phases['before_launch_ms']} / "
-          f"{phases['launch_in_call_ms']} / {phases['after_launch_ms']} ms, {len(threads)} other threads {threads[:6]}", flush=True)
+          f"{phases['launch_in_call_ms']} / {phases['after_launch_ms']} ms (before: {parts}), {len(threads)} other threads {threads[:6]}", flush=True)
     return result
 
 
@@ -140,12 +196,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default=DEFAULT_METHODS)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--blas", default="default",
+                        help="comma list of preferred BLAS libraries to capture under: default, cublas, cublaslt")
     parser.add_argument("--label", default="", help="a name for this run in the file (e.g. the environment tried)")
     args = parser.parse_args(argv)
     engines = args.engines.split(",")
     unknown = [e for e in engines if e not in GRAPH_ENGINES]
     if unknown:
         parser.error(f"unknown engines {unknown}; choose from {', '.join(GRAPH_ENGINES)}")
+    libraries = args.blas.split(",")
+    unknown = [b for b in libraries if b not in ("default", "cublas", "cublaslt")]
+    if unknown:
+        parser.error(f"unknown --blas {unknown}; choose from default, cublas, cublaslt")
     if not torch.cuda.is_available():
         parser.error("probe_launch.py times CUDA-graph launches: it needs a GPU")
     device = torch.device("cuda")
@@ -156,16 +218,30 @@ def main(argv: list[str] | None = None) -> int:
 
     header = provenance(device, command=["python", "benchmarks/probe_launch.py",
                                          *(argv if argv is not None else sys.argv[1:])])
-    results = [probe_method(policy, inputs, method, engine, args.steps, args.iters, device)
-               for engine in engines for method in args.methods.split(",")]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"launch_{_slug(header['card'])}{'_' + args.label if args.label else ''}.json"
-    path.write_text(json.dumps({
-        "title": "whole-call graph launches: host time inside replay() per segment, replay and call time", **header,
-        "label": args.label, "shape": args.shape, "steps": args.steps, "iters": args.iters,
-        "environment": {name: os.environ.get(name) for name in ("CUDA_MODULE_LOADING", "CUBLAS_WORKSPACE_CONFIG")},
-        "results": results}, indent=1))
+    results: list[dict[str, Any]] = []
+
+    def save() -> None:  # after every row: a step cut short keeps what it measured
+        path.write_text(json.dumps({
+            "title": "whole-call graph launches: host time inside replay() per segment, replay and call time",
+            **header, "label": args.label, "blas": libraries, "shape": args.shape, "steps": args.steps,
+            "iters": args.iters,
+            "environment": {name: os.environ.get(name) for name in ("CUDA_MODULE_LOADING", "CUBLAS_WORKSPACE_CONFIG")},
+            "results": results}, indent=1))
+
+    torch_default = torch.backends.cuda.preferred_blas_library()
+    for library in libraries:
+        torch.backends.cuda.preferred_blas_library(torch_default if library == "default" else library)
+        blas = str(torch.backends.cuda.preferred_blas_library())
+        for engine in engines:
+            for method in args.methods.split(","):
+                print(f"== blas {library} ({blas})", flush=True)
+                results.append({"blas": library, **probe_method(policy, inputs, method, engine, args.steps,
+                                                                 args.iters, device)})
+                save()
+    torch.backends.cuda.preferred_blas_library(torch_default)
     print(f"wrote {path}")
     return 0
 

@@ -195,6 +195,9 @@ def test_cuda_graph_fields_capture_the_whole_call(checkpoints, tmp_path):
     assert policy.pruning.last_lengths == plain.pruning.last_lengths
     with_blocks = load(wrapped, cuda_graph=True, cuda_graph_compile_blocks=True)
     assert with_blocks.graphs.blocks is not None and with_blocks.graphs.blocks.belongs_to(with_blocks.model)
+    assert not with_blocks.graphs.blocks.layers
+    with_layers = load(wrapped, cuda_graph=True, cuda_graph_compile_blocks=True, cuda_graph_compile_layers=True)
+    assert with_layers.graphs.blocks.layers and with_layers.graphs.blocks.belongs_to(with_layers.model)
     assert not policy.graphs.encode_images_together and not with_blocks.graphs.encode_images_together
     together = load(wrapped, cuda_graph=True, cuda_graph_images_together=True)
     assert together.graphs.encode_images_together and together.graphs.blocks is None
@@ -231,6 +234,10 @@ def test_config_errors_name_the_field():
             config_cls(cuda_graph="yes")
         with pytest.raises(ValueError, match="cuda_graph_compile_blocks needs cuda_graph"):
             config_cls(cuda_graph_compile_blocks=True)
+        with pytest.raises(ValueError, match="cuda_graph_compile_layers needs cuda_graph_compile_blocks"):
+            config_cls(cuda_graph=True, cuda_graph_compile_layers=True)
+        with pytest.raises(TypeError, match="cuda_graph_compile_layers"):
+            config_cls(cuda_graph=True, cuda_graph_compile_blocks=True, cuda_graph_compile_layers=1)
         with pytest.raises(ValueError, match="cuda_graph_images_together needs cuda_graph"):
             config_cls(cuda_graph_images_together=True)
         with pytest.raises(TypeError, match="cuda_graph_images_together"):

@@ -25,7 +25,8 @@ PRUNING = (
     "pruning_rho",
     "pruning_drop_padding",
 )
-GRAPH = ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together", "cuda_graph_merge_projections")
+GRAPH = ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together", "cuda_graph_merge_projections",
+         "cuda_graph_compile_layers")
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +63,7 @@ def test_every_field_kept_and_nothing_copied(stock, tmp_path):
         k: v for k, v in source.items() if k != "type"
     }
     assert [wrapped[k] for k in PRUNING] == [0.875, None, 2, "fastv", [2, 4], 0.2, True]
-    assert [wrapped[k] for k in GRAPH] == [False, False, False, False]
+    assert [wrapped[k] for k in GRAPH] == [False, False, False, False, False]
     entries = sorted(os.listdir(dst))
     assert entries == sorted(os.listdir(stock))
     for name in entries:
@@ -105,19 +106,19 @@ def test_rewrap_keeps_unnamed_fields_and_hardlinks(stock, tmp_path):
 def test_the_whole_call_graph_fields_reach_a_served_checkpoint(stock, tmp_path, capsys):
     first, second = tmp_path / "a", tmp_path / "b"
     assert main(["wrap-checkpoint", str(stock), str(first), "--ratio", "0.8", "--cuda-graph", "--compile-blocks",
-                 "--images-together", "--merge-projections"]) == 0
-    assert ("whole-call CUDA graph with compiled blocks, images encoded together, projections merged"
+                 "--compile-layers", "--images-together", "--merge-projections"]) == 0
+    assert ("whole-call CUDA graph with compiled blocks and layers, images encoded together, projections merged"
             in capsys.readouterr().out)
-    assert [_config(first)[k] for k in GRAPH] == [True, True, True, True]
+    assert [_config(first)[k] for k in GRAPH] == [True, True, True, True, True]
     from lerobot.configs.policies import PreTrainedConfig
 
     config = PreTrainedConfig.from_pretrained(str(first), local_files_only=True)
-    assert [getattr(config, k) for k in GRAPH] == [True, True, True, True]
+    assert [getattr(config, k) for k in GRAPH] == [True, True, True, True, True]
     assert main(["wrap-checkpoint", str(first), str(second), "--ratio", "0.9"]) == 0  # a rewrap keeps them
-    assert [_config(second)[k] for k in GRAPH] == [True, True, True, True]
+    assert [_config(second)[k] for k in GRAPH] == [True, True, True, True, True]
     assert main(["wrap-checkpoint", str(first), str(second), "--no-cuda-graph", "--no-compile-blocks",
-                 "--no-images-together", "--no-merge-projections", "--force"]) == 0
-    assert [_config(second)[k] for k in GRAPH] == [False, False, False, False]
+                 "--no-compile-layers", "--no-images-together", "--no-merge-projections", "--force"]) == 0
+    assert [_config(second)[k] for k in GRAPH] == [False, False, False, False, False]
     assert main(["wrap-checkpoint", str(first), str(second), "--cuda-graph", "--merge-all-projections",
                  "--force"]) == 0
     assert _config(second)["cuda_graph_merge_projections"] == "all" and "merged (all)" in capsys.readouterr().out
@@ -128,6 +129,8 @@ def test_the_whole_call_graph_fields_reach_a_served_checkpoint(stock, tmp_path, 
     assert "cuda_graph_images_together needs cuda_graph" in capsys.readouterr().err
     assert main(["wrap-checkpoint", str(stock), str(tmp_path / "x"), "--compile-blocks"]) == 2
     assert "cuda_graph_compile_blocks needs cuda_graph" in capsys.readouterr().err
+    assert main(["wrap-checkpoint", str(stock), str(tmp_path / "w"), "--cuda-graph", "--compile-layers"]) == 2
+    assert "cuda_graph_compile_layers needs cuda_graph_compile_blocks" in capsys.readouterr().err
     compiled = tmp_path / "compiled"
     compiled.mkdir()
     (compiled / "config.json").write_text(json.dumps({**_config(stock), "compile_model": True}))

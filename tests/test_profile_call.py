@@ -203,6 +203,55 @@ def test_probe_launch_refuses_a_machine_without_a_gpu(tmp_path, monkeypatch):
         probe_launch.main(["--out", str(tmp_path)])
     with pytest.raises(SystemExit):
         probe_launch.main(["--out", str(tmp_path), "--engines", "graph+nonsense"])
+    with pytest.raises(SystemExit):
+        probe_launch.main(["--out", str(tmp_path), "--blas", "default,mkl"])
+
+
+def test_probe_launch_times_a_replay_queued_behind_another(monkeypatch):
+    import probe_launch
+
+    class Event:  # a CUDA event on a fake clock that the replays advance
+        clock = 0.0
+
+        def __init__(self, enable_timing: bool = False) -> None:
+            self.at = None
+
+        def record(self) -> None:
+            self.at = Event.clock
+
+        def synchronize(self) -> None:
+            pass
+
+        def elapsed_time(self, end: Event) -> float:
+            return end.at - self.at
+
+    replays = []
+
+    def replay() -> None:  # the first of each pair takes 5 ms, the timed one 3 ms
+        replays.append(1)
+        Event.clock += 5.0 if len(replays) % 2 else 3.0
+
+    monkeypatch.setattr(torch.cuda, "Event", Event)
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
+    assert probe_launch.queued_replay_ms(replay, torch.device("cpu"), iters=4) == 3.0
+    assert len(replays) == 8
+
+
+def test_probe_launch_times_each_part_before_the_launch(monkeypatch):
+    import types
+
+    import probe_launch
+
+    seen = []
+    graphs = types.SimpleNamespace(_eager_reason=lambda args, kwargs: seen.append(("eager", sorted(kwargs))),
+                                   _pruning_key=lambda args, kwargs: seen.append(("pruning", sorted(kwargs))))
+    kwargs = {"images": [torch.ones(2, 3)], "masks": torch.ones(4, dtype=torch.bool), "num_steps": 3}
+    captured = types.SimpleNamespace(inputs=[torch.zeros(2, 3), torch.zeros(4, dtype=torch.bool)])
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
+    parts = probe_launch.pre_launch_parts(graphs, captured, kwargs, torch.device("cpu"), iters=2)
+    assert set(parts) == {"eager_reason", "pruning_key", "key", "copies"} and all(t >= 0 for t in parts.values())
+    assert seen == [("eager", ["images", "masks", "num_steps"])] * 2 + [("pruning", ["images", "masks", "num_steps"])] * 2
+    assert bool(captured.inputs[0].eq(1).all()) and bool(captured.inputs[1].all())  # copied in the key's order
 
 
 def test_probe_launch_splits_a_call_at_its_replay(monkeypatch):

@@ -205,8 +205,9 @@ def test_a_pinned_plans_replay_runs_no_op_before_the_graph(monkeypatch):
         with Ops():
             model.sample_actions(**inputs, num_steps=NUM_STEPS)
         assert graphs.stats.last == "replay"
-    # the static inputs' copies, then (after the replay) the output's clone and the flag's one read
-    assert counts == {"aten.copy_.default": len(captured.inputs), "aten.clone.default": 1,
+    # the static inputs' copies (one dispatch for all), then (after the replay) the output's clone and the
+    # flag's one read
+    assert counts == {"aten._foreach_copy_.default": 1, "aten.clone.default": 1,
                       "aten._local_scalar_dense.default": 1}, counts
 
 

@@ -28,6 +28,7 @@ from geoscaffold_kernels.integrations.lerobot.blocks import (
     find_blocks,
 )
 from geoscaffold_kernels.integrations.lerobot.graphs import _HostConstants
+from geoscaffold_kernels.integrations.lerobot.time_conditioning import TimeConditioningTable
 
 
 class CountingBackend:
@@ -62,7 +63,9 @@ class ModeReplay(WholeCallGraph):
     def _record(self, args, kwargs, device, time_table, check=None):
         self.active_while_recording = [block._compiled_call_impl is not None for block in self.blocks.blocks]
         constants = _HostConstants()
-        with constants, _recording(time_table):
+        if time_table is not None:
+            time_table.record_eagerly(lambda: self._eager(*args, **kwargs))
+        with constants, _serving(time_table):
             warm = self._eager(*args, **kwargs)
         with constants.serve(), _serving(time_table):
             output = self._eager(*args, **kwargs)
@@ -75,10 +78,6 @@ class ModeReplay(WholeCallGraph):
                 output.copy_(self._eager(*args, **kwargs))
 
         return _Kept(replay), output, warm, constants
-
-
-def _recording(time_table):
-    return time_table.recording() if time_table is not None else contextlib.nullcontext()
 
 
 def _serving(time_table):
@@ -214,6 +213,54 @@ def test_inductor_blocks_equal_eager_on_cpu():
     # modulation is served outside the compiled code (precompute_time_conditioning=True, time_conditioning.py)
     added = {reason for reason, n in counters["graph_break"].items() if n > breaks.get(reason, 0)}
     assert all("torch.compiler.disable" in reason and "_routed_class" in reason for reason in added), added
+
+
+class GraphsBackend(CountingBackend):
+    """A counting backend that also keeps each compiled graph's call targets (names)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.graphs: list[list[str]] = []
+
+    def __call__(self, graph_module, example_inputs):
+        self.graphs.append([getattr(node.target, "__name__", str(node.target))
+                            for node in graph_module.graph.nodes if node.op in ("call_function", "call_method")])
+        return super().__call__(graph_module, example_inputs)
+
+
+@pytest.mark.parametrize("layers", [False, True])
+def test_compiled_norms_read_their_modulation_by_step_in_one_graph(layers):
+    """precompute_time_conditioning under compiled blocks (or layers): each adaptive norm's served modulation is a
+    row read inside the norm's own graph (reduction and modulation together, which inductor fuses), not a split
+    around a served call; the step index moves the rows, so a new observation replays equal to eager and nothing
+    recompiles. Recorded in one eager call before the compiled blocks (time_conditioning.py says why)."""
+    policy = tiny_policy("pi05")
+    model = policy.model
+    backend = GraphsBackend()
+    blocks = CompiledBlocks(policy, backend=backend, layers=layers)
+    a, b = _inputs(policy, 51), _inputs(policy, 52)
+    with ModeReplay(policy, compile_blocks=blocks, prefix_in_place=not layers) as graphs:
+        torch.testing.assert_close(model.sample_actions(**a, num_steps=NUM_STEPS), graphs._eager(**a, num_steps=NUM_STEPS))
+        compiled = backend.compiled
+        torch.testing.assert_close(model.sample_actions(**b, num_steps=NUM_STEPS), graphs._eager(**b, num_steps=NUM_STEPS))
+        assert graphs.stats.last == "replay" and backend.compiled == compiled
+        assert not graphs.failures, graphs.failures
+        # a table of its own recorded around the compiled blocks (as bench_e2e's stage graphs do), then a pruned
+        # capture: no recording ever compiles a split norm that a later capture would reuse
+        table = TimeConditioningTable(model)
+        with blocks.active():
+            table.record_eagerly(lambda: graphs._eager(**a, num_steps=NUM_STEPS))
+            with table.serving():
+                graphs._eager(**a, num_steps=NUM_STEPS)
+        with enable_pruning(policy, ratio=0.8):
+            torch.testing.assert_close(model.sample_actions(**a, num_steps=NUM_STEPS),
+                                       graphs._eager(**a, num_steps=NUM_STEPS))
+            assert graphs.stats.last == "capture"
+        assert not graphs.failures, graphs.failures
+    served = [targets for targets in backend.graphs if "index_select" in targets]
+    assert served and all("rsqrt" in targets for targets in served)  # read inside a norm's graph
+    # no graph is the norm's second half alone (a modulation that arrived as an input after a split)
+    assert not [targets for targets in backend.graphs if "chunk" in targets and "rsqrt" not in targets]
 
 
 def test_compile_blocks_arguments_are_checked():

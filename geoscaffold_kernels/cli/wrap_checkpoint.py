@@ -56,6 +56,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="with --cuda-graph: record inductor-compiled SigLIP layers, MLPs and norms in the graph",
     )
     p.add_argument(
+        "--compile-layers",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --compile-blocks: compile every Gemma decoder layer whole but for its attention",
+    )
+    p.add_argument(
         "--images-together",
         action=argparse.BooleanOptionalAction,
         default=None,
@@ -104,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
             cuda_graph_compile_blocks=args.compile_blocks,
             cuda_graph_images_together=args.images_together,
             cuda_graph_merge_projections="all" if args.merge_all_projections else args.merge_projections,
+            cuda_graph_compile_layers=args.compile_layers,
             **{k: v for k, v in fields.items() if v is not None},
         )
     except (FileNotFoundError, FileExistsError, ValueError, TypeError, OSError) as error:
@@ -118,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {dst}: type {config['type']}, {budget}, method {config['pruning_method']}, "
         f"layer {config['pruning_layer']}{', whole-call CUDA graph' if config['cuda_graph'] else ''}"
         f"{' with compiled blocks' if config['cuda_graph_compile_blocks'] else ''}"
+        f"{' and layers' if config.get('cuda_graph_compile_layers') else ''}"
         f"{', images encoded together' if config.get('cuda_graph_images_together') else ''}"
         f"{', projections merged' if config.get('cuda_graph_merge_projections') else ''}"
         f"{' (all)' if config.get('cuda_graph_merge_projections') == 'all' else ''} "

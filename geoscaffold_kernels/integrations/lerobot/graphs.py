@@ -153,20 +153,23 @@ def record_graph(fn: Callable[[], Any], device: torch.device | str, *, pool: Any
     """Warm ``fn()`` up once on a side stream, then capture it in one CUDA graph.
 
     The warm-up creates every lazily made table and workspace outside the graph and records the call's
-    host-to-device constants, which the capture then reuses (:class:`_HostConstants`); with ``time_table`` it
-    also records the step-constant time conditioning, which the capture then reads instead of computing it
-    (:mod:`.time_conditioning`). With ``split_stages_of`` (a pi0.5 / pi0 model whose ``sample_actions`` ``fn``
+    host-to-device constants, which the capture then reuses (:class:`_HostConstants`); with ``time_table`` a call
+    before it records the step-constant time conditioning (compiled code off), which the warm-up and the capture
+    then read instead of computing it (:mod:`.time_conditioning`). With ``split_stages_of`` (a pi0.5 / pi0 model whose ``sample_actions`` ``fn``
     runs) the capture is split where the call's stages meet into a :class:`~.segments.SegmentedGraph` of three
     graphs in one pool. Returns ``(graph, output of the captured call (static), output of the warm-up, the
     constants to keep alive)``.
     """
     constants = _HostConstants()
-    recording, serving = ((time_table.recording(), time_table.serving()) if time_table is not None
-                          else (contextlib.nullcontext(), contextlib.nullcontext()))
+    serving = time_table.serving() if time_table is not None else contextlib.nullcontext()
     stream = torch.cuda.Stream(device=device)
     stream.wait_stream(torch.cuda.current_stream(device))
     with torch.cuda.stream(stream):
-        with constants, recording:
+        if time_table is not None:
+            # recorded in a call of its own with compiled code off; the warm-up below serves it, so dynamo traces
+            # the served norms there, never inside the capture (time_conditioning.py)
+            time_table.record_eagerly(fn)
+        with constants, time_table.serving() if time_table is not None else contextlib.nullcontext():
             warm = fn()
         if split_stages_of is None:
             graph: torch.cuda.CUDAGraph | SegmentedGraph = torch.cuda.CUDAGraph()
@@ -467,8 +470,9 @@ class WholeCallGraph:
         if captured is None:
             return self._capture(key, args, kwargs, tensors)
         self._graphs.move_to_end(key)
-        for static, value in zip(captured.inputs, tensors):
-            static.copy_(value)
+        # one dispatch for every input: at B = 1 the GPU idles until the launch, and a copy_ per tensor cost the
+        # GPU hosts ~10 us of Python and dispatch each
+        torch._foreach_copy_(captured.inputs, tensors)
         captured.graph.replay()
         output = captured.output.clone()  # the static output is overwritten by the next replay
         # The host-side checks run while the GPU runs the replay, not before it: at B = 1 the GPU idles until the

@@ -4,7 +4,8 @@ Each type is lerobot's own pi0.5 / pi0 (config, policy, processors) plus pruning
 (``pruning_ratio``, ``pruning_keep``, ``pruning_layer``, ``pruning_method``, ``pruning_regions``,
 ``pruning_rho``, ``pruning_drop_padding``); the policy enables
 ``geoscaffold_kernels.integrations.lerobot.enable_pruning`` at construction. ``cuda_graph`` (and
-``cuda_graph_compile_blocks``, ``cuda_graph_images_together``, ``cuda_graph_merge_projections``) replay the whole action call from CUDA graphs
+``cuda_graph_compile_blocks``, ``cuda_graph_compile_layers``, ``cuda_graph_images_together``,
+``cuda_graph_merge_projections``) replay the whole action call from CUDA graphs
 (``capture_sample_actions``), the fast path without ``torch.compile``.
 
 lerobot finds this package by itself: ``register_third_party_plugins()`` (lerobot-eval, lerobot-train,

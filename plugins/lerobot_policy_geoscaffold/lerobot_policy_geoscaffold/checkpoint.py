@@ -63,6 +63,7 @@ def wrap_checkpoint(
     cuda_graph_compile_blocks: bool | None = None,
     cuda_graph_images_together: bool | None = None,
     cuda_graph_merge_projections: bool | str | None = None,
+    cuda_graph_compile_layers: bool | None = None,
     **pruning: Any,
 ) -> Path:
     """Write DST: SRC's checkpoint as the plugin type, with the given pruning fields.
@@ -73,7 +74,8 @@ def wrap_checkpoint(
         dst: the folder to write; it must not exist, or be empty, or (with ``overwrite``) be a wrapped one.
         link: "symlink" (absolute links to SRC's files; DST may move, SRC may not) or "hardlink"
             (same filesystem; survives SRC being moved or deleted).
-        cuda_graph, cuda_graph_compile_blocks, cuda_graph_images_together, cuda_graph_merge_projections: the
+        cuda_graph, cuda_graph_compile_blocks, cuda_graph_images_together, cuda_graph_merge_projections,
+        cuda_graph_compile_layers: the
             whole-call graph fields of :class:`GraphFields` (the robot
             client of lerobot's policy server sends only a checkpoint path, so this is how a served policy gets
             them); None keeps SRC's value when SRC is wrapped, else the default (off).
@@ -109,7 +111,8 @@ def wrap_checkpoint(
     values.validate_pruning_fields()
     named = {"cuda_graph": cuda_graph, "cuda_graph_compile_blocks": cuda_graph_compile_blocks,
              "cuda_graph_images_together": cuda_graph_images_together,
-             "cuda_graph_merge_projections": cuda_graph_merge_projections}
+             "cuda_graph_merge_projections": cuda_graph_merge_projections,
+             "cuda_graph_compile_layers": cuda_graph_compile_layers}
     graph = GraphFields(**{name: named[name] if named[name] is not None else source.get(name, getattr(GraphFields, name))
                            for name in GRAPH_FIELD_NAMES})
     graph.compile_model = bool(source.get("compile_model", False))  # the one PI05Config field it checks

@@ -19,7 +19,10 @@ class GraphFields:
     ``cuda_graph_merge_projections`` records the action expert's q / k / v and gate / up projections as one GEMM
     each (``merge_projections``; equal to rounding, 540 fewer kernels in a 10-step call: 1.7 ms off a B = 1 call on
     an H100, README); ``"all"`` also the prefill language model's and SigLIP's (``merge_projections="all"``:
-    0.3 ms more off the pruned B = 1 calls' encode and prefill on an H100, README). It is an alternative to lerobot's ``compile_model``, not an addition: the graph would shadow
+    0.3 ms more off the pruned B = 1 calls' encode and prefill on an H100, README). ``cuda_graph_compile_layers``
+    (with ``cuda_graph_compile_blocks``) compiles every Gemma decoder layer whole but for its attention
+    (``compile_layers``): with the time conditioning served by step, the fastest call we measured (README,
+    session 54). It is an alternative to lerobot's ``compile_model``, not an addition: the graph would shadow
     the compiled call, so giving both is an error.
     """
 
@@ -27,10 +30,12 @@ class GraphFields:
     cuda_graph_compile_blocks: bool = False
     cuda_graph_images_together: bool = False
     cuda_graph_merge_projections: bool | str = False  # True / "expert", "all"
+    cuda_graph_compile_layers: bool = False
 
     def validate_graph_fields(self) -> None:
         """Raise TypeError / ValueError naming the field."""
-        for name in ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together"):
+        for name in ("cuda_graph", "cuda_graph_compile_blocks", "cuda_graph_images_together",
+                     "cuda_graph_compile_layers"):
             if not isinstance(getattr(self, name), bool):
                 raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
         merge = self.cuda_graph_merge_projections
@@ -40,6 +45,8 @@ class GraphFields:
             raise ValueError(f"cuda_graph_merge_projections must be a bool, 'expert' or 'all', got {merge!r}")
         if self.cuda_graph_compile_blocks and not self.cuda_graph:
             raise ValueError("cuda_graph_compile_blocks needs cuda_graph=true")
+        if self.cuda_graph_compile_layers and not self.cuda_graph_compile_blocks:
+            raise ValueError("cuda_graph_compile_layers needs cuda_graph_compile_blocks=true")
         for name in ("cuda_graph_images_together", "cuda_graph_merge_projections"):
             if getattr(self, name) and not self.cuda_graph:
                 raise ValueError(f"{name} needs cuda_graph=true")

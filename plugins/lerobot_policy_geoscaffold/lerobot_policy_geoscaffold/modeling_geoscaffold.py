@@ -44,7 +44,8 @@ def _graph_from_config(policy: Any) -> WholeCallGraph | None:
         return None
     graphs = capture_sample_actions(policy, compile_blocks=config.cuda_graph_compile_blocks,
                                     encode_images_together=config.cuda_graph_images_together,
-                                    merge_projections=config.cuda_graph_merge_projections)
+                                    merge_projections=config.cuda_graph_merge_projections,
+                                    compile_layers=config.cuda_graph_compile_layers)
     logging.getLogger(__name__).info("%s: %s", config.type, graphs)
     return graphs
 
