@@ -303,8 +303,8 @@ def test_whole_call_graph_with_compiled_blocks(pruning, mode):
         assert len(graphs.stats.captures) == 1 and graphs.stats.replays == 2
         assert graphs.blocks.mode == ("default" if mode is True else mode)
         assert counters["stats"]["unique_graphs"] >= 3, dict(counters["stats"])  # compiled, not skipped
-        # no break but the one split the time conditioning asks for (the adaptive norms' modulation is served
-        # outside the compiled code: precompute_time_conditioning=True, time_conditioning.py)
+        # no break but the time MLP's served call (precompute_time_conditioning=True: the adaptive norms read their
+        # modulation by step inside their graphs, time_conditioning.py)
         breaks = set(counters["graph_break"])
         assert all("torch.compiler.disable" in reason and "_routed_class" in reason for reason in breaks), breaks
     assert all(block._compiled_call_impl is None for block in graphs.blocks.blocks)
