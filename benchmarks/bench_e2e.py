@@ -272,7 +272,8 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
     """One row's timings and its actions. A compile row also gets ``compile_checks``: what dynamo did in its
     first call (frames, graphs, graph breaks, seconds per phase) and on ``new_inputs``, a new observation of the
     same shapes (``graphs`` there must be 0: no recompilation). ``before_timing`` runs between a compile row's
-    first call and its timing (a worker waits there for the rows compiling beside it: ``e2e_workers.py``)."""
+    first call and its timing (a worker waits there for the rows compiling beside it: ``e2e_workers.py``). A
+    graph row's ``compile_checks`` has ``capture``: the same counters and phases over its capturing call."""
     from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
     from geoscaffold_kernels.lerobot_tools.timing import time_stages
 
@@ -296,10 +297,14 @@ def _run_row(policy: Any, inputs: dict[str, Any], engine: str, method: str, num_
             elif engine in GRAPH_ENGINES:
                 graphs = capture_sample_actions(policy, **graph_options(engine))
                 try:
+                    before = _dynamo_snapshot()
                     t0 = time.perf_counter()
                     actions = model.sample_actions(**inputs, num_steps=num_steps)
                     torch.cuda.synchronize(device)
                     row["capture_s"] = round(time.perf_counter() - t0, 2)
+                    # where a capture's seconds went: the compiled blocks' dynamo / inductor phases (a process's
+                    # first capture also pays inductor's start-up; later shapes reuse its in-memory caches)
+                    row["compile_checks"] = {"capture": _since(before)}
                     if graphs.failures:
                         raise RuntimeError(f"capture failed: {graphs.failures}")
                     replayed = model.sample_actions(**inputs, num_steps=num_steps)

@@ -159,8 +159,11 @@ e2e_targets() {  # the target summary and every missed target of the e2e rows so
 # --resume goes on from the rows so far. OUT is empty on every device call, so they come from .gpu_state/ (git-ignored:
 # the device tool keeps ignored files between calls on one warm machine, so back-to-back calls continue each
 # other) or else from the repo's committed file.
-seed_e2e() {
-  local file; for file in .gpu_state/e2e_*.json benchmarks/results/e2e_*.json; do
+seed_e2e() {  # this card's e2e file only (what bench_e2e.py --resume reads): the device tool brings back few files
+  local slug file
+  slug=$(python -c "import sys, torch; sys.path.insert(0, 'benchmarks'); from bench_policy import _slug
+print(_slug(torch.cuda.get_device_name()))" 2>/dev/null) || return 0
+  for file in ".gpu_state/e2e_$slug.json" "benchmarks/results/e2e_$slug.json"; do
     [[ -f "$file" && ! -f "$out/$(basename "$file")" ]] && cp "$file" "$out/"; done; return 0
 }
 keep_e2e() { mkdir -p .gpu_state && cp "$out"/e2e_*.json .gpu_state/ 2>/dev/null; e2e_targets; }

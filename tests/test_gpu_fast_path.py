@@ -149,10 +149,10 @@ def test_whole_call_graph_merges_projections(pruning):
         handle.disable()
 
 
-def test_a_pinned_plans_graph_checks_the_batch_and_still_refuses_a_misfit():
-    """With a pinned drop_padding plan the graph computes the fit flag itself (nothing launched before the
-    replay) and the host reads it once the replay is queued; a batch whose masked camera is live still runs
-    eagerly and raises, and the next fitting batch replays and equals the eager call."""
+def test_a_pinned_plans_graph_checks_the_batch_and_still_refuses_a_misfit(monkeypatch):
+    """With a pinned drop_padding plan the fit flag is computed beside the replay (nothing launched before
+    it; ``plan_check.PlanCheck``) and the call returns without waiting for the replay; a batch whose masked
+    camera is live still runs eagerly and raises, and the next fitting batch replays and equals the eager call."""
     from geoscaffold_kernels.integrations.lerobot import capture_sample_actions
 
     policy = _policy()
@@ -163,14 +163,25 @@ def test_a_pinned_plans_graph_checks_the_batch_and_still_refuses_a_misfit():
     with capture_sample_actions(policy) as graphs:
         model.sample_actions(**first, num_steps=3)
         (captured,) = graphs._graphs.values()
-        assert graphs.stats.last == "capture" and captured.fits is not None  # the graph's own flag
+        check = captured.plan_check  # beside the replay, on a side stream, into a pinned host flag
+        assert graphs.stats.last == "capture" and check is not None and check.flag.is_pinned()
         got = model.sample_actions(**second, num_steps=3)
-        assert graphs.stats.last == "replay" and bool(captured.fits)
+        assert graphs.stats.last == "replay" and bool(check.flag)
         torch.testing.assert_close(got, graphs._eager(**second, num_steps=3), atol=1e-5, rtol=0)
+        # a replay made long (a ~0.5 s sleep queued right behind it): the call returns while it still runs,
+        # having waited for the check alone (reading a flag the replay wrote would wait for the sleep)
+        replay = captured.graph.replay
+        monkeypatch.setattr(captured.graph, "replay", lambda: (replay(), torch.cuda._sleep(10**9)))
+        stream = torch.cuda.current_stream()
+        long = model.sample_actions(**second, num_steps=3)
+        assert graphs.stats.last == "replay" and not stream.query() and bool(check.flag)
+        torch.cuda.synchronize()
+        assert torch.equal(long, got)
+        monkeypatch.undo()
         with pytest.raises(ValueError, match="does not fit"):
             model.sample_actions(**live, num_steps=3)
-        assert graphs.stats.last.startswith("eager: the batch does not fit") and graphs.stats.replays == 1
-        assert not bool(captured.fits)  # the discarded replay's flag saw the live slot
+        assert graphs.stats.last.startswith("eager: the batch does not fit") and graphs.stats.replays == 2
+        assert not bool(check.flag)  # the discarded replay's check saw the live slot
         again = model.sample_actions(**second, num_steps=3)
         assert graphs.stats.last == "replay" and torch.equal(again, got)
     handle.disable()

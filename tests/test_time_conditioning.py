@@ -160,10 +160,10 @@ def test_the_whole_call_graph_serves_it_and_captures_again_after_new_weights():
 class _TableBreaksCapture(CpuReplay):
     """A capture that fails whenever it is given a time table (as a GPU capture the table broke would)."""
 
-    def _record(self, args, kwargs, device, time_table, check=None):
+    def _record(self, args, kwargs, device, time_table):
         if time_table is not None:
             raise RuntimeError("stand-in for a capture the table broke")
-        return super()._record(args, kwargs, device, time_table, check)
+        return super()._record(args, kwargs, device, time_table)
 
 
 def test_a_capture_the_table_breaks_is_tried_again_without_it():

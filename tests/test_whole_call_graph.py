@@ -39,17 +39,13 @@ class CpuReplay(WholeCallGraph):
     def _capturable(self, tensor):
         return True
 
-    def _record(self, args, kwargs, device, time_table, check=None):
+    def _record(self, args, kwargs, device, time_table):
         with time_table.recording() if time_table is not None else contextlib.nullcontext():
-            if check is not None:
-                check()
             output = self._eager(*args, **kwargs)
         warm = output.clone()
 
         def replay():
             with time_table.serving() if time_table is not None else contextlib.nullcontext():
-                if check is not None:  # what a GPU graph's first kernels do: the flag from the static inputs
-                    check()
                 output.copy_(self._eager(*args, **kwargs))
 
         return _Recorded(replay), output, warm, None
@@ -142,15 +138,16 @@ def test_drop_padding_plans_are_keys_and_a_misfit_runs_eagerly():
 
 
 class CheckingReplay(CpuReplay):
-    """As a GPU graph does: a pinned plan's graph writes its fit flag itself, read after the replay."""
+    """As on a GPU: a pinned plan's replay is checked once launched (``plan_check.PlanCheck``; here on the
+    CPU, right after the stand-in replay; on a GPU on a side stream beside it)."""
 
-    def _checks_in_graph(self, device):
+    def _checks_beside_replay(self, device):
         return True
 
 
 def test_a_pinned_plans_graph_checks_the_batch_itself_and_a_misfit_replay_is_discarded(monkeypatch):
-    """With the check in the graph nothing runs before a pinned plan's replay: the fit flag is the graph's
-    (written from its static inputs), read once the replay is queued; a batch that does not fit has its replay
+    """With the check beside the replay nothing runs before a pinned plan's replay: the fit flag is computed
+    from the graph's static inputs once the replay is launched; a batch that does not fit has its replay
     discarded and runs eagerly, and the next fitting batch replays again."""
     from geoscaffold_kernels.integrations.lerobot import seam
 
@@ -163,52 +160,52 @@ def test_a_pinned_plans_graph_checks_the_batch_itself_and_a_misfit_replay_is_dis
                                                            drop_padding=True):
         model.sample_actions(**inputs, num_steps=NUM_STEPS)  # checked on the host before its capture
         (captured,) = graphs._graphs.values()
-        assert captured.fits is not None and bool(captured.fits)
+        assert captured.plan_check is not None and captured.plan_check.plan == plan
         got = model.sample_actions(**other, num_steps=NUM_STEPS)
-        assert graphs.stats.last == "replay"
+        assert graphs.stats.last == "replay" and bool(captured.plan_check.flag)
         torch.testing.assert_close(got, graphs._eager(**other, num_steps=NUM_STEPS), atol=0, rtol=0)
         # the eager seam would raise on the misfit inside this CPU stand-in's replay; a GPU replay runs no Python
         monkeypatch.setattr(seam, "sync_checks_allowed", lambda x: False)
         before = graphs.stats.replays
         model.sample_actions(**live, num_steps=NUM_STEPS)
-        assert not bool(captured.fits)  # the graph's own flag saw the live slot
+        assert not bool(captured.plan_check.flag)  # the check of the static inputs saw the live slot
         assert graphs.stats.last.startswith("eager: the batch does not fit") and graphs.stats.replays == before
         monkeypatch.undo()
         model.sample_actions(**other, num_steps=NUM_STEPS)
-        assert graphs.stats.last == "replay" and bool(captured.fits)
+        assert graphs.stats.last == "replay" and bool(captured.plan_check.flag)
         with pytest.raises(ValueError, match="does not fit"):
             model.sample_actions(**live, num_steps=NUM_STEPS)  # the eager call the discarded replay falls back to
 
 
 def test_a_pinned_plans_replay_runs_no_op_before_the_graph(monkeypatch):
-    """Nothing is dispatched between a call and its replay for a pinned plan whose graph checks itself (the
-    launches that kept an idle GPU waiting): only the static-input copies."""
-    import collections
-
+    """Nothing is dispatched between a call and its replay for a pinned plan (the launches that kept an idle
+    GPU waiting) but the static-input copies; after the launch: the fit check's few ops, the output's clone and
+    the flag's one read, last (on a GPU it waits for the check's kernels alone)."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     policy = tiny_policy("pi05")
     model = policy.model
     inputs = _inputs(policy, 6)
     plan = DropPlan(tuple(v for v in range(CAMERAS) if v not in MASKED), 16)
-    counts = collections.Counter()
+    ops: list[str] = []
 
     class Ops(TorchDispatchMode):
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            counts[str(func)] += 1
+            ops.append(str(func))
             return func(*args, **(kwargs or {}))
 
     with CheckingReplay(policy) as graphs, enable_pruning(policy, ratio=0.8, drop_plan=plan, drop_padding=True):
         model.sample_actions(**inputs, num_steps=NUM_STEPS)
         (captured,) = graphs._graphs.values()
-        monkeypatch.setattr(captured.graph, "replay", lambda: None)  # the GPU's part
+        monkeypatch.setattr(captured.graph, "replay", lambda: ops.append("replay"))  # the GPU's part
         with Ops():
             model.sample_actions(**inputs, num_steps=NUM_STEPS)
         assert graphs.stats.last == "replay"
-    # the static inputs' copies (one dispatch for all), then (after the replay) the output's clone and the
-    # flag's one read
-    assert counts == {"aten._foreach_copy_.default": 1, "aten.clone.default": 1,
-                      "aten._local_scalar_dense.default": 1}, counts
+    launched = ops.index("replay")
+    assert ops[:launched] == ["aten._foreach_copy_.default"], ops  # one dispatch for every static input
+    after = ops[launched + 1:]
+    assert after[-1] == "aten._local_scalar_dense.default" and after.count("aten._local_scalar_dense.default") == 1
+    assert after.count("aten.clone.default") == 1 and len(after) <= 16, after
 
 
 def test_a_replay_is_launched_before_the_host_checks_its_weights(monkeypatch):

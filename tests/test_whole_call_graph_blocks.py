@@ -60,7 +60,7 @@ class ModeReplay(WholeCallGraph):
     def _capturable(self, tensor):
         return True
 
-    def _record(self, args, kwargs, device, time_table, check=None):
+    def _record(self, args, kwargs, device, time_table):
         self.active_while_recording = [block._compiled_call_impl is not None for block in self.blocks.blocks]
         constants = _HostConstants()
         if time_table is not None:
@@ -73,8 +73,6 @@ class ModeReplay(WholeCallGraph):
         def replay():  # what the capture recorded: compiled blocks, served time table, merged projections
             merged = self.projections.active() if self.projections is not None else contextlib.nullcontext()
             with self.blocks.active(), _serving(time_table), merged:
-                if check is not None:
-                    check()
                 output.copy_(self._eager(*args, **kwargs))
 
         return _Kept(replay), output, warm, constants

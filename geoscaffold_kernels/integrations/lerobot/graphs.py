@@ -20,12 +20,12 @@ usual by ``torch.manual_seed``), never the previous call's.
 
 ``drop_padding`` composes: with a pinned plan the graph is captured for it and each call checks that the batch
 fits it (``check_plan=True``; a batch that does not fit runs eagerly and so raises like any eager call). On a
-GPU the check is part of the graph: its first kernels compute the fit flag from the static inputs, and the
-host reads that one flag once the replay and its output copy are queued, so nothing is launched before the
-replay (each small op launched there kept an idle GPU waiting: the whole pinned-plan call measured 0.4-0.9 ms
-longer than the same call without the check, session 50, H200). That read waits for the replay to finish,
-which a caller who moves the actions to the host (``select_action``, a rollout, the policy server) waits for
-anyway; a replay that turns out to have run on a misfit batch is discarded. Without a pinned plan each call reads
+GPU the check runs beside the replay (:mod:`.plan_check`): once the replay is launched, its few small kernels
+compute the fit flag from the static inputs on a side stream, and the host waits for those alone, so nothing
+is launched before the replay (each small op launched there kept an idle GPU waiting: the whole pinned-plan
+call measured 0.4-0.9 ms longer than the same call without the check, session 50, H200) and the call returns
+while the replay runs, as one without a pinned plan does; a replay that turns out to have run on a misfit
+batch is discarded. Without a pinned plan each call reads
 its plan (the host read that eager ``drop_padding`` does anyway) and replays the graph captured for that plan.
 
 Weights: a graph reads its weights where they were when it was captured. After each replay is launched, the host
@@ -83,6 +83,7 @@ from .images_together import images_encoded_together
 from .merged_projections import SCOPES as MERGE_SCOPES
 from .merged_projections import MergedProjections
 from .padding import DropPlan, plan_for_batch
+from .plan_check import PlanCheck
 from .prefix_concat import prefix_concatenated_in_one_kernel
 from .prefix_in_place import prefix_read_in_place
 from .seam import pruning_handle, resolve_model
@@ -240,7 +241,7 @@ class _Captured:
     seconds: float
     replays: int = 0
     time_table: TimeConditioningTable | None = None  # what the graph reads instead of computing (None: nothing)
-    fits: Tensor | None = None  # ``[]`` bool the graph writes: whether the batch fits its pinned plan (None: unchecked)
+    plan_check: PlanCheck | None = None  # whether each batch fits the pinned plan, beside the replay (None: unchecked)
     weights: _CapturedWeights | None = None  # the model's weights as captured (None: not checked)
 
 
@@ -284,8 +285,8 @@ class WholeCallGraph:
         policy: a ``PI05Policy`` / ``PI0Policy`` or the inner model.
         max_graphs: graphs kept at once (least recently used first out; each holds its activations).
         check_plan: with a pinned ``drop_padding`` plan, check that each batch fits it (a batch that does not
-            runs eagerly, which raises); on a GPU the graph computes the flag and the host reads it after the
-            replay is queued.
+            runs eagerly, which raises); on a GPU the flag is computed beside the replay once it is launched
+            (:mod:`.plan_check`) and the call returns without waiting for the replay.
         compile_blocks: ``True`` (or a ``torch.compile`` mode, ``"default"`` or ``"max-autotune-no-cudagraphs"``,
             or a :class:`~.blocks.CompiledBlocks` of this model) records inductor-compiled SigLIP layers, Gemma MLPs and RMSNorms instead of their eager
             kernels (:mod:`.blocks`): the first capture per shape then compiles (tens of seconds cold;
@@ -460,8 +461,8 @@ class WholeCallGraph:
         if why is not None:
             return self._run_eagerly(why, args, kwargs)
         captured = self._graphs.get(key)
-        if check is not None and (captured is None or key in self.failures or captured.fits is None):
-            # no graph that checks the batch itself (a capture comes, or the inputs are not on a GPU): read now
+        if check is not None and (captured is None or key in self.failures or captured.plan_check is None):
+            # no graph whose replay checks the batch beside it (a capture comes, or not on a GPU): read now
             if not self._fits_now(check):
                 return self._run_eagerly(_MISFIT, args, kwargs)
             check = None  # checked: nothing left to read after a replay
@@ -473,7 +474,12 @@ class WholeCallGraph:
         # one dispatch for every input: at B = 1 the GPU idles until the launch, and a copy_ per tensor cost the
         # GPU hosts ~10 us of Python and dispatch each
         torch._foreach_copy_(captured.inputs, tensors)
+        plan_check = captured.plan_check if check is not None else None
+        if plan_check is not None:
+            plan_check.inputs_copied()
         captured.graph.replay()
+        if plan_check is not None:
+            plan_check.launch()  # beside the replay, reading the static inputs
         output = captured.output.clone()  # the static output is overwritten by the next replay
         # The host-side checks run while the GPU runs the replay, not before it: at B = 1 the GPU idles until the
         # launch, and on the GPU hosts these Python loops over every stacked or precomputed weight took 0.2-0.7
@@ -484,8 +490,10 @@ class WholeCallGraph:
         moved = captured.weights is not None and captured.weights.moved()
         stale_stack = self.projections is not None and not self.projections.intact()
         if stale_table or moved or stale_stack:
+            if plan_check is not None:
+                plan_check.wait()  # done reading the static inputs the new capture may free
             return self._capture_again(key, args, kwargs, tensors, check, every_graph=moved or stale_stack)
-        if check is not None and not bool(captured.fits):  # the one read, after everything is queued
+        if plan_check is not None and not plan_check.fits():  # waits for the check's kernels, not the replay's
             # the replay ran on a batch its plan drops live tokens of: discarded, and the eager call refuses it
             return self._run_eagerly(_MISFIT, args, kwargs)
         captured.replays += 1
@@ -540,9 +548,9 @@ class WholeCallGraph:
                 check = (plan, img_masks, text_masks)
         return (id(handle), handle.config, plan), check
 
-    def _checks_in_graph(self, device: torch.device) -> bool:
-        """Whether a pinned plan's graph computes its fit flag itself (on a GPU; elsewhere the host checks
-        before each call: there is no launch to spare)."""
+    def _checks_beside_replay(self, device: torch.device) -> bool:
+        """Whether a pinned plan's replays are checked beside the replay, once it is launched (on a GPU;
+        elsewhere the host checks before each call: there is no launch to spare)."""
         return device.type == "cuda"
 
     def _run_eagerly(self, why: str, args: tuple, kwargs: dict) -> Tensor:
@@ -569,21 +577,18 @@ class WholeCallGraph:
         if self.merge_projections and (self.projections is None or not self.projections.intact()):
             # stack the parameters the model holds now
             self.projections = MergedProjections(self.model, scope=self.merge_projections)
-        fits = check = None
+        plan_check = None
         if (handle is not None and isinstance(plan, DropPlan) and plan == pinned_before and self.check_plan
-                and self._checks_in_graph(inputs[0].device)):
+                and self._checks_beside_replay(inputs[0].device)):
             img_masks, text_masks = _masks_of(static_args, static_kwargs)
             if img_masks is not None and isinstance(text_masks, Tensor):
-                fits = torch.ones((), dtype=torch.bool, device=text_masks.device)
-
-                def check() -> None:  # recorded: the graph's first kernels write the flag from its static inputs
-                    fits.copy_(plan.fits(img_masks, text_masks))
+                plan_check = PlanCheck(plan, img_masks, text_masks)
         try:
             if handle is not None and isinstance(plan, DropPlan):
                 handle._pinned_plan = plan  # the graph bakes this plan in (restored below)
             try:
                 graph, output, warm, constants = self._record_under_seams(handle, plan, static_args, static_kwargs,
-                                                                          inputs[0].device, table, check)
+                                                                          inputs[0].device, table)
             except Exception as error:  # one more try below, without the table (ours to leave out)
                 if table is None:
                     raise
@@ -596,7 +601,7 @@ class WholeCallGraph:
                               RuntimeWarning, stacklevel=3)
                 table = None
                 graph, output, warm, constants = self._record_under_seams(handle, plan, static_args, static_kwargs,
-                                                                          inputs[0].device, None, check)
+                                                                          inputs[0].device, None)
         except Exception as error:  # noqa: BLE001 - any capture failure falls back to eager for this key
             if inputs[0].device.type == "cuda":
                 torch.cuda.synchronize()
@@ -608,8 +613,8 @@ class WholeCallGraph:
             if handle is not None:
                 handle._pinned_plan = pinned_before
         seconds = time.perf_counter() - started
-        self._graphs[key] = _Captured(graph, inputs, output, constants, seconds, time_table=table, fits=fits,
-                                      weights=_CapturedWeights(self.model))
+        self._graphs[key] = _Captured(graph, inputs, output, constants, seconds, time_table=table,
+                                      plan_check=plan_check, weights=_CapturedWeights(self.model))
         while len(self._graphs) > self.max_graphs:
             self._graphs.popitem(last=False)
         self.stats.captures.append((_summary(key), seconds))
@@ -617,8 +622,7 @@ class WholeCallGraph:
         return warm  # the warm-up ran on these very inputs: it is this call's answer
 
     def _record_under_seams(self, handle: Any, plan: Any, args: tuple, kwargs: dict, device: torch.device,
-                            table: TimeConditioningTable | None, check: Callable[[], None] | None = None
-                            ) -> tuple[Any, Tensor, Tensor, Any]:
+                            table: TimeConditioningTable | None) -> tuple[Any, Tensor, Tensor, Any]:
         """:meth:`_record` with every seam a capture records under entered (blocks, prefix in place, images
         together, merged projections, fused attention, suffix in place, prefix concatenation)."""
         # a pruned handle reads its prefix in place itself; an unpruned graph does so only while recording
@@ -632,20 +636,14 @@ class WholeCallGraph:
               suffix_written_in_place() if self.suffix_in_place else contextlib.nullcontext(),
               prefix_concatenated_in_one_kernel(self.model) if self.concat_prefix_in_one_kernel
               else contextlib.nullcontext()):
-            return self._record(args, kwargs, device, table, check)
+            return self._record(args, kwargs, device, table)
 
-    def _record(self, args: tuple, kwargs: dict, device: torch.device, time_table: TimeConditioningTable | None,
-                check: Callable[[], None] | None = None) -> tuple[Any, Tensor, Tensor, Any]:
-        """Capture the eager call on the static inputs, ``check`` (a pinned plan's fit flag) recorded first."""
+    def _record(self, args: tuple, kwargs: dict, device: torch.device, time_table: TimeConditioningTable | None
+                ) -> tuple[Any, Tensor, Tensor, Any]:
+        """Capture the eager call on the static inputs."""
         if self._pool is None:
             self._pool = torch.cuda.graph_pool_handle()
-
-        def call() -> Tensor:
-            if check is not None:
-                check()
-            return self._eager(*args, **kwargs)
-
-        return record_graph(call, device, pool=self._pool, time_table=time_table,
+        return record_graph(lambda: self._eager(*args, **kwargs), device, pool=self._pool, time_table=time_table,
                             split_stages_of=self.model if self.split_stages else None)
 
     def _capturable(self, tensor: Tensor) -> bool:
