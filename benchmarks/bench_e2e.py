@@ -66,7 +66,8 @@ in whichever order: the file keeps every compile row's actions (``reference_acti
 once a row and its unpruned row both have them. Each compile row also records what dynamo did
 (``compile_checks``: frames, graphs and graph breaks of its first call, seconds per compile phase, and the graphs
 a new observation of the same shapes compiled, 0 expected; ``wait_s`` / ``timing_s``: seconds spent waiting for the
-rows compiling beside it and then timing; in a worker, ``build_s`` and ``side_by_side``). Rows measured at another precision than asked for
+rows compiling beside it and then timing; in a worker, ``build_s`` and ``side_by_side``; ``run``: the process that
+measured it, so that a compile-time ratio is read only between rows of one process, one host). Rows measured at another precision than asked for
 are measured again. ``--parallel-compiles N`` compiles up to N compile rows side by side, one process each, and
 times each alone (``e2e_workers.py``): a cold full-size compile takes 7-8 minutes, nearly all of it
 single-threaded, so a group fits one device call only that way.
@@ -78,7 +79,9 @@ import argparse
 import base64
 import contextlib
 import json
+import os
 import signal
+import socket
 import statistics
 import sys
 import tempfile
@@ -486,7 +489,7 @@ def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engi
             group_rows = [r for r in group_rows if (r["method"], str(r["ratio"])) != (label, str(ratio_cell))]
             row = {"shape": shape, "batch": batch, "engine": engine, **row}
             if "compile_checks" in row:
-                checks[_actions_key(group, label, ratio_cell)] = row.pop("compile_checks")
+                checks[_actions_key(group, label, ratio_cell)] = {**row.pop("compile_checks"), "run": args.run}
             for key in ("encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms", "total_ms"):
                 if isinstance(row.get(key), float):
                     row[key] = round(row[key], 3)
@@ -591,6 +594,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.worker is None:
         args.deadline = time.time() + args.time_budget_s if args.time_budget_s else None
+    # compile times of two rows compare only within one process on one host (the same unpruned compile took
+    # 233.8 s alone on one H200 host, session 28, and 489.4 s beside another row on another, session 56)
+    args.run = f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {socket.gethostname()} pid {os.getpid()}"
 
     from geoscaffold_kernels.launch_config import current_config
     from geoscaffold_kernels.provenance import provenance

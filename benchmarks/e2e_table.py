@@ -218,18 +218,25 @@ def _compile_check_targets(key: tuple[str, int, str], group: list[dict[str, Any]
 
 def _side_by_side_note(target: Target | None, checks: dict[str, Any]) -> Target | None:
     """A ``compiles`` target whose two rows compiled beside different numbers of other rows (``side_by_side``;
-    missing: alone) says so: the ratio is then not one of like conditions."""
+    missing: alone), or in different processes (``run``; recorded since session 56, so missing on older rows),
+    says so: the ratio is then not one of like conditions."""
     if target is None or target.name != "compiles":
         return target
     method, _, ratio = target.row.partition("@")
 
-    def count(label: str, r: str) -> int:
-        return checks.get(f"{target.engine}|{target.shape}|{target.batch}|{label}|{r}", {}).get("side_by_side", 1)
+    def of(label: str, r: str) -> dict[str, Any]:
+        return checks.get(f"{target.engine}|{target.shape}|{target.batch}|{label}|{r}", {})
 
-    mine, base = count(method, ratio), count("unpruned", "-")
-    if mine == base:
+    mine, base = of(method, ratio), of("unpruned", "-")
+    notes = []
+    if mine.get("side_by_side", 1) != base.get("side_by_side", 1):
+        notes.append(f"compiled {mine.get('side_by_side', 1)} side by side, the unpruned row "
+                     f"{base.get('side_by_side', 1)}")
+    if (mine.get("run") or base.get("run")) and mine.get("run") != base.get("run"):
+        notes.append("in another process than the unpruned row")
+    if not notes:
         return target
-    return replace(target, needed=f"{target.needed} (compiled {mine} side by side, the unpruned row {base})")
+    return replace(target, needed=f"{target.needed} ({'; '.join(notes)})")
 
 
 def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None = None,

@@ -240,6 +240,8 @@ def test_compile_rows_compiled_side_by_side_in_worker_processes(tmp_path, counte
     assert isinstance(pruned["compile_s"], float) and pruned["max_diff"] > 0
     assert pruned["total_speedup"] == round(rows[("unpruned", "-")]["total_ms"] / pruned["total_ms"], 3)
     key = "compile:default|slots3_text200|1|{}"
+    runs = {data["compile_checks"][key.format(row)]["run"] for row in ("unpruned|-", "geoscaffold|0.8")}
+    assert len(runs) == 1 and all(runs)  # one parent process: its compile times compare
     for row in ("unpruned|-", "geoscaffold|0.8"):
         checks = data["compile_checks"][key.format(row)]
         assert checks["side_by_side"] == 2
@@ -459,6 +461,14 @@ def test_compile_checks_give_the_recompile_and_graph_break_targets():
     (compiles,) = [t for t in check_targets(rows_of(DATA), checks=checks) if t.name == "compiles"]
     assert compiles.needed == "<= 1.5 (compiled 1 side by side, the unpruned row 3)"
     assert compiles.value == 70.0 / 40.0 and not compiles.met
+    # and a ratio across processes (another host, another day) says that too; one process's rows say nothing
+    checks[key.format("unpruned|-")].update(side_by_side=1, run="2026-12-24T16:00:00Z host-a pid 1")
+    checks[key.format("geoscaffold|0.8")]["run"] = "2026-12-20T07:08:00Z host-b pid 2"
+    (compiles,) = [t for t in check_targets(rows_of(DATA), checks=checks) if t.name == "compiles"]
+    assert compiles.needed == "<= 1.5 (in another process than the unpruned row)"
+    checks[key.format("geoscaffold|0.8")]["run"] = checks[key.format("unpruned|-")]["run"]
+    (compiles,) = [t for t in check_targets(rows_of(DATA), checks=checks) if t.name == "compiles"]
+    assert compiles.needed == "<= 1.5"
     # with no unpruned record a pruned row's breaks count against none
     del checks[key.format("unpruned|-")]
     (breaks,) = [t for t in check_targets(rows_of(DATA), checks=checks) if t.name == "graph_breaks_added"]
