@@ -445,6 +445,7 @@ def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engi
     group's rows in ``rows``; ``save()`` after every row; a compile row's ``compile_checks`` go to ``checks``."""
     group = (shape, batch, engine)
     per_row = engine.startswith("compile:")
+    run = getattr(args, "run", None)  # (main's process label; tests drive a group without main's args)
     kept = {(r["method"], str(r["ratio"])): r for r in rows if (r["shape"], r["batch"], r["engine"]) == group}
     if not per_row:
         kept = {}
@@ -481,6 +482,12 @@ def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engi
     for method, row, actions in _measure(policy, inputs, shape, batch, engine, todo, device, args, new_inputs):
         name, ratio, drop = _parse_method(method)
         label, ratio_cell = name + ("+drop_padding" if drop else ""), ratio if ratio else "-"
+        if row is not None and "unfinished_after_s" in row:  # a compile worker killed at the deadline
+            # no row (so --resume compiles it again), but its lower bound on compile_s for e2e_table's `compiles`
+            checks[_actions_key(group, label, ratio_cell)] = {**row, "run": run}
+            rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != group] + group_rows
+            save()
+            continue
         if row is None:
             if (label, str(ratio_cell)) not in kept:  # a kept row stays rather than become a FAILED one
                 group_rows.append({"shape": shape, "batch": batch, "engine": engine, "method": label,
@@ -489,7 +496,7 @@ def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engi
             group_rows = [r for r in group_rows if (r["method"], str(r["ratio"])) != (label, str(ratio_cell))]
             row = {"shape": shape, "batch": batch, "engine": engine, **row}
             if "compile_checks" in row:
-                checks[_actions_key(group, label, ratio_cell)] = {**row.pop("compile_checks"), "run": args.run}
+                checks[_actions_key(group, label, ratio_cell)] = {**row.pop("compile_checks"), "run": run}
             for key in ("encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms", "total_ms"):
                 if isinstance(row.get(key), float):
                     row[key] = round(row[key], 3)
@@ -529,7 +536,7 @@ def _inputs(policy: Any, shape: str, batch: int, compile_mode: str | None
 def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
     """One compile row in its own process (``--worker``, started by ``e2e_workers.run_workers``): build, compile,
     wait for the rows compiling beside it, time holding the lock, hand the row and actions to the parent."""
-    from e2e_workers import wait_then_lock, write_result
+    from e2e_workers import mark_compiling, wait_then_lock, write_result
 
     workdir, mode, shape, batch = Path(args.worker_dir), args.compile_modes, args.shapes, int(args.batches)
     held = []
@@ -541,6 +548,7 @@ def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
         inputs, new_inputs = _inputs(policy, shape, batch, mode)
         if device.type == "cuda":
             torch.set_float32_matmul_precision("high")  # (lerobot's constructor set it already: stated here)
+        mark_compiling(workdir, args.worker)  # (the row's first call compiles: the parent's clock at its deadline)
         row, actions = _try_row(policy, inputs, f"compile:{mode} {shape} B={batch}", f"compile:{mode}",
                                 args.methods, device, args, args.iters, new_inputs=new_inputs,
                                 before_timing=lambda: held.append(wait_then_lock(workdir, args.worker, args.workers,

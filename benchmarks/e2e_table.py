@@ -203,7 +203,7 @@ def _compile_check_targets(key: tuple[str, int, str], group: list[dict[str, Any]
         return checks.get(f"{engine}|{shape}|{batch}|{row['method']}|{row['ratio']}", {})
 
     base = next((of(r) for r in group if r["method"] == "unpruned"), {})
-    out: list[Target | None] = []
+    out: list[Target | None] = _unfinished_compiles(key, group, checks)
     for r in group:
         mine = of(r)
         if "new_observation" in mine:
@@ -213,6 +213,29 @@ def _compile_check_targets(key: tuple[str, int, str], group: list[dict[str, Any]
             # has (one graph, 0 breaks, in every unpruned record so far)
             added = mine["first_call"]["graph_breaks"] - base.get("first_call", {}).get("graph_breaks", 0)
             out.append(_at_most("graph_breaks_added", key, r, float(added), 0))
+    return out
+
+
+def _unfinished_compiles(key: tuple[str, int, str], group: list[dict[str, Any]],
+                         checks: dict[str, Any]) -> list[Target | None]:
+    """A pruned compile row whose worker was killed at the call's deadline (``unfinished_after_s`` in its checks,
+    no row; ``e2e_workers``): its ``compiles`` target with the lower bound it gives, never met (the row is not
+    measured; a bound above 1.5x is a miss either way)."""
+    shape, batch, engine = key
+    base = next((r for r in group if r["method"] == "unpruned"), None)
+    if base is None or not _number(base.get("compile_s")):
+        return []
+    measured = {(r["method"], str(r["ratio"])) for r in group}
+    out: list[Target | None] = []
+    for name, record in checks.items():
+        row_engine, row_shape, row_batch, method, ratio = name.split("|")
+        if ((row_engine, row_shape, row_batch) != (engine, shape, str(batch)) or "unfinished_after_s" not in record
+                or method == "unpruned" or (method, ratio) in measured):
+            continue
+        bound = round(float(record["unfinished_after_s"]) / float(base["compile_s"]), 3)
+        state = "compiled, not timed" if record.get("compiled") else "still compiling"
+        out.append(Target("compiles", shape, batch, engine, f"{method}@{ratio}", bound,
+                          f"<= {COMPILE_TIME_LIMIT} ({state} at the call's deadline: at least this)", False))
     return out
 
 

@@ -16,6 +16,13 @@ compare processes on different hosts. Side by side on one 16-core host they fit 
 
 Rows of one wave compile on a shared host alike, so their compile_s ratio is one inside a run; each compile_s is
 longer than it would be alone (the row count of a wave goes into ``compile_checks`` as ``side_by_side``).
+
+At the parent's deadline the workers still running are killed and each is reported as unfinished: the row is
+``{"unfinished_after_s": S, "compiled": C, "side_by_side": N}``: S the seconds of its compiled first call so far
+(from :func:`mark_compiling`, or from its start where it had not got there), or its whole compile where it had
+compiled (C) and was waiting or timing. A compile cut short by the device call's
+limit is then a lower bound on its compile time rather than nothing (session 56: a GeoScaffold row still
+compiling when the unpruned one beside it had finished in 489 s left no trace in the file).
 """
 
 from __future__ import annotations
@@ -38,6 +45,20 @@ POLL_S = 1.0
 
 def _marker(workdir: Path, kind: str, index: int) -> Path:
     return workdir / f"{kind}_{index}"
+
+
+def mark_compiling(workdir: Path, index: int) -> None:
+    """Worker ``index`` begins its compiled first call (the parent's clock for an unfinished compile)."""
+    _marker(workdir, "compiling", index).touch()
+
+
+def _unfinished(workdir: Path, index: int, started: float, workers: int) -> dict[str, Any]:
+    """What a worker killed at the deadline had done: seconds of compiling (until it compiled, if it had and was
+    waiting or timing: then the compile time itself, untimed row), from its start where it never began."""
+    begun, compiled = _marker(workdir, "compiling", index), _marker(workdir, "compiled", index)
+    since = begun.stat().st_mtime if begun.exists() else started
+    until = compiled.stat().st_mtime if compiled.exists() else time.time()
+    return {"unfinished_after_s": round(until - since, 1), "compiled": compiled.exists(), "side_by_side": workers}
 
 
 def wait_then_lock(workdir: Path, index: int, workers: int, deadline: float | None) -> Any:
@@ -67,15 +88,19 @@ def write_result(workdir: Path, index: int, row: dict[str, Any] | None, actions:
 def run_workers(script: Path, base_argv: list[str], methods: list[str], workdir: Path, parallel: int,
                 deadline: float | None) -> Iterator[tuple[str, dict[str, Any] | None, torch.Tensor | None]]:
     """``(method, row, actions)`` per method as its worker finishes (``row=None`` where it failed), in waves of
-    ``parallel`` workers. ``base_argv``: ``bench_e2e.py`` arguments naming the engine, shape and batch."""
+    ``parallel`` workers. ``base_argv``: ``bench_e2e.py`` arguments naming the engine, shape and batch. At
+    ``deadline`` (``time.time()``) the workers still running are killed and reported as unfinished (module
+    docstring), and no further wave starts."""
     workdir.mkdir(parents=True, exist_ok=True)
     threads = str(max(1, (os.cpu_count() or 1) // max(1, min(parallel, len(methods)))))
     for start in range(0, len(methods), parallel):
+        if deadline is not None and time.time() > deadline:
+            return  # (a wave started now would be killed at once: its rows stay missing, not "unfinished")
         wave = methods[start:start + parallel]
         wave_dir = workdir / f"wave_{start // parallel}"
         wave_dir.mkdir()
         env = {**os.environ, "TORCHINDUCTOR_COMPILE_THREADS": threads}  # the host's cores shared by the wave
-        procs = {}
+        procs, started = {}, time.time()
         for index, method in enumerate(wave):
             argv = [sys.executable, str(script), *base_argv, "--methods", method, "--worker", str(index),
                     "--worker-dir", str(wave_dir), "--workers", str(len(wave))]
@@ -96,11 +121,23 @@ def run_workers(script: Path, base_argv: list[str], methods: list[str], workdir:
                     else:
                         print(f"   worker {index} ({wave[index]}) exited with {proc.returncode}", flush=True)
                         yield wave[index], None, None
+                if deadline is not None and time.time() > deadline:  # (the finished ones reported first)
+                    for index in sorted(procs):
+                        _kill(procs.pop(index))
+                        row = _unfinished(wave_dir, index, started, len(wave))
+                        print(f"   worker {index} ({wave[index]}) still running at the deadline: killed {row}",
+                              flush=True)
+                        yield wave[index], row, None
+                    return
                 time.sleep(POLL_S)
         finally:  # the parent stopped (its time limit, an error): no worker outlives it
             for proc in procs.values():
-                try:  # the worker's whole session: its inductor compile pool too
-                    os.killpg(proc.pid, signal.SIGKILL)
-                except ProcessLookupError:  # it exited since the last poll
-                    pass
-                proc.wait()
+                _kill(proc)
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    try:  # the worker's whole session: its inductor compile pool too
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:  # it exited since the last poll
+        pass
+    proc.wait()

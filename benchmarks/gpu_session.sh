@@ -26,7 +26,8 @@
 #   attn_kernel  the fused expert attention kernel against its reference on CUDA (tests/test_expert_attention.py,
 #           one process; bf16 at pi0.5's shapes included)
 #   e2e     whole action call per engine (eager, our whole-call graph) x method (e2e_<card>.json)
-#   e2e_compile  the same rows for lerobot's compile_model=True, reduce-overhead, B=1 (appends to e2e_<card>.json)
+#   e2e_compile  the same rows for lerobot's compile_model=True, reduce-overhead, B=1 (appends to e2e_<card>.json;
+#           a row still compiling when the step's time runs out leaves its seconds so far in compile_checks)
 #   e2e_images  graph+blocks against graph+blocks+images (one vision-tower pass for all slots), 3 slots, B = 1,
 #           unpruned / GeoScaffold R = 0.8 / + drop_padding, in a fresh file OUT/images/ (both timed in one process)
 #   e2e_time  graph+blocks+images against graph+blocks+images+time (the time conditioning read from the capture's

@@ -325,6 +325,63 @@ def test_compile_workers_do_not_outlive_a_parent_that_stops(tmp_path, stand_in_w
     raise AssertionError(f"worker {sleeper} outlived the parent")
 
 
+def test_a_compile_worker_still_running_at_the_deadline_is_reported_unfinished_with_its_seconds(tmp_path,
+                                                                                                stand_in_worker):
+    import os
+    import time
+
+    run_workers, write = stand_in_worker
+    # index 0 reports at once; index 1 begins its compile and would take ten minutes; a second wave never starts
+    script = write("(workdir / f'pid_{index}').write_text(str(os.getpid()))\n"
+                   "if index == 1:\n"
+                   "    from e2e_workers import mark_compiling\n"
+                   "    mark_compiling(workdir, index)\n"
+                   "    time.sleep(600)\n"
+                   "write_result(workdir, index, {'method': 'unpruned', 'ratio': '-', 'total_ms': 1.0}, torch.ones(1))\n")
+    deadline = time.time() + 15.0
+    got = list(run_workers(script, [], ["unpruned", "fastv@0.8", "geoscaffold@0.8"], tmp_path / "work", 2,
+                           deadline))
+    assert [m for m, _, _ in got] == ["unpruned", "fastv@0.8"]  # (geoscaffold's wave would start after the deadline)
+    unfinished = got[1][1]
+    assert unfinished["compiled"] is False and unfinished["side_by_side"] == 2
+    # seconds since it began compiling (its marker), not since its process started: killed within a poll of the
+    # deadline
+    began = (tmp_path / "work" / "wave_0" / "compiling_1").stat().st_mtime
+    assert -0.1 <= unfinished["unfinished_after_s"] - (deadline - began) <= 1.5
+    sleeper = int((tmp_path / "work" / "wave_0" / "pid_1").read_text())
+    try:
+        os.kill(sleeper, 0)
+    except ProcessLookupError:
+        return
+    raise AssertionError(f"worker {sleeper} outlived the deadline")
+
+
+def test_an_unfinished_compile_row_keeps_the_groups_rows_and_records_its_lower_bound(monkeypatch):
+    bench = _bench_e2e()
+
+    def fake_measure(policy, inputs, shape, batch, engine, methods, device, args, new_inputs=None):
+        yield "geoscaffold@0.8", {"unfinished_after_s": 560.0, "compiled": False, "side_by_side": 2}, None
+
+    monkeypatch.setattr(bench, "_measure", fake_measure)
+    group = ("slots3_text200", 1, "compile:reduce-overhead")
+    rows = [{"shape": group[0], "batch": 1, "engine": group[2], "method": "unpruned", "ratio": "-",
+             "total_ms": 36.0, "compile_s": 400.0}]
+    reference = {"compile:reduce-overhead|slots3_text200|1|unpruned|-": bench._encode_actions(torch.zeros(1, 2))}
+    checks, saved = {}, []
+    args = type("Args", (), {"run": "2026-12-24T16:00:00Z host pid 1"})()
+    bench._run_group(None, {}, *group, ["unpruned", "geoscaffold@0.8"], rows, reference, checks,
+                     lambda: saved.append([dict(r) for r in rows]), torch.device("cpu"), args)
+    # the kept unpruned row is in every save, and no FAILED row (the next --resume compiles the row again)
+    assert saved and all([r["method"] for r in s] == ["unpruned"] for s in saved)
+    assert checks == {"compile:reduce-overhead|slots3_text200|1|geoscaffold|0.8": {
+        "unfinished_after_s": 560.0, "compiled": False, "side_by_side": 2, "run": args.run}}
+    # e2e_table: the row's compile-time target from that lower bound, never met (the row is not measured)
+    data = {**DATA, "columns": bench.COLUMNS, "rows": [[r.get(c) for c in bench.COLUMNS] for r in rows]}
+    (target,) = [t for t in check_targets(rows_of(data), checks=checks) if t.name == "compiles"]
+    assert (target.row, target.value, target.met) == ("geoscaffold@0.8", 1.4, False)
+    assert target.needed.startswith("<= 1.5 (still compiling at the call's deadline: at least this)")
+
+
 def test_compile_rows_without_stored_unpruned_actions_run_the_pruned_rows_first(tmp_path, monkeypatch):
     # a file of session 28 kept the unpruned compile row's timing but not its actions: the pruned rows (which
     # nothing can stand in for) are measured first, the unpruned one again last, and max_diff of the earlier
