@@ -374,6 +374,17 @@ def _try_row(policy: Any, inputs: dict[str, Any], label: str, engine: str, metho
         return None, None
 
 
+def _in_workers(args: argparse.Namespace) -> bool:
+    """Whether compile rows run one process each: side by side, or with their own persistent caches (a row's
+    cache dir is its process's, so no row reuses what another compiled in memory)."""
+    return args.parallel_compiles > 1 or bool(getattr(args, "compile_cache", None))
+
+
+def row_cache_dir(root: str | Path, mode: str, shape: str, batch: int, method: str) -> Path:
+    """One compile row's own persistent inductor / Triton cache (``--compile-cache``)."""
+    return Path(root).resolve() / mode / f"{shape}_B{batch}_{method}"
+
+
 def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine: str, methods: list[str],
              device: torch.device, args: argparse.Namespace, new_inputs: dict[str, Any] | None = None
              ) -> Iterator[tuple[str, dict[str, Any] | None, torch.Tensor | None]]:
@@ -382,15 +393,20 @@ def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine
     measured in ``--eager-rounds`` interleaved rounds, each stage's median over the rounds, so that a slow phase
     of the host falls on every method alike rather than on whichever row it met."""
     label = f"{engine} {shape} B={batch}"
-    if engine.startswith("compile:") and args.parallel_compiles > 1:  # one worker process per row
+    if engine.startswith("compile:") and _in_workers(args):  # one worker process per row
         from e2e_workers import run_workers
 
+        mode = engine.partition(":")[2]
         worker_argv = ["--size", args.size, "--device", args.device, "--engines", "compile", "--compile-modes",
-                       engine.partition(":")[2], "--shapes", shape, "--batches", str(batch), "--steps",
+                       mode, "--shapes", shape, "--batches", str(batch), "--steps",
                        str(args.steps), "--iters", str(args.iters), "--out", str(Path(args.out) / "workers")]
+        cache_dirs = None
+        if args.compile_cache:
+            worker_argv += ["--compile-cache", args.compile_cache]
+            cache_dirs = {m: row_cache_dir(args.compile_cache, mode, shape, batch, m) for m in methods}
         workdir = Path(tempfile.mkdtemp(prefix="e2e_workers_"))
         yield from run_workers(Path(__file__).resolve(), worker_argv, methods, workdir, args.parallel_compiles,
-                               args.deadline)
+                               args.deadline, cache_dirs)
         return
     rounds = args.eager_rounds if engine == "eager" else 1
     if rounds <= 1:
@@ -429,6 +445,17 @@ def _actions_key(group: tuple[str, int, str], label: str, ratio: Any) -> str:
     """``reference_actions`` key of one compile row: ``engine|shape|batch|method|ratio``."""
     shape, batch, engine = group
     return f"{engine}|{shape}|{batch}|{label}|{ratio}"
+
+
+def _after_attempts(record: dict[str, Any], previous: dict[str, Any] | None) -> dict[str, Any]:
+    """A compile row's checks ``record``, with the attempts killed at earlier deadlines (``previous`` and what it
+    carried) as ``earlier_attempts``, oldest first: with ``--compile-cache`` they filled the cache it compiled
+    from, so its compile_s is not the cold compile, and their seconds say how long that one took at least."""
+    if not previous or "unfinished_after_s" not in previous:
+        return record
+    earlier = [*previous.get("earlier_attempts", []),
+               {k: v for k, v in previous.items() if k != "earlier_attempts"}]
+    return {**record, "earlier_attempts": earlier}
 
 
 def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine: str, methods: list[str],
@@ -484,7 +511,8 @@ def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engi
         label, ratio_cell = name + ("+drop_padding" if drop else ""), ratio if ratio else "-"
         if row is not None and "unfinished_after_s" in row:  # a compile worker killed at the deadline
             # no row (so --resume compiles it again), but its lower bound on compile_s for e2e_table's `compiles`
-            checks[_actions_key(group, label, ratio_cell)] = {**row, "run": run}
+            key = _actions_key(group, label, ratio_cell)
+            checks[key] = _after_attempts({**row, "run": run}, checks.get(key))
             rows[:] = [r for r in rows if (r["shape"], r["batch"], r["engine"]) != group] + group_rows
             save()
             continue
@@ -496,7 +524,8 @@ def _run_group(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engi
             group_rows = [r for r in group_rows if (r["method"], str(r["ratio"])) != (label, str(ratio_cell))]
             row = {"shape": shape, "batch": batch, "engine": engine, **row}
             if "compile_checks" in row:
-                checks[_actions_key(group, label, ratio_cell)] = {**row.pop("compile_checks"), "run": run}
+                key = _actions_key(group, label, ratio_cell)
+                checks[key] = _after_attempts({**row.pop("compile_checks"), "run": run}, checks.get(key))
             for key in ("encode_ms", "prefill_ms", "denoise_ms", "cache_clone_ms", "total_ms"):
                 if isinstance(row.get(key), float):
                     row[key] = round(row[key], 3)
@@ -555,6 +584,9 @@ def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
                                                                                  args.deadline)))
         if row is not None:
             row["compile_checks"].update(side_by_side=args.workers, build_s=build_s)
+            if args.compile_cache:  # (counted before this process compiled anything: main)
+                row["compile_checks"]["cache"] = {"dir": os.environ.get("TORCHINDUCTOR_CACHE_DIR"),
+                                                  "files_before": args.cache_files_before}
     finally:
         write_result(workdir, args.worker, row, actions.cpu() if actions is not None else None)
     return 0
@@ -591,6 +623,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parallel-compiles", type=int, default=1,
                         help="compile rows compiled side by side, one process each, timed one at a time "
                              "(benchmarks/e2e_workers.py; 1: one after the other in this process)")
+    parser.add_argument("--compile-cache", default=None, metavar="DIR",
+                        help="persistent compile caches, one per row (DIR/<mode>/<shape>_B<batch>_<method>), each "
+                             "row in its own process: a row killed at the deadline leaves its autotuning and "
+                             "kernels there, and --resume compiles it again warm (recorded in compile_checks' "
+                             "'cache'; e2e_table reads such a compile time as not cold). Default: caches off, "
+                             "every compile cold")
     parser.add_argument("--time-budget-s", type=float, default=None,
                         help="seconds this run may take: compile workers still waiting for the rows beside them "
                              "time their own row while there is time left")
@@ -676,11 +714,17 @@ def main(argv: list[str] | None = None) -> int:
     if any(e.startswith("compile:") for e in engines):
         # every compile_s is a cold compile: with inductor's caches on, the rows after the first would reuse the
         # first row's compiled kernels (vision tower, expert) and the pruned / unpruned ratio would favour
-        # whichever row comes later
+        # whichever row comes later. With --compile-cache each row's worker has a cache of its own, which only
+        # that row's earlier attempts can have filled
         from torch._inductor import config as inductor_config
 
         caches_were_disabled = inductor_config.force_disable_caches
-        inductor_config.force_disable_caches = True
+        own_cache = args.compile_cache is not None and args.worker is not None
+        if own_cache:  # (the row's own dir, from e2e_workers.cache_env; before the throwaway compile adds to it)
+            from e2e_workers import cache_files
+
+            args.cache_files_before = cache_files(Path(os.environ["TORCHINDUCTOR_CACHE_DIR"]))
+        inductor_config.force_disable_caches = not own_cache
         # and none of them pays the process's one-time compile costs (inductor's imports, its worker pool, the
         # first C++ / Triton toolchain run): a throwaway compile takes them before the first row
         torch.compile(lambda x: torch.sin(x) + 1)(torch.ones(8, device=device))
@@ -712,7 +756,7 @@ def main(argv: list[str] | None = None) -> int:
                       for batch in batches for engine in build_engines}
             if all(key in done for group in groups.values() for key in group):
                 continue
-            in_workers = compile_mode is not None and args.parallel_compiles > 1  # each worker builds its own
+            in_workers = compile_mode is not None and _in_workers(args)  # each worker builds its own
             policy = None
             if not in_workers:
                 print(f"\n== {'/'.join(build_engines)} {shape}: building pi0.5 ({args.size}, {dtype})", flush=True)

@@ -9,7 +9,10 @@ Table-4-shaped table per (shape, batch) and the target check, not the raw 16-col
 The targets, each a ratio of two rows of one run on one card (issue 15), one line per (shape, batch, engine):
 
 - ``runs``: listed (as missed) for every row that failed, of any engine;
-- ``compiles``: a pruned ``compile:<mode>`` row's ``compile_s`` is at most 1.5x the same mode's unpruned one;
+- ``compiles``: a pruned ``compile:<mode>`` row's ``compile_s`` is at most 1.5x the same mode's unpruned one,
+  both cold. A row compiled from a cache that its own earlier, killed attempts filled (``bench_e2e.py
+  --compile-cache``: ``compile_checks[...]["cache"]["files_before"] > 0``) is not a cold compile, so a target
+  with such a row on either side is listed as not met, with its warm ratio and the killed attempts' seconds;
 - ``saving_kept``: the pruned row's total saving over the same engine's unpruned row is at least 90% of the saving
   its stage timings predict. Predicted saving = the prefill stage's saving, plus the encode stage's for
   ``drop_padding`` rows (the masked-camera skip). The denoise stage's saving is left out of the prediction on
@@ -262,6 +265,27 @@ def _side_by_side_note(target: Target | None, checks: dict[str, Any]) -> Target 
     return replace(target, needed=f"{target.needed} ({'; '.join(notes)})")
 
 
+def _warm_cache_note(target: Target | None, checks: dict[str, Any]) -> Target | None:
+    """A ``compiles`` target with a row on either side that compiled from a cache its earlier attempts had filled
+    (``cache.files_before > 0`` in its checks): not a ratio of cold compiles, so not met; it says which rows and
+    how long their earliest, cold attempt ran before it was killed (a lower bound on the cold compile)."""
+    if target is None or target.name != "compiles":
+        return target
+    method, _, ratio = target.row.partition("@")
+    warm = []
+    for label, r in ((method, ratio), ("unpruned", "-")):
+        record = checks.get(f"{target.engine}|{target.shape}|{target.batch}|{label}|{r}", {})
+        if record.get("cache", {}).get("files_before", 0) > 0:
+            earlier = record.get("earlier_attempts") or [{}]
+            cold = earlier[0].get("unfinished_after_s")
+            warm.append(f"{label} compiled warm" + (f", cold attempt killed after {cold} s" if cold else ""))
+    if not warm:
+        return target
+    note = f"cold compiles; {'; '.join(warm)}"
+    needed = f"{target.needed[:-1]}; {note})" if target.needed.endswith(")") else f"{target.needed} ({note})"
+    return replace(target, needed=needed, met=False)
+
+
 def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None = None,
                   checks: dict[str, Any] | None = None) -> list[Target]:
     """Every target of issue 15 that the rows allow checking (module docstring), in table order. ``precision``:
@@ -271,11 +295,13 @@ def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None =
     for (shape, batch), group in _groups(rows):
         engines = sorted({r["engine"] for r in group}, key=_engine_rank)
         for engine in engines:
-            targets += _engine_targets((shape, batch, engine), [r for r in group if r["engine"] == engine])
+            mine = _engine_targets((shape, batch, engine), [r for r in group if r["engine"] == engine])
             if engine.startswith("compile:") and checks:
-                targets += _compile_check_targets((shape, batch, engine),
-                                                  [r for r in group if r["engine"] == engine], checks)
-                targets = [_side_by_side_note(t, checks) for t in targets]
+                mine += _compile_check_targets((shape, batch, engine),
+                                               [r for r in group if r["engine"] == engine], checks)
+                # (this engine's targets only: a note is added once, however many compile modes follow)
+                mine = [_warm_cache_note(_side_by_side_note(t, checks), checks) for t in mine]
+            targets += mine
         compiled = [float(r["total_ms"]) for r in group if r["engine"].startswith("compile:")
                     and r["method"] == "unpruned" and _number(r.get("total_ms"))]
         for engine in GRAPH_ENGINES:  # the whole-call graph, without and with compiled blocks

@@ -52,13 +52,16 @@ def mark_compiling(workdir: Path, index: int) -> None:
     _marker(workdir, "compiling", index).touch()
 
 
-def _unfinished(workdir: Path, index: int, started: float, workers: int) -> dict[str, Any]:
+def _unfinished(workdir: Path, index: int, started: float, workers: int,
+                cache: dict[str, Any] | None = None) -> dict[str, Any]:
     """What a worker killed at the deadline had done: seconds of compiling (until it compiled, if it had and was
-    waiting or timing: then the compile time itself, untimed row), from its start where it never began."""
+    waiting or timing: then the compile time itself, untimed row), from its start where it never began.
+    ``cache``: its own compile cache as it was when it started (``dir``, ``files_before``)."""
     begun, compiled = _marker(workdir, "compiling", index), _marker(workdir, "compiled", index)
     since = begun.stat().st_mtime if begun.exists() else started
     until = compiled.stat().st_mtime if compiled.exists() else time.time()
-    return {"unfinished_after_s": round(until - since, 1), "compiled": compiled.exists(), "side_by_side": workers}
+    return {"unfinished_after_s": round(until - since, 1), "compiled": compiled.exists(), "side_by_side": workers,
+            **({"cache": cache} if cache is not None else {})}
 
 
 def wait_then_lock(workdir: Path, index: int, workers: int, deadline: float | None) -> Any:
@@ -85,12 +88,25 @@ def write_result(workdir: Path, index: int, row: dict[str, Any] | None, actions:
     _marker(workdir, "exited", index).touch()
 
 
+def cache_env(cache_dir: Path) -> dict[str, str]:
+    """The environment that gives one worker its own persistent inductor and Triton caches under ``cache_dir``
+    (``bench_e2e.py --compile-cache``): read when the worker's first compile starts, so it is set at spawn."""
+    return {"TORCHINDUCTOR_CACHE_DIR": str(cache_dir), "TRITON_CACHE_DIR": str(cache_dir / "triton")}
+
+
+def cache_files(cache_dir: Path) -> int:
+    """How many files a row's compile cache holds (0: a cold compile)."""
+    return sum(1 for p in cache_dir.rglob("*") if p.is_file()) if cache_dir.is_dir() else 0
+
+
 def run_workers(script: Path, base_argv: list[str], methods: list[str], workdir: Path, parallel: int,
-                deadline: float | None) -> Iterator[tuple[str, dict[str, Any] | None, torch.Tensor | None]]:
+                deadline: float | None, cache_dirs: dict[str, Path] | None = None
+                ) -> Iterator[tuple[str, dict[str, Any] | None, torch.Tensor | None]]:
     """``(method, row, actions)`` per method as its worker finishes (``row=None`` where it failed), in waves of
     ``parallel`` workers. ``base_argv``: ``bench_e2e.py`` arguments naming the engine, shape and batch. At
     ``deadline`` (``time.time()``) the workers still running are killed and reported as unfinished (module
-    docstring), and no further wave starts."""
+    docstring), and no further wave starts. ``cache_dirs``: method -> that worker's own persistent compile cache
+    (:func:`cache_env`; None: the worker's caches are off, every compile cold)."""
     workdir.mkdir(parents=True, exist_ok=True)
     threads = str(max(1, (os.cpu_count() or 1) // max(1, min(parallel, len(methods)))))
     for start in range(0, len(methods), parallel):
@@ -100,13 +116,17 @@ def run_workers(script: Path, base_argv: list[str], methods: list[str], workdir:
         wave_dir = workdir / f"wave_{start // parallel}"
         wave_dir.mkdir()
         env = {**os.environ, "TORCHINDUCTOR_COMPILE_THREADS": threads}  # the host's cores shared by the wave
-        procs, started = {}, time.time()
+        procs, started, caches = {}, time.time(), {}
         for index, method in enumerate(wave):
             argv = [sys.executable, str(script), *base_argv, "--methods", method, "--worker", str(index),
                     "--worker-dir", str(wave_dir), "--workers", str(len(wave))]
             if deadline is not None:
                 argv += ["--deadline", repr(deadline)]
-            procs[index] = subprocess.Popen(argv, env=env, start_new_session=True)
+            own = {}
+            if cache_dirs:
+                own = cache_env(cache_dirs[method])
+                caches[index] = {"dir": str(cache_dirs[method]), "files_before": cache_files(cache_dirs[method])}
+            procs[index] = subprocess.Popen(argv, env={**env, **own}, start_new_session=True)
         try:
             while procs:
                 for index, proc in list(procs.items()):
@@ -124,7 +144,7 @@ def run_workers(script: Path, base_argv: list[str], methods: list[str], workdir:
                 if deadline is not None and time.time() > deadline:  # (the finished ones reported first)
                     for index in sorted(procs):
                         _kill(procs.pop(index))
-                        row = _unfinished(wave_dir, index, started, len(wave))
+                        row = _unfinished(wave_dir, index, started, len(wave), caches.get(index))
                         print(f"   worker {index} ({wave[index]}) still running at the deadline: killed {row}",
                               flush=True)
                         yield wave[index], row, None

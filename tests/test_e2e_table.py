@@ -382,6 +382,92 @@ def test_an_unfinished_compile_row_keeps_the_groups_rows_and_records_its_lower_b
     assert target.needed.startswith("<= 1.5 (still compiling at the call's deadline: at least this)")
 
 
+def test_compile_workers_with_compile_cache_each_get_their_own_cache_and_report_what_it_held(tmp_path,
+                                                                                             stand_in_worker):
+    import time
+
+    run_workers, write = stand_in_worker
+    # index 0 reports where its caches were; index 1 (its cache left by an earlier attempt) is killed at the deadline
+    script = write("(workdir / f'env_{index}').write_text(os.environ['TORCHINDUCTOR_CACHE_DIR'] + ' ' + "
+                   "os.environ['TRITON_CACHE_DIR'])\n"
+                   "if index == 1:\n"
+                   "    time.sleep(600)\n"
+                   "write_result(workdir, index, {'method': 'unpruned', 'ratio': '-', 'total_ms': 1.0}, torch.ones(1))\n")
+    dirs = {m: tmp_path / "cache" / m for m in ("unpruned", "fastv@0.8")}
+    (dirs["fastv@0.8"] / "triton").mkdir(parents=True)
+    (dirs["fastv@0.8"] / "triton" / "kernel.cubin").write_bytes(b"x")
+    got = list(run_workers(script, [], ["unpruned", "fastv@0.8"], tmp_path / "work", 2, time.time() + 10.0, dirs))
+    wave = tmp_path / "work" / "wave_0"
+    for index, method in enumerate(dirs):
+        assert (wave / f"env_{index}").read_text() == f"{dirs[method]} {dirs[method] / 'triton'}"
+    assert [m for m, _, _ in got] == ["unpruned", "fastv@0.8"]
+    assert got[1][1]["cache"] == {"dir": str(dirs["fastv@0.8"]), "files_before": 1}
+
+
+def test_a_row_compiled_after_killed_attempts_carries_them_and_its_compile_target_is_not_met(monkeypatch):
+    bench = _bench_e2e()
+    attempts = iter([
+        {"unfinished_after_s": 585.0, "compiled": False, "side_by_side": 2, "cache": {"dir": "d", "files_before": 0}},
+        {"unfinished_after_s": 590.0, "compiled": False, "side_by_side": 2, "cache": {"dir": "d", "files_before": 7}},
+        {"method": "geoscaffold", "ratio": 0.8, "total_ms": 30.0, "compile_s": 300.0,
+         "compile_checks": {"new_observation": {"graphs": 0}, "cache": {"dir": "d", "files_before": 40}}},
+    ])
+
+    def fake_measure(policy, inputs, shape, batch, engine, methods, device, args, new_inputs=None):
+        row = next(attempts)
+        yield "geoscaffold@0.8", row, None if "unfinished_after_s" in row else torch.ones(1, 2)
+
+    monkeypatch.setattr(bench, "_measure", fake_measure)
+    group = ("slots3_text200", 1, "compile:max-autotune")
+    key = "compile:max-autotune|slots3_text200|1|geoscaffold|0.8"
+    rows = [{"shape": group[0], "batch": 1, "engine": group[2], "method": "unpruned", "ratio": "-",
+             "total_ms": 36.0, "compile_s": 400.0}]
+    reference = {"compile:max-autotune|slots3_text200|1|unpruned|-": bench._encode_actions(torch.zeros(1, 2))}
+    checks = {"compile:max-autotune|slots3_text200|1|unpruned|-": {"cache": {"dir": "u", "files_before": 0},
+                                                                    "run": "run"}}
+    args = type("Args", (), {"run": "run"})()
+    for _ in range(3):  # three --resume calls: killed, killed (warm), compiled (warm)
+        bench._run_group(None, {}, *group, ["unpruned", "geoscaffold@0.8"], rows, reference, checks,
+                         lambda: None, torch.device("cpu"), args)
+    record = checks[key]
+    assert record["cache"]["files_before"] == 40
+    assert [a["unfinished_after_s"] for a in record["earlier_attempts"]] == [585.0, 590.0]
+    assert all("earlier_attempts" not in a for a in record["earlier_attempts"])
+    # e2e_table: 300 / 400 s would pass, but the row compiled warm: not a cold ratio, so not met, and it says why
+    data = {**DATA, "columns": bench.COLUMNS, "rows": [[r.get(c) for c in bench.COLUMNS] for r in rows]}
+    (target,) = [t for t in check_targets(rows_of(data), checks=checks) if t.name == "compiles"]
+    assert (target.value, target.met) == (0.75, False)
+    assert target.needed == ("<= 1.5 (cold compiles; geoscaffold compiled warm, cold attempt killed after 585.0 s)")
+    # both cold: the same ratio is met
+    record["cache"]["files_before"] = 0
+    (target,) = [t for t in check_targets(rows_of(data), checks=checks) if t.name == "compiles"]
+    assert (target.needed, target.met) == ("<= 1.5", True)
+    # the notes of one target share its parentheses
+    checks["compile:max-autotune|slots3_text200|1|unpruned|-"].update(run="another", cache={"files_before": 3})
+    (target,) = [t for t in check_targets(rows_of(data), checks=checks) if t.name == "compiles"]
+    assert target.needed == "<= 1.5 (in another process than the unpruned row; cold compiles; unpruned compiled warm)"
+
+
+def test_compile_cache_rows_compile_in_their_own_process_and_cache(tmp_path, counted_bench):
+    # --compile-cache: each row in a worker with its own persistent caches, so an attempt killed at a device
+    # call's limit leaves its work for the next one (lerobot's "max-autotune" compiles longer than a call)
+    bench, builds = counted_bench
+    cache = tmp_path / "cache"
+    args = ["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engines", "compile", "--compile-modes",
+            "default", "--shapes", "slots3_text200", "--batches", "1", "--steps", "2", "--iters", "1", "--resume",
+            "--compile-cache", str(cache), "--methods", "unpruned"]
+    assert bench.main(args) == 0
+    assert builds == []  # (the row compiled in a worker, not in this process)
+    key = "compile:default|slots3_text200|1|unpruned|-"
+    row_dir = bench.row_cache_dir(cache, "default", "slots3_text200", 1, "unpruned")
+    first = json.loads((tmp_path / "e2e_cpu.json").read_text())["compile_checks"][key]
+    assert first["cache"] == {"dir": str(row_dir), "files_before": 0}
+    assert any(p.is_file() for p in row_dir.rglob("*"))  # inductor wrote into the row's own dir
+    assert bench.main(args + ["--redo", "unpruned"]) == 0
+    again = json.loads((tmp_path / "e2e_cpu.json").read_text())["compile_checks"][key]
+    assert again["cache"]["files_before"] > 0 and again["new_observation"]["graphs"] == 0
+
+
 def test_compile_rows_without_stored_unpruned_actions_run_the_pruned_rows_first(tmp_path, monkeypatch):
     # a file of session 28 kept the unpruned compile row's timing but not its actions: the pruned rows (which
     # nothing can stand in for) are measured first, the unpruned one again last, and max_diff of the earlier
