@@ -85,6 +85,8 @@
 #   environment variables for the driver, such as CUDA_MODULE_LOADING=EAGER, go before the script's command).
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
 # GEOSCAFFOLD_COMPILE_REDO: methods the e2e_compile step compiles again although the file has them (--redo).
+# GEOSCAFFOLD_COMPILE_METHODS: the e2e_compile step's rows, in order (default
+#   unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding; side by side in waves of GEOSCAFFOLD_COMPILE_PARALLEL).
 # GEOSCAFFOLD_COMPILE_CACHE=1: the e2e_compile step keeps each row's inductor / Triton caches in
 #   .gpu_state/compile_cache/ (bench_e2e.py --compile-cache), which stays on a warm machine between calls: a row
 #   killed at one call's deadline (lerobot's "max-autotune" autotunes on top of the ~420 s) compiles warm in the
@@ -241,7 +243,8 @@ graph+blocks+images+time+merged_all+cat,graph+blocks+images+time+merged_all+cat+
                    --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
                    --redo "${GEOSCAFFOLD_COMPILE_REDO:-}" \
                    ${GEOSCAFFOLD_COMPILE_CACHE:+--compile-cache .gpu_state/compile_cache} \
-                   --methods unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding; keep_e2e ;;
+                   --methods "${GEOSCAFFOLD_COMPILE_METHODS:-unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding}"
+                 keep_e2e ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
                     tests=\$?; python benchmarks/bench_transformers.py --out '$out' --profile-decode && exit \$tests" ;;
     *) echo "unknown step $1" ;;
