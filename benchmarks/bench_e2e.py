@@ -70,7 +70,11 @@ rows compiling beside it and then timing; in a worker, ``build_s`` and ``side_by
 measured it, so that a compile-time ratio is read only between rows of one process, one host). Rows measured at another precision than asked for
 are measured again. ``--parallel-compiles N`` compiles up to N compile rows side by side, one process each, and
 times each alone (``e2e_workers.py``): a cold full-size compile takes 7-8 minutes, nearly all of it
-single-threaded, so a group fits one device call only that way.
+single-threaded, so a group fits one device call only that way. ``--compile-cache DIR`` runs every compile row in
+a worker with its own persistent inductor / Triton cache (``DIR/<mode>/<shape>_B<batch>_<method>``): lerobot's
+``"max-autotune"`` autotunes GEMMs and kernels on top of that, longer than one call, and a row killed at the
+deadline leaves its autotuning there for the next ``--resume``. Its ``compile_checks`` then record the cache's
+``files_before`` and the killed ``earlier_attempts``; such a compile time is not a cold one (``e2e_table.py``).
 """
 
 from __future__ import annotations
