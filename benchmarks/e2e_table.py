@@ -137,14 +137,26 @@ def over_stages(row: dict[str, Any]) -> float | None:
     return round(total - sum(stages), 2)
 
 
-def table4(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One table per (shape, batch): engine x method, stage times (ms), speedups, compile / capture time."""
+def _compile_cell(row: dict[str, Any], checks: dict[str, Any]) -> Any:
+    """A row's ``compile s`` cell: its seconds, marked where it compiled from a cache its own killed attempts had
+    filled (``bench_e2e.py --compile-cache``), with the earliest (cold) attempt's seconds as a lower bound."""
+    seconds = row.get("compile_s")
+    record = checks.get(f"{row['engine']}|{row['shape']}|{row['batch']}|{row['method']}|{row['ratio']}", {})
+    if seconds is None or record.get("cache", {}).get("files_before", 0) <= 0:
+        return seconds
+    cold = (record.get("earlier_attempts") or [{}])[0].get("unfinished_after_s")
+    return f"{seconds} warm" + (f" (cold > {cold})" if cold else "")
+
+
+def table4(rows: list[dict[str, Any]], checks: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+    """One table per (shape, batch): engine x method, stage times (ms), speedups, compile / capture time.
+    ``checks``: the file's ``compile_checks`` (a compile time from a warm cache says so)."""
     tables = []
     for (shape, batch), group in _groups(rows):
         group = sorted(group, key=lambda r: (_engine_rank(r["engine"]), _method_rank(r)))
         cells = [[r["engine"], r["method"], r.get("ratio"), r.get("encode_ms"), r.get("prefill_ms"),
                   r.get("denoise_ms"), r.get("total_ms"), over_stages(r), r.get("total_speedup"),
-                  r.get("prefill_speedup"), r.get("compile_s"), r.get("capture_s"), r.get("max_diff")]
+                  r.get("prefill_speedup"), _compile_cell(r, checks or {}), r.get("capture_s"), r.get("max_diff")]
                  for r in group]
         tables.append({"title": f"pi0.5 action call, {SHAPE_TITLES.get(shape, shape)}, B={batch} (ms; x: speedup "
                                 "over the same engine unpruned; max diff: actions against it, same noise)",
@@ -327,7 +339,7 @@ def e2e_tables(data: dict) -> list[dict[str, Any]]:
     target_table = {"title": f"Issue 15's targets on these rows: {met} of {len(targets)} met "
                              "(value: the ratio each target bounds; benchmarks/e2e_table.py)",
                     "columns": TARGET_COLUMNS, "rows": [t.cells() for t in targets], "notes": data.get("notes")}
-    return [{**meta, **t} for t in (*table4(rows), target_table)]
+    return [{**meta, **t} for t in (*table4(rows, data.get("compile_checks")), target_table)]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from benchmarks.e2e_table import check_targets, e2e_tables, main, rows_of, table4
+from benchmarks.e2e_table import TABLE4_COLUMNS, check_targets, e2e_tables, main, rows_of, table4
 from benchmarks.report import ResultsError, load_results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -438,6 +438,9 @@ def test_a_row_compiled_after_killed_attempts_carries_them_and_its_compile_targe
     (target,) = [t for t in check_targets(rows_of(data), checks=checks) if t.name == "compiles"]
     assert (target.value, target.met) == (0.75, False)
     assert target.needed == ("<= 1.5 (cold compiles; geoscaffold compiled warm, cold attempt killed after 585.0 s)")
+    # and the Table 4 cell says the compile time is a warm one, with the cold attempt's lower bound
+    cells = {row[1]: row[TABLE4_COLUMNS.index("compile s")] for row in table4(rows_of(data), checks)[0]["rows"]}
+    assert cells == {"unpruned": 400.0, "geoscaffold": "300.0 warm (cold > 585.0)"}
     # both cold: the same ratio is met
     record["cache"]["files_before"] = 0
     (target,) = [t for t in check_targets(rows_of(data), checks=checks) if t.name == "compiles"]
