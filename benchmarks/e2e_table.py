@@ -142,6 +142,8 @@ def _compile_cell(row: dict[str, Any], checks: dict[str, Any]) -> Any:
     filled (``bench_e2e.py --compile-cache``), with the earliest (cold) attempt's seconds as a lower bound."""
     seconds = row.get("compile_s")
     record = checks.get(f"{row['engine']}|{row['shape']}|{row['batch']}|{row['method']}|{row['ratio']}", {})
+    if seconds is None and "unfinished_after_s" in record:  # a row of _killed_rows
+        return f"> {record['unfinished_after_s']} ({_killed_state(record)} at the deadline)"
     if seconds is None or record.get("cache", {}).get("files_before", 0) <= 0:
         return seconds
     cold = (record.get("earlier_attempts") or [{}])[0].get("unfinished_after_s")
@@ -153,7 +155,8 @@ def table4(rows: list[dict[str, Any]], checks: dict[str, Any] | None = None) -> 
     ``checks``: the file's ``compile_checks`` (a compile time from a warm cache says so)."""
     tables = []
     for (shape, batch), group in _groups(rows):
-        group = sorted(group, key=lambda r: (_engine_rank(r["engine"]), _method_rank(r)))
+        group = sorted([*group, *_killed_rows(shape, batch, group, checks or {})],
+                       key=lambda r: (_engine_rank(r["engine"]), _method_rank(r)))
         cells = [[r["engine"], r["method"], r.get("ratio"), r.get("encode_ms"), r.get("prefill_ms"),
                   r.get("denoise_ms"), r.get("total_ms"), over_stages(r), r.get("total_speedup"),
                   r.get("prefill_speedup"), _compile_cell(r, checks or {}), r.get("capture_s"), r.get("max_diff")]
@@ -162,6 +165,22 @@ def table4(rows: list[dict[str, Any]], checks: dict[str, Any] | None = None) -> 
                                 "over the same engine unpruned; max diff: actions against it, same noise)",
                        "columns": TABLE4_COLUMNS, "rows": cells})
     return tables
+
+
+def _killed_rows(shape: str, batch: int, group: list[dict[str, Any]],
+                 checks: dict[str, Any]) -> list[dict[str, Any]]:
+    """A row for each compile worker killed at a deadline (``unfinished_after_s`` in its checks) that no measured
+    row of the group replaces: Table 4 then shows the attempt (its ``compile s`` cell a lower bound) rather than
+    leaving the row out, as lerobot's ``"max-autotune"`` would have been on the H100 (session 58)."""
+    measured = {(r["engine"], r["method"], str(r["ratio"])) for r in group}
+    out = []
+    for name, record in checks.items():
+        engine, row_shape, row_batch, method, ratio = name.split("|")
+        if ((row_shape, row_batch) == (shape, str(batch)) and "unfinished_after_s" in record
+                and (engine, method, ratio) not in measured):
+            out.append({"engine": engine, "shape": shape, "batch": batch, "method": method,
+                        "ratio": ratio if ratio == "-" else float(ratio)})
+    return out
 
 
 def _at_least(name: str, key: tuple, row: dict[str, Any], value: float | None, bound: float) -> Target | None:
@@ -233,25 +252,39 @@ def _compile_check_targets(key: tuple[str, int, str], group: list[dict[str, Any]
 
 def _unfinished_compiles(key: tuple[str, int, str], group: list[dict[str, Any]],
                          checks: dict[str, Any]) -> list[Target | None]:
-    """A pruned compile row whose worker was killed at the call's deadline (``unfinished_after_s`` in its checks,
-    no row; ``e2e_workers``): its ``compiles`` target with the lower bound it gives, never met (the row is not
-    measured; a bound above 1.5x is a miss either way)."""
+    """A compile row whose worker was killed at the call's deadline (``unfinished_after_s`` in its checks, no
+    row; ``e2e_workers``): its ``compiles`` target, never met (the row is not measured). With the unpruned row
+    measured, the value is the lower bound the killed row gives (a bound above 1.5x is a miss either way); with
+    the unpruned row killed too, no ratio is known and the value says how long each ran before it was killed."""
     shape, batch, engine = key
     base = next((r for r in group if r["method"] == "unpruned"), None)
-    if base is None or not _number(base.get("compile_s")):
+    base_killed = checks.get(f"{engine}|{shape}|{batch}|unpruned|-", {}).get("unfinished_after_s")
+    if (base is None or not _number(base.get("compile_s"))) and base_killed is None:
         return []
     measured = {(r["method"], str(r["ratio"])) for r in group}
     out: list[Target | None] = []
     for name, record in checks.items():
         row_engine, row_shape, row_batch, method, ratio = name.split("|")
-        if ((row_engine, row_shape, row_batch) != (engine, shape, str(batch)) or "unfinished_after_s" not in record
-                or method == "unpruned" or (method, ratio) in measured):
+        if (row_engine, row_shape, row_batch) != (engine, shape, str(batch)) or method == "unpruned":
             continue
-        bound = round(float(record["unfinished_after_s"]) / float(base["compile_s"]), 3)
-        state = "compiled, not timed" if record.get("compiled") else "still compiling"
-        out.append(Target("compiles", shape, batch, engine, f"{method}@{ratio}", bound,
-                          f"<= {COMPILE_TIME_LIMIT} ({state} at the call's deadline: at least this)", False))
+        killed = record.get("unfinished_after_s")
+        if base_killed is not None and ((method, ratio) in measured or killed is not None):
+            mine = "timed" if (method, ratio) in measured else f"{_killed_state(record)} > {killed} s"
+            out.append(Target("compiles", shape, batch, engine, f"{method}@{ratio}",
+                              f"unpruned > {base_killed} s, this {mine}",
+                              f"<= {COMPILE_TIME_LIMIT} (unpruned still compiling at the call's deadline: no ratio)",
+                              False))
+        elif killed is not None and (method, ratio) not in measured:
+            out.append(Target("compiles", shape, batch, engine, f"{method}@{ratio}",
+                              round(float(killed) / float(base["compile_s"]), 3),
+                              f"<= {COMPILE_TIME_LIMIT} ({_killed_state(record)} at the call's deadline: "
+                              "at least this)", False))
     return out
+
+
+def _killed_state(record: dict[str, Any]) -> str:
+    """What a killed compile worker had reached (``e2e_workers``: ``compiled`` once its first call returned)."""
+    return "compiled, not timed" if record.get("compiled") else "still compiling"
 
 
 def _side_by_side_note(target: Target | None, checks: dict[str, Any]) -> Target | None:
@@ -305,7 +338,10 @@ def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None =
     the file's ``compile_checks`` (``bench_e2e.py``)."""
     targets: list[Target | None] = []
     for (shape, batch), group in _groups(rows):
-        engines = sorted({r["engine"] for r in group}, key=_engine_rank)
+        # (a compile mode whose every row was killed at a deadline has checks but no rows: its targets still say so)
+        killed = {name.split("|")[0] for name, record in (checks or {}).items()
+                  if "unfinished_after_s" in record and name.split("|")[1:3] == [shape, str(batch)]}
+        engines = sorted({r["engine"] for r in group} | killed, key=_engine_rank)
         for engine in engines:
             mine = _engine_targets((shape, batch, engine), [r for r in group if r["engine"] == engine])
             if engine.startswith("compile:") and checks:

@@ -90,7 +90,8 @@
 # GEOSCAFFOLD_COMPILE_CACHE=1: the e2e_compile step keeps each row's inductor / Triton caches in
 #   .gpu_state/compile_cache/ (bench_e2e.py --compile-cache), which stays on a warm machine between calls: a row
 #   killed at one call's deadline (lerobot's "max-autotune" autotunes on top of the ~420 s) compiles warm in the
-#   next call. Its compile time is then not a cold one (e2e_table says so and counts its target as not met).
+#   next call (what it had autotuned and compiled; the tracing and passes before lowering are redone). Its compile
+#   time is then not a cold one (e2e_table says so and counts its target as not met).
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
 # GEOSCAFFOLD_SESSION_BUDGET=592 with the device tool's 600 s) and logs dynamo's graph breaks and recompiles
 # (TORCH_LOGS, default graph_breaks,recompiles). GEOSCAFFOLD_COMPILE_PARALLEL: rows compiled side by side, one

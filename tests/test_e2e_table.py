@@ -382,6 +382,32 @@ def test_an_unfinished_compile_row_keeps_the_groups_rows_and_records_its_lower_b
     assert target.needed.startswith("<= 1.5 (still compiling at the call's deadline: at least this)")
 
 
+def test_a_compile_mode_whose_unpruned_row_was_killed_still_lists_its_compile_targets_unmet():
+    # lerobot's "max-autotune" outlasted a device call on the H100 (session 58): both rows killed, no row at all
+    # (a mode ROWS lacks, so that every row of it is one this test adds)
+    mode = "compile:max-autotune-no-cudagraphs"
+    checks = {f"{mode}|slots3_text200|1|unpruned|-": {"unfinished_after_s": 525.3, "compiled": False},
+              f"{mode}|slots3_text200|1|geoscaffold|0.8": {"unfinished_after_s": 525.6, "compiled": True},
+              f"{mode}|cams2_text48|1|fastv|0.8": {"unfinished_after_s": 10.0, "compiled": False}}
+    rows = rows_of(DATA)
+    targets = [t for t in check_targets(rows, checks=checks) if t.engine == mode]
+    assert [(t.name, t.shape, t.row, t.value, t.met) for t in targets] == [
+        ("compiles", "slots3_text200", "geoscaffold@0.8", "unpruned > 525.3 s, this compiled, not timed > 525.6 s",
+         False)]  # (no unpruned record for cams2_text48: nothing to bound the FastV row against)
+    assert targets[0].needed == "<= 1.5 (unpruned still compiling at the call's deadline: no ratio)"
+    # and Table 4 shows both attempts, with their seconds as lower bounds (the 2-camera FastV record: not in this group)
+    tables = {t["title"]: t["rows"] for t in table4(rows, checks)}
+    (slots3,) = [r for title, r in tables.items() if "3 camera slots" in title]
+    compile_s = TABLE4_COLUMNS.index("compile s")
+    assert [(r[1], r[2], r[compile_s]) for r in slots3 if r[0] == mode] == [
+        ("unpruned", "-", "> 525.3 (still compiling at the deadline)"),
+        ("geoscaffold", 0.8, "> 525.6 (compiled, not timed at the deadline)")]
+    # a pruned row timed beside a killed unpruned one: still no ratio, so not met
+    timed = {**rows[0], "engine": mode, "method": "geoscaffold", "ratio": 0.8, "compile_s": 300.0}
+    (target,) = [t for t in check_targets([*rows, timed], checks=checks) if t.engine == mode]
+    assert (target.value, target.met) == ("unpruned > 525.3 s, this timed", False)
+
+
 def test_compile_workers_with_compile_cache_each_get_their_own_cache_and_report_what_it_held(tmp_path,
                                                                                              stand_in_worker):
     import time
