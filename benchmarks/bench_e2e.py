@@ -381,9 +381,12 @@ def _try_row(policy: Any, inputs: dict[str, Any], label: str, engine: str, metho
 
 
 def _in_workers(args: argparse.Namespace) -> bool:
-    """Whether compile rows run one process each: side by side, or with their own persistent caches (a row's
-    cache dir is its process's, so no row reuses what another compiled in memory)."""
-    return args.parallel_compiles > 1 or bool(getattr(args, "compile_cache", None))
+    """Whether compile rows run one process each: side by side, with their own persistent caches (a row's cache
+    dir is its process's, so no row reuses what another compiled in memory), or under a deadline
+    (``--time-budget-s``), even one at a time: a row still compiling there is then killed by this process and
+    recorded with its seconds so far, where in this process it would be lost with the run."""
+    return (args.parallel_compiles > 1 or bool(getattr(args, "compile_cache", None))
+            or getattr(args, "deadline", None) is not None)
 
 
 def row_cache_dir(root: str | Path, mode: str, shape: str, batch: int, method: str) -> Path:

@@ -95,9 +95,10 @@
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
 # GEOSCAFFOLD_SESSION_BUDGET=592 with the device tool's 600 s) and logs dynamo's graph breaks and recompiles
 # (TORCH_LOGS, default graph_breaks,recompiles). GEOSCAFFOLD_COMPILE_PARALLEL: rows compiled side by side, one
-# process each, timed one at a time (default 2; 1: one after the other). Not 4: one row compiled alone took about
-# 530 of a call's ~590 s (session 29), so side-by-side rows each have ~10% slack, and a row whose compile has not
-# ended by the limit is lost; a wave of 2 on the 16-core machine is the least contention that still doubles a call.
+# process each, timed one at a time (default 2; 1: one after the other, still one process each). Not 4: one row
+# compiled alone took about 530 of a call's ~590 s (session 29), so side-by-side rows each have ~10% slack, and a row
+# whose compile has not ended by the deadline is killed (recorded with its seconds so far: a lower bound, not a row);
+# a wave of 2 on the 16-core machine is the least contention that still doubles a call.
 set -uo pipefail
 out="${1:-benchmarks/results}"
 shift || true

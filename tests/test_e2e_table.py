@@ -3,6 +3,7 @@ ratios are worked out below by hand; and ``benchmarks/bench_e2e.py`` run on the 
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 from pathlib import Path
@@ -380,6 +381,19 @@ def test_an_unfinished_compile_row_keeps_the_groups_rows_and_records_its_lower_b
     (target,) = [t for t in check_targets(rows_of(data), checks=checks) if t.name == "compiles"]
     assert (target.row, target.value, target.met) == ("geoscaffold@0.8", 1.4, False)
     assert target.needed.startswith("<= 1.5 (still compiling at the call's deadline: at least this)")
+
+
+def test_compile_rows_under_a_deadline_run_in_workers_even_one_at_a_time():
+    # (one row per device call, as lerobot's "max-autotune" needs: killed at the deadline, it still leaves its seconds)
+    bench = _bench_e2e()
+
+    def args(**kw):
+        return argparse.Namespace(**{"parallel_compiles": 1, "compile_cache": None, "deadline": None, **kw})
+
+    assert not bench._in_workers(args())
+    assert bench._in_workers(args(deadline=1e10))
+    assert bench._in_workers(args(parallel_compiles=2))
+    assert bench._in_workers(args(compile_cache="cache"))
 
 
 def test_a_compile_mode_whose_unpruned_row_was_killed_still_lists_its_compile_targets_unmet():
