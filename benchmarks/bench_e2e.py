@@ -73,9 +73,9 @@ times each alone (``e2e_workers.py``): a cold full-size compile takes 7-8 minute
 single-threaded, so a group fits one device call only that way. ``--compile-cache DIR`` runs every compile row in
 a worker with its own persistent inductor / Triton cache (``DIR/<mode>/<shape>_B<batch>_<method>``): lerobot's
 ``"max-autotune"`` autotunes GEMMs and kernels on top of that, longer than one call, and a row killed at the
-deadline leaves its autotuning there for the next ``--resume`` (only that: dynamo's tracing and AOT autograd's
-passes before lowering are not kept for an unfinished compile, and on the H100 they took the first ~510 s of
-session 58's 525 s "max-autotune" attempts). Its ``compile_checks`` then record the cache's
+deadline leaves its work there for the next ``--resume`` (session 59, H200: rows killed after 531 s cold compiled in
+128.5 and 179.7 s from their caches; a cold compile longer than one call is timed whole by ``gpu_session.sh
+e2e_compile_bg`` instead). Its ``compile_checks`` then record the cache's
 ``files_before`` and the killed ``earlier_attempts``; such a compile time is not a cold one (``e2e_table.py``).
 """
 

@@ -326,7 +326,7 @@ def _warm_cache_note(target: Target | None, checks: dict[str, Any]) -> Target | 
             warm.append(f"{label} compiled warm" + (f", cold attempt killed after {cold} s" if cold else ""))
     if not warm:
         return target
-    note = f"cold compiles; {'; '.join(warm)}"
+    note = f"of cold compiles, but {'; '.join(warm)}"
     needed = f"{target.needed[:-1]}; {note})" if target.needed.endswith(")") else f"{target.needed} ({note})"
     return replace(target, needed=needed, met=False)
 

@@ -28,6 +28,13 @@
 #   e2e     whole action call per engine (eager, our whole-call graph) x method (e2e_<card>.json)
 #   e2e_compile  the same rows for lerobot's compile_model=True, reduce-overhead, B=1 (appends to e2e_<card>.json;
 #           a row still compiling when the step's time runs out leaves its seconds so far in compile_checks)
+#   e2e_compile_bg  the e2e_compile rows in a process of their own session (setsid), which outlives the device call
+#           that started it and goes on until the machine goes back: a cold compile longer than one call (lerobot's
+#           "max-autotune": > 530 s) is timed whole, the rows side by side in one process as e2e_compile's. The first
+#           call starts it and waits; each next call of this step on the same warm machine (issue it at once: an idle
+#           machine goes back ~30 s after a call) waits on; the call that sees it end copies its file into OUT and
+#           .gpu_state/. While one is started and not collected, the other e2e steps are skipped (they would time on
+#           a busy GPU and write the file it will replace).
 #   e2e_images  graph+blocks against graph+blocks+images (one vision-tower pass for all slots), 3 slots, B = 1,
 #           unpruned / GeoScaffold R = 0.8 / + drop_padding, in a fresh file OUT/images/ (both timed in one process)
 #   e2e_time  graph+blocks+images against graph+blocks+images+time (the time conditioning read from the capture's
@@ -90,8 +97,16 @@
 # GEOSCAFFOLD_COMPILE_CACHE=1: the e2e_compile step keeps each row's inductor / Triton caches in
 #   .gpu_state/compile_cache/ (bench_e2e.py --compile-cache), which stays on a warm machine between calls: a row
 #   killed at one call's deadline (lerobot's "max-autotune" autotunes on top of the ~420 s) compiles warm in the
-#   next call (what it had autotuned and compiled; the tracing and passes before lowering are redone). Its compile
-#   time is then not a cold one (e2e_table says so and counts its target as not met).
+#   next call (session 59, H200: killed after 531 s cold, then 128.5 s unpruned / 179.7 s GeoScaffold from the
+#   caches). Its compile time is then not a cold one (e2e_table says so and counts its target as not met); for a
+#   cold compile longer than a call, use e2e_compile_bg.
+# GEOSCAFFOLD_COMPILE_ARGS: extra bench_e2e.py arguments of the e2e_compile and e2e_compile_bg steps, after theirs
+#   (e.g. "--shapes cams2_text48"; the CPU test of e2e_compile_bg passes "--size tiny --device cpu").
+# GEOSCAFFOLD_COMPILE_BG_BUDGET_S: seconds the e2e_compile_bg process may compile and time (bench_e2e.py
+#   --time-budget-s; default 1500: a machine is held for at most 30 minutes, and a session has 30 minutes of device
+#   time, its start included).
+# GEOSCAFFOLD_STATE_DIR: where steps keep state between calls on one warm machine (default .gpu_state, git-ignored):
+#   the e2e files, the compile caches, the e2e_compile_bg process's pid, log and file.
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
 # GEOSCAFFOLD_SESSION_BUDGET=592 with the device tool's 600 s) and logs dynamo's graph breaks and recompiles
 # (TORCH_LOGS, default graph_breaks,recompiles). GEOSCAFFOLD_COMPILE_PARALLEL: rows compiled side by side, one
@@ -101,6 +116,8 @@
 # a wave of 2 on the 16-core machine is the least contention that still doubles a call.
 set -uo pipefail
 out="${1:-benchmarks/results}"
+state="${GEOSCAFFOLD_STATE_DIR:-.gpu_state}"
+bg_dir="$state/compile_bg"
 shift || true
 steps="${*:-kernel policy tests}"
 deadline=$((SECONDS + ${GEOSCAFFOLD_SESSION_BUDGET:-570}))
@@ -172,10 +189,10 @@ seed_e2e() {  # this card's e2e file only (what bench_e2e.py --resume reads): th
   local slug file
   slug=$(python -c "import sys, torch; sys.path.insert(0, 'benchmarks'); from bench_policy import _slug
 print(_slug(torch.cuda.get_device_name()))" 2>/dev/null) || return 0
-  for file in ".gpu_state/e2e_$slug.json" "benchmarks/results/e2e_$slug.json"; do
+  for file in "$state/e2e_$slug.json" "benchmarks/results/e2e_$slug.json"; do
     [[ -f "$file" && ! -f "$out/$(basename "$file")" ]] && cp "$file" "$out/"; done; return 0
 }
-keep_e2e() { mkdir -p .gpu_state && cp "$out"/e2e_*.json .gpu_state/ 2>/dev/null; e2e_targets; }
+keep_e2e() { mkdir -p "$state" && cp "$out"/e2e_*.json "$state"/ 2>/dev/null; e2e_targets; }
 compare() {  # compare <step> <limit> <dir> <engines> <shapes>: engines timed in one process at B = 1 over
   # unpruned / GeoScaffold R = 0.8 / + drop_padding, in a fresh file OUT/<dir>/, then its tables
   local name=$1 limit=$2 dir=$3 engines=$4 shapes=$5 file
@@ -184,7 +201,47 @@ compare() {  # compare <step> <limit> <dir> <engines> <shapes>: engines timed in
   for file in "$out/$dir"/e2e_*.json; do [[ -f "$file" ]] && python benchmarks/e2e_table.py "$file" | head -40; done
   return 0
 }
+# the e2e_compile rows: bench_e2e.py's arguments after --out, --resume and --time-budget-s (an array: --redo's value
+# may be empty; GEOSCAFFOLD_COMPILE_ARGS is split into words on purpose)
+# shellcheck disable=SC2206
+compile_argv=(--engines compile --parallel-compiles "${GEOSCAFFOLD_COMPILE_PARALLEL:-2}"
+  --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200
+  --redo "${GEOSCAFFOLD_COMPILE_REDO:-}" ${GEOSCAFFOLD_COMPILE_CACHE:+--compile-cache "$state/compile_cache"}
+  --methods "${GEOSCAFFOLD_COMPILE_METHODS:-unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding}"
+  ${GEOSCAFFOLD_COMPILE_ARGS:-})
+e2e_compile_bg() {  # start the compile rows in a session of their own, or wait on the one an earlier call started;
+  # collect its file once it has ended (the step list above)
+  if [[ ! -f "$bg_dir/pid" ]]; then
+    rm -rf "$bg_dir" && mkdir -p "$bg_dir/out"
+    local here=$out; out="$bg_dir/out"; seed_e2e; out=$here
+    # (its rc file is written when bench_e2e.py ends: a process that is gone without one was killed)
+    TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" setsid bash -c \
+      'python benchmarks/bench_e2e.py "$@" >"$0/run.log" 2>&1 </dev/null; echo $? >"$0/rc"' "$bg_dir" \
+      --out "$bg_dir/out" --resume --time-budget-s "${GEOSCAFFOLD_COMPILE_BG_BUDGET_S:-1500}" "${compile_argv[@]}" &
+    echo $! >"$bg_dir/pid"; date +%s >"$bg_dir/started"
+    echo "== e2e_compile_bg: started pid $(cat "$bg_dir/pid") in its own session: bench_e2e.py --time-budget-s" \
+      "${GEOSCAFFOLD_COMPILE_BG_BUDGET_S:-1500} ${compile_argv[*]}"
+  else
+    echo "== e2e_compile_bg: waiting on pid $(cat "$bg_dir/pid"), started $(( $(date +%s) - $(cat "$bg_dir/started") ))s ago"
+  fi
+  local pid; pid=$(cat "$bg_dir/pid")
+  while [[ ! -f "$bg_dir/rc" ]] && kill -0 "$pid" 2>/dev/null && ((deadline - SECONDS > 15)); do sleep 2; done
+  local ran=$(( $(date +%s) - $(cat "$bg_dir/started") ))
+  cp "$bg_dir/run.log" "$logs/e2e_compile_bg.log" 2>/dev/null
+  if [[ ! -f "$bg_dir/rc" ]] && kill -0 "$pid" 2>/dev/null; then
+    echo "   still running after ${ran}s: run this step again at once on the same machine"
+    tail -5 "$logs/e2e_compile_bg.log" 2>/dev/null; return 0
+  fi
+  echo "   ended after ${ran}s, rc=$(cat "$bg_dir/rc" 2>/dev/null || echo 'none (killed)')"
+  tail -25 "$logs/e2e_compile_bg.log" 2>/dev/null
+  cp "$bg_dir"/out/e2e_*.json "$out"/ 2>/dev/null
+  rm -f "$bg_dir/pid"
+  keep_e2e
+}
 run_step() {
+  if [[ $1 == e2e* && $1 != e2e_compile_bg && -f "$bg_dir/pid" ]]; then
+    echo "== $1: skipped, the e2e_compile_bg process (pid $(cat "$bg_dir/pid")) is not collected yet"; return 0
+  fi
   case $1 in
     tune) step tune 120 python benchmarks/tune_kernel.py --out "$out" --budget-s "${GEOSCAFFOLD_TUNE_S:-100}"
           if [[ -f "$out/best_config.json" ]]; then config=(--config "$out/best_config.json")
@@ -240,13 +297,10 @@ graph+blocks+images+time+merged_all+cat,graph+blocks+images+time+merged_all+cat+
     profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \
-                   step e2e_compile 590 python benchmarks/bench_e2e.py --out "$out" --resume --engines compile \
-                   --parallel-compiles "${GEOSCAFFOLD_COMPILE_PARALLEL:-2}" --time-budget-s $((budget - 10)) \
-                   --compile-modes "${GEOSCAFFOLD_COMPILE_MODES:-reduce-overhead}" --batches 1 --shapes slots3_text200 \
-                   --redo "${GEOSCAFFOLD_COMPILE_REDO:-}" \
-                   ${GEOSCAFFOLD_COMPILE_CACHE:+--compile-cache .gpu_state/compile_cache} \
-                   --methods "${GEOSCAFFOLD_COMPILE_METHODS:-unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding}"
+                   step e2e_compile 590 python benchmarks/bench_e2e.py --out "$out" --resume \
+                   --time-budget-s $((budget - 10)) "${compile_argv[@]}"
                  keep_e2e ;;
+    e2e_compile_bg) e2e_compile_bg ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
                     tests=\$?; python benchmarks/bench_transformers.py --out '$out' --profile-decode && exit \$tests" ;;
     *) echo "unknown step $1" ;;

@@ -477,7 +477,7 @@ def test_a_row_compiled_after_killed_attempts_carries_them_and_its_compile_targe
     data = {**DATA, "columns": bench.COLUMNS, "rows": [[r.get(c) for c in bench.COLUMNS] for r in rows]}
     (target,) = [t for t in check_targets(rows_of(data), checks=checks) if t.name == "compiles"]
     assert (target.value, target.met) == (0.75, False)
-    assert target.needed == ("<= 1.5 (cold compiles; geoscaffold compiled warm, cold attempt killed after 585.0 s)")
+    assert target.needed == ("<= 1.5 (of cold compiles, but geoscaffold compiled warm, cold attempt killed after 585.0 s)")
     # and the Table 4 cell says the compile time is a warm one, with the cold attempt's lower bound
     cells = {row[1]: row[TABLE4_COLUMNS.index("compile s")] for row in table4(rows_of(data), checks)[0]["rows"]}
     assert cells == {"unpruned": 400.0, "geoscaffold": "300.0 warm (cold > 585.0)"}
@@ -488,7 +488,7 @@ def test_a_row_compiled_after_killed_attempts_carries_them_and_its_compile_targe
     # the notes of one target share its parentheses
     checks["compile:max-autotune|slots3_text200|1|unpruned|-"].update(run="another", cache={"files_before": 3})
     (target,) = [t for t in check_targets(rows_of(data), checks=checks) if t.name == "compiles"]
-    assert target.needed == "<= 1.5 (in another process than the unpruned row; cold compiles; unpruned compiled warm)"
+    assert target.needed == "<= 1.5 (in another process than the unpruned row; of cold compiles, but unpruned compiled warm)"
 
 
 def test_compile_cache_rows_compile_in_their_own_process_and_cache(tmp_path, counted_bench):

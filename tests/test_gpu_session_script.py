@@ -1,13 +1,19 @@
-"""``benchmarks/gpu_session.sh``'s fastpath step on the CPU: it runs one pytest process per test, and the ``;``-separated
-groups of ``GEOSCAFFOLD_FASTPATH_K`` in the order given (the GPU tests skip here, which is enough to see the order)."""
+"""``benchmarks/gpu_session.sh`` on the CPU. Its fastpath step runs one pytest process per test, and the ``;``-separated
+groups of ``GEOSCAFFOLD_FASTPATH_K`` in the order given (the GPU tests skip here, which is enough to see the order).
+Its e2e_compile_bg step compiles in a process that outlives the call (the tiny pi0.5 on the CPU stands in)."""
 
 from __future__ import annotations
 
 import ast
+import contextlib
+import json
 import os
 import re
 import shutil
+import signal
 import subprocess
+import sys
+import tarfile
 from pathlib import Path
 
 import pytest
@@ -36,3 +42,45 @@ def test_fastpath_groups_run_in_the_order_given(tmp_path):
     # the groups' order, not the file's (the demo test is defined after the other), and a test two groups name once
     assert ran == ["test_demo_times_the_whole_call_graph",
                    "test_select_op_under_reduce_overhead_creates_no_pool_tables"], log[-3000:]
+
+
+def _session(out: Path, steps: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", "benchmarks/gpu_session.sh", str(out), *steps.split()], cwd=ROOT, check=False,
+                          env=env, capture_output=True, text=True, timeout=900)
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("setsid") is None, reason="needs bash and setsid")
+def test_compile_bg_outlives_the_call_that_started_it_and_a_later_call_collects_its_rows(tmp_path):
+    # lerobot's "max-autotune" compiles longer than one device call (> 530 s cold): the step's process must run on
+    # after the script that started it returned, and a later call on the same machine must bring its rows back
+    state = tmp_path / "state"
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+               GEOSCAFFOLD_STATE_DIR=str(state), GEOSCAFFOLD_COMPILE_MODES="default",
+               GEOSCAFFOLD_COMPILE_METHODS="unpruned", GEOSCAFFOLD_COMPILE_PARALLEL="1",
+               GEOSCAFFOLD_COMPILE_ARGS="--size tiny --device cpu --steps 2 --iters 1",
+               GEOSCAFFOLD_SESSION_BUDGET="20")
+    pid_file = state / "compile_bg" / "pid"
+    try:
+        # a 20 s call ends while the worker is still importing, building and compiling
+        first = _session(tmp_path / "out1", "e2e_compile_bg e2e_b1", env)
+        assert "still running after" in first.stdout, first.stdout + first.stderr[-3000:]
+        # and the other e2e steps wait for it (they would time on a busy machine and write the file it replaces)
+        assert "== e2e_b1: skipped, the e2e_compile_bg process" in first.stdout
+        os.kill(int(pid_file.read_text()), 0)  # (raises if the process died with the call)
+        second = _session(tmp_path / "out2", "e2e_compile_bg", dict(env, GEOSCAFFOLD_SESSION_BUDGET="800"))
+        log = second.stdout + second.stderr[-3000:]
+        assert "== e2e_compile_bg: waiting on pid" in second.stdout and "rc=0" in second.stdout, log
+        data = json.loads((tmp_path / "out2" / "e2e_cpu.json").read_text())
+        rows = [dict(zip(data["columns"], row)) for row in data["rows"]]
+        assert [(r["engine"], r["method"], r["batch"]) for r in rows] == [("compile:default", "unpruned", 1)], log
+        assert isinstance(rows[0]["compile_s"], float) and rows[0]["compile_s"] > 0
+        assert data["compile_checks"]["compile:default|slots3_text200|1|unpruned|-"]["new_observation"]["graphs"] == 0
+        # kept for the next step on the machine, collected once, and its log came back with the call
+        assert (state / "e2e_cpu.json").read_text() == (tmp_path / "out2" / "e2e_cpu.json").read_text()
+        assert not pid_file.exists()
+        with tarfile.open(tmp_path / "out2" / "logs.tgz") as logs:
+            assert "logs/e2e_compile_bg.log" in logs.getnames()
+    finally:
+        if pid_file.exists():
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(int(pid_file.read_text()), signal.SIGKILL)
