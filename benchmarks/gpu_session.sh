@@ -87,7 +87,10 @@
 #   "--batches 1").
 # GEOSCAFFOLD_MERGED_SHAPES: shapes of the e2e_merged_all, e2e_kv, e2e_split, e2e_cat and e2e_layers steps (default cams2_text48,slots3_text200).
 # GEOSCAFFOLD_VLM_ROWS: row counts of the gemms_vlm step (default 150,162,560).
-# GEOSCAFFOLD_PROFILE_ARGS: extra arguments of the profile step (e.g. "--engine graph --batch 8").
+# GEOSCAFFOLD_PROFILE_ARGS: extra arguments of the profile step (e.g. "--engine graph --batch 8";
+#   "--engine compile:reduce-overhead": lerobot's compiled call, one cold compile per method, so give it
+#   GEOSCAFFOLD_PROFILE_S=580 and GEOSCAFFOLD_SESSION_BUDGET=590).
+# GEOSCAFFOLD_PROFILE_S: seconds the profile step may take (default 240).
 # GEOSCAFFOLD_LAUNCH_ARGS: arguments of the launch step (e.g. "--methods unpruned,geoscaffold@0.8 --label eager";
 #   environment variables for the driver, such as CUDA_MODULE_LOADING=EAGER, go before the script's command).
 # GEOSCAFFOLD_COMPILE_MODES: lerobot compile modes of the e2e_compile step (default reduce-overhead).
@@ -294,7 +297,8 @@ graph+blocks+images+time+merged_all+cat,graph+blocks+images+time+merged_all+cat+
                  --rows "${GEOSCAFFOLD_VLM_ROWS:-150,162,560}" --projections qkv_merged,o,gate,up,gate_up_merged,down \
                  --splitk-configs 64x1,64x4 ;;
     launch) step launch 240 python benchmarks/probe_launch.py --out "$out" ${GEOSCAFFOLD_LAUNCH_ARGS:-} ;;
-    profile) step profile 240 python benchmarks/profile_call.py --out "$out" ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
+    profile) step profile "${GEOSCAFFOLD_PROFILE_S:-240}" python benchmarks/profile_call.py --out "$out" \
+               ${GEOSCAFFOLD_PROFILE_ARGS:-} ;;
     e2e_compile) seed_e2e; local budget=$((deadline - SECONDS)); ((budget > 590)) && budget=590
                  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" \
                    step e2e_compile 590 python benchmarks/bench_e2e.py --out "$out" --resume \

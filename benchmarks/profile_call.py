@@ -13,6 +13,7 @@ the kernels that take longest.
     python benchmarks/profile_call.py --size tiny --device cpu --out /tmp/x     # CPU smoke: the eager call's ops
     python benchmarks/profile_call.py --out OUT --stages --methods geoscaffold@0.8+drop_padding  # whole vs stages
     python benchmarks/profile_call.py --out OUT --dump-graph     # + each graph's nodes that are not kernels
+    python benchmarks/profile_call.py --out OUT --engine compile:max-autotune   # lerobot's compiled call
 
 ``--stages`` also profiles each method's stages as ``bench_e2e`` times them (each its own CUDA graph, recorded as
 the whole call was) and lists the kernels whose time differs most between the whole call and its stages: where a
@@ -28,6 +29,15 @@ taken before the process's first profiler session (:func:`time_method`). torch k
 profiler session where CUDA graphs run (its teardown used to crash them), which can slow every later launch; until
 session 53 the methods after the first were timed so, and the pruned replay holding the host 5-7 ms against 0.4 ms
 unpruned (sessions 51-53) was measured so, while session 51's probe outside that sequence saw 0.65-1.25 ms.
+
+``--engine compile:<mode>`` profiles lerobot's own ``compile_model=True`` call instead (no stages, no graph dump):
+one policy per method, each compiled in ``<mode>`` at its first call (minutes at full size) with pruning enabled for
+the whole run, all of them before any method is timed. It answers what the compile rows' totals cannot (they have
+no per-stage split): GeoScaffold R = 0.8 saved 0.97 ms of lerobot's ``"max-autotune"`` call on an H200 (session 59)
+where the same prefill saves 3.4 ms in our graph. Cold, one full-size ``"reduce-overhead"`` compile takes 4-8
+minutes and ``"max-autotune"`` more than 530 s, so two methods fit one device call only from warm inductor caches
+(``TORCHINDUCTOR_CACHE_DIR`` / ``TRITON_CACHE_DIR``, inductor's own variables; the methods' graphs differ, so one
+dir holds both).
 
 ``--dump-graph`` keeps each whole-call graph's nodes (``CUDAGraph.enable_debug_mode``), writes them to
 ``OUT/graph_<method>.dot.gz`` and lists the nodes that are not kernels (copy-engine memcpys and memsets, host
@@ -61,7 +71,20 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_e2e import GRAPH_ENGINES, SHAPES, _build, _inputs, _parse_method, graph_options
+from bench_e2e import (
+    GRAPH_ENGINES,
+    SHAPES,
+    _build,
+    _dynamo_snapshot,
+    _inputs,
+    _parse_method,
+    _since,
+    graph_options,
+)
+
+# lerobot's own compile_model=True, per compile_mode (--engine compile:<mode>)
+COMPILE_ENGINES = tuple(f"compile:{mode}" for mode in
+                        ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"))
 from bench_policy import _slug
 
 # (class, name fragments), first match wins: cuBLAS / CUTLASS kernel names and the aten ops that call them,
@@ -281,6 +304,10 @@ def method_call(policy: Any, inputs: dict[str, Any], method: str, engine: str, n
     from geoscaffold_kernels.integrations.lerobot import capture_sample_actions, enable_pruning
 
     model = policy.model
+    if engine in COMPILE_ENGINES:  # (its pruning was enabled once, by compiled_policy: toggling it re-guards the call)
+        with torch.no_grad():
+            yield (lambda: model.sample_actions(**inputs, num_steps=num_steps)), None
+        return
     name, ratio, drop = _parse_method(method)
     handle = enable_pruning(policy, ratio=ratio, method=name, drop_padding=drop) if name != "unpruned" else None
     graphs = None
@@ -300,6 +327,36 @@ def method_call(policy: Any, inputs: dict[str, Any], method: str, engine: str, n
             graphs.disable()
         if handle is not None:
             handle.disable()
+
+
+def compiled_policy(args: argparse.Namespace, method: str, device: torch.device, dtype: str,
+                    stack: contextlib.ExitStack) -> tuple[Any, dict[str, Any]]:
+    """A policy built with lerobot's ``compile_model=True`` in ``args.engine``'s mode, ``method``'s pruning enabled on
+    it until ``stack`` closes (a ``drop_padding`` plan pinned from one uncompiled call, as ``bench_e2e.py`` does), its
+    inputs, and its first call made: the compile."""
+    from geoscaffold_kernels.integrations.lerobot import enable_pruning
+
+    mode = args.engine.partition(":")[2]
+    # (no torch._dynamo.reset() between the builds: it would drop the policies compiled before this one, which
+    # would then compile again while being timed; each instance compiles its own entry under dynamo's guards)
+    policy = _build(args, args.shape, dtype, device, mode)
+    inputs, _ = _inputs(policy, args.shape, args.batch, mode)
+    model = policy.model
+    name, ratio, drop = _parse_method(method)
+    if name != "unpruned":
+        handle = enable_pruning(policy, ratio=ratio, method=name, drop_padding=drop)
+        stack.callback(handle.disable)
+        if drop:  # (the class's method: the instance attribute is lerobot's compiled wrapper)
+            with torch.no_grad():
+                type(model).sample_actions(model, **inputs, num_steps=args.steps)
+            handle.pin_drop_plan(handle.last_drop_plan)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        model.sample_actions(**inputs, num_steps=args.steps)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    print(f"-- {method}: compiled in {time.perf_counter() - t0:.1f} s ({args.engine})", flush=True)
+    return policy, inputs
 
 
 @contextlib.contextmanager
@@ -464,7 +521,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--size", default="full", choices=["tiny", "small", "full"])
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--engine", default="graph+blocks+images", choices=GRAPH_ENGINES)
+    parser.add_argument("--engine", default="graph+blocks+images", choices=(*GRAPH_ENGINES, *COMPILE_ENGINES))
     parser.add_argument("--shape", default="slots3_text200", choices=sorted(SHAPES))
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--methods", default="unpruned,geoscaffold@0.8")
@@ -479,38 +536,50 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.replays < 1:
         parser.error(f"--replays must be at least 1, got {args.replays}")
+    compiled = args.engine in COMPILE_ENGINES
+    if compiled and (args.stages or args.dump_graph):
+        parser.error(f"--stages and --dump-graph need a graph engine, not --engine {args.engine}")
     device = torch.device(args.device)
     if device.type == "cuda":
         torch.set_float32_matmul_precision("high")  # as bench_e2e's graph engines (lerobot's compile sets it)
     dtype = "bfloat16" if device.type == "cuda" else "float32"
-    policy = _build(args, args.shape, dtype, device, None)
-    inputs, _ = _inputs(policy, args.shape, args.batch, None)
+    methods = args.methods.split(",")
+    stack = contextlib.ExitStack()
+    if compiled:  # one compiled policy per method, all compiled before the first is timed (CUPTI: _timings)
+        built = {method: compiled_policy(args, method, device, dtype, stack) for method in methods}
+    else:
+        policy = _build(args, args.shape, dtype, device, None)
+        built = dict.fromkeys(methods, (policy, _inputs(policy, args.shape, args.batch, None)[0]))
     from geoscaffold_kernels.provenance import provenance
 
     header = provenance(device, command=["python", "benchmarks/profile_call.py",
                                          *(argv if argv is not None else sys.argv[1:])])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    methods = args.methods.split(",")
     # every method's timings before the first profiler session: CUPTI stays attached after one (see _timings)
-    timings = [time_method(policy, inputs, method, args.engine, args.steps, args.replays, device, stages=args.stages)
+    before = _dynamo_snapshot()
+    timings = [time_method(*built[method], method, args.engine, args.steps, args.replays, device, stages=args.stages)
                for method in methods]
     results = []
     for method, timed in zip(methods, timings, strict=True):
-        results.append(profile_method(policy, inputs, method, args.engine, args.steps, args.replays, device,
+        results.append(profile_method(*built[method], method, args.engine, args.steps, args.replays, device,
                                       stages=args.stages, dump_dir=out if args.dump_graph else None, timings=timed))
         if len(results) > 1:  # what this method launches that the first does not (pruning's own kernels)
             results[-1]["launched_vs_first"] = kernel_differences(
                 results[-1]["_events"], results[0]["_events"], args.replays, top=40, sides=("method", "first"),
                 counts_only=True)
         print_summary(results[-1], first=results[0]["method"])
+    # a compiled call that compiled again while timed or profiled would have measured its compile: say so in the file
+    compiled_while_measured = _since(before) if compiled else None
+    stack.close()
     for result in results:
         del result["_events"]
     path = out / f"profile_{_slug(header['card']) if device.type == 'cuda' else 'cpu'}.json"
     path.write_text(json.dumps({
         "title": "one whole action call, profiled: device kernels by class (CPU: the eager call's aten ops)",
-        **header, "engine": args.engine if device.type == "cuda" else "eager", "shape": args.shape, "batch": args.batch,
-        "size": args.size, "steps": args.steps, "replays": args.replays, "stages": args.stages, "results": results,
+        **header, "engine": args.engine if device.type == "cuda" or compiled else "eager", "shape": args.shape, "batch": args.batch,
+        "size": args.size, "steps": args.steps, "replays": args.replays, "stages": args.stages,
+        **({"compiled_while_measured": compiled_while_measured} if compiled else {}), "results": results,
         "tables": report_tables(results)}, indent=1))
     print(f"\nwrote {path}")
     return 0

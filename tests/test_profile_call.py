@@ -276,3 +276,29 @@ def test_probe_launch_splits_a_call_at_its_replay(monkeypatch):
     assert phases["after_launch_ms"] >= 1.0 and phases["before_launch_ms"] > phases["after_launch_ms"]
     with pytest.raises(RuntimeError, match="2 times"):
         probe_launch.call_phases(lambda: (timed.replay(), timed.replay()), timed, torch.device("cpu"), iters=1)
+
+
+def test_profile_call_profiles_lerobots_compiled_call(tmp_path):
+    # --engine compile:<mode>: lerobot's own compile_model=True call, one compiled policy per method with its pruning
+    # (the compile rows' totals have no per-stage split; this is what tells where a pruned compiled call saves)
+    common = ["--size", "tiny", "--device", "cpu", "--steps", "2", "--replays", "1"]
+    assert main([*common, "--out", str(tmp_path / "compiled"), "--engine", "compile:default",
+                 "--methods", "unpruned,geoscaffold@0.8+drop_padding"]) == 0
+    assert main([*common, "--out", str(tmp_path / "eager"), "--methods", "unpruned"]) == 0
+    compiled = json.loads((tmp_path / "compiled" / "profile_cpu.json").read_text())
+    (eager,) = json.loads((tmp_path / "eager" / "profile_cpu.json").read_text())["results"]
+    assert compiled["engine"] == "compile:default"
+    # each policy compiled once, before the timings: nothing compiled again while it was timed or profiled
+    assert compiled["compiled_while_measured"]["graphs"] == 0 and compiled["compiled_while_measured"]["frames"] == 0
+    unpruned, pruned = compiled["results"]
+    assert [unpruned["method"], pruned["method"]] == ["unpruned", "geoscaffold@0.8+drop_padding"]
+    # compiled: inductor fused the pointwise ops, so the call dispatches fewer aten ops than the eager one
+    assert 0 < unpruned["kernels"] < eager["kernels"]
+    assert unpruned["classes"]["gemm"]["count"] > 0 and pruned["classes"]["gemm"]["count"] > 0
+    # the pruned policy ran pruned: the dropped slot and the kept tokens change which ops it dispatches
+    assert pruned["launched_vs_first"] and pruned["kernels"] != unpruned["kernels"]
+
+
+def test_profile_call_compile_engines_have_no_stages(tmp_path):
+    with pytest.raises(SystemExit):
+        main(["--size", "tiny", "--device", "cpu", "--out", str(tmp_path), "--engine", "compile:default", "--stages"])
