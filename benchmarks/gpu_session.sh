@@ -33,8 +33,8 @@
 #           "max-autotune": > 530 s) is timed whole, the rows side by side in one process as e2e_compile's. The first
 #           call starts it and waits; each next call of this step on the same warm machine (issue it at once: an idle
 #           machine goes back ~30 s after a call) waits on; the call that sees it end copies its file into OUT and
-#           .gpu_state/. While one is started and not collected, the other e2e steps are skipped (they would time on
-#           a busy GPU and write the file it will replace).
+#           .gpu_state/. While one is started and not collected, every other step is skipped (it would share the GPU
+#           and the CPUs with the compile being timed; an e2e step would also write the file it will replace).
 #   e2e_images  graph+blocks against graph+blocks+images (one vision-tower pass for all slots), 3 slots, B = 1,
 #           unpruned / GeoScaffold R = 0.8 / + drop_padding, in a fresh file OUT/images/ (both timed in one process)
 #   e2e_time  graph+blocks+images against graph+blocks+images+time (the time conditioning read from the capture's
@@ -54,6 +54,11 @@
 #           (benchmarks/profile_call.py: profile_<card>.json; a diagnostic for what to merge in the denoise loop;
 #           GEOSCAFFOLD_PROFILE_ARGS="... --stages" also profiles each method's stages and lists the kernels that
 #           differ between the whole call and them)
+#   profile_bg  the profile step in a process of their own session, as e2e_compile_bg runs its rows: for
+#           GEOSCAFFOLD_PROFILE_ARGS="--engine compile:<mode>", whose compiles (one per method, one after the other in
+#           one process: 367 s for the unpruned one alone in "reduce-overhead" on an H100, session 60) outlast a
+#           call; the call that sees it end copies its profile_<card>.json into OUT (limit:
+#           GEOSCAFFOLD_COMPILE_BG_BUDGET_S)
 #   launch  where a whole-call graph's replay spends host time, without a profiler (benchmarks/probe_launch.py:
 #           host ms before / inside / after each segment's replay() in a call, the replay alone, the call;
 #           launch_<card>.json; GEOSCAFFOLD_LAUNCH_ARGS: its arguments, default 2 cameras, the +cat engine with and
@@ -89,7 +94,7 @@
 # GEOSCAFFOLD_VLM_ROWS: row counts of the gemms_vlm step (default 150,162,560).
 # GEOSCAFFOLD_PROFILE_ARGS: extra arguments of the profile step (e.g. "--engine graph --batch 8";
 #   "--engine compile:reduce-overhead": lerobot's compiled call, one cold compile per method, so give it
-#   GEOSCAFFOLD_PROFILE_S=580 and GEOSCAFFOLD_SESSION_BUDGET=590).
+#   GEOSCAFFOLD_PROFILE_S=580 and GEOSCAFFOLD_SESSION_BUDGET=590 on an H200, or run profile_bg on an H100).
 # GEOSCAFFOLD_PROFILE_S: seconds the profile step may take (default 240).
 # GEOSCAFFOLD_LAUNCH_ARGS: arguments of the launch step (e.g. "--methods unpruned,geoscaffold@0.8 --label eager";
 #   environment variables for the driver, such as CUDA_MODULE_LOADING=EAGER, go before the script's command).
@@ -105,11 +110,11 @@
 #   cold compile longer than a call, use e2e_compile_bg.
 # GEOSCAFFOLD_COMPILE_ARGS: extra bench_e2e.py arguments of the e2e_compile and e2e_compile_bg steps, after theirs
 #   (e.g. "--shapes cams2_text48"; the CPU test of e2e_compile_bg passes "--size tiny --device cpu").
-# GEOSCAFFOLD_COMPILE_BG_BUDGET_S: seconds the e2e_compile_bg process may compile and time (bench_e2e.py
-#   --time-budget-s; default 1500: a machine is held for at most 30 minutes, and a session has 30 minutes of device
-#   time, its start included).
+# GEOSCAFFOLD_COMPILE_BG_BUDGET_S: seconds the e2e_compile_bg / profile_bg process may compile and time
+#   (bench_e2e.py --time-budget-s / a timeout; default 1500: a machine is held for at most 30 minutes, and a session
+#   has 30 minutes of device time, its start included).
 # GEOSCAFFOLD_STATE_DIR: where steps keep state between calls on one warm machine (default .gpu_state, git-ignored):
-#   the e2e files, the compile caches, the e2e_compile_bg process's pid, log and file.
+#   the e2e files, the compile caches, the background steps' pid, log and files.
 # The e2e_compile step may take up to 590 s (a cold pruned compile of full-size pi0.5 is ~7-9 minutes; give it
 # GEOSCAFFOLD_SESSION_BUDGET=592 with the device tool's 600 s) and logs dynamo's graph breaks and recompiles
 # (TORCH_LOGS, default graph_breaks,recompiles). GEOSCAFFOLD_COMPILE_PARALLEL: rows compiled side by side, one
@@ -120,7 +125,6 @@
 set -uo pipefail
 out="${1:-benchmarks/results}"
 state="${GEOSCAFFOLD_STATE_DIR:-.gpu_state}"
-bg_dir="$state/compile_bg"
 shift || true
 steps="${*:-kernel policy tests}"
 deadline=$((SECONDS + ${GEOSCAFFOLD_SESSION_BUDGET:-570}))
@@ -212,38 +216,65 @@ compile_argv=(--engines compile --parallel-compiles "${GEOSCAFFOLD_COMPILE_PARAL
   --redo "${GEOSCAFFOLD_COMPILE_REDO:-}" ${GEOSCAFFOLD_COMPILE_CACHE:+--compile-cache "$state/compile_cache"}
   --methods "${GEOSCAFFOLD_COMPILE_METHODS:-unpruned,geoscaffold@0.8,fastv@0.8,geoscaffold@0.8+drop_padding}"
   ${GEOSCAFFOLD_COMPILE_ARGS:-})
-e2e_compile_bg() {  # start the compile rows in a session of their own, or wait on the one an earlier call started;
-  # collect its file once it has ended (the step list above)
-  if [[ ! -f "$bg_dir/pid" ]]; then
-    rm -rf "$bg_dir" && mkdir -p "$bg_dir/out"
-    local here=$out; out="$bg_dir/out"; seed_e2e; out=$here
-    # (its rc file is written when bench_e2e.py ends: a process that is gone without one was killed)
-    TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" setsid bash -c \
-      'python benchmarks/bench_e2e.py "$@" >"$0/run.log" 2>&1 </dev/null; echo $? >"$0/rc"' "$bg_dir" \
-      --out "$bg_dir/out" --resume --time-budget-s "${GEOSCAFFOLD_COMPILE_BG_BUDGET_S:-1500}" "${compile_argv[@]}" &
-    echo $! >"$bg_dir/pid"; date +%s >"$bg_dir/started"
-    echo "== e2e_compile_bg: started pid $(cat "$bg_dir/pid") in its own session: bench_e2e.py --time-budget-s" \
-      "${GEOSCAFFOLD_COMPILE_BG_BUDGET_S:-1500} ${compile_argv[*]}"
+background() {  # background <step> <dir> <command...>: start the command in a session of its own (setsid), writing
+  # into <dir>/out, or wait on the one an earlier call started; once it has ended, copy <dir>/out/*.json into OUT
+  # (rc 0 then; rc 2 while it still runs, so the caller collects only an ended one)
+  local name=$1 dir=$2; shift 2
+  if [[ ! -f "$dir/pid" ]]; then
+    mkdir -p "$dir/out"
+    # (its rc file is written when the command ends: a process that is gone without one was killed)
+    setsid bash -c '"${@:2}" >"$1/run.log" 2>&1 </dev/null; echo $? >"$1/rc"' _ "$dir" "$@" &
+    echo $! >"$dir/pid"; date +%s >"$dir/started"
+    echo "== $name: started pid $(cat "$dir/pid") in its own session: $*"
   else
-    echo "== e2e_compile_bg: waiting on pid $(cat "$bg_dir/pid"), started $(( $(date +%s) - $(cat "$bg_dir/started") ))s ago"
+    echo "== $name: waiting on pid $(cat "$dir/pid"), started $(( $(date +%s) - $(cat "$dir/started") ))s ago"
   fi
-  local pid; pid=$(cat "$bg_dir/pid")
-  while [[ ! -f "$bg_dir/rc" ]] && kill -0 "$pid" 2>/dev/null && ((deadline - SECONDS > 15)); do sleep 2; done
-  local ran=$(( $(date +%s) - $(cat "$bg_dir/started") ))
-  cp "$bg_dir/run.log" "$logs/e2e_compile_bg.log" 2>/dev/null
-  if [[ ! -f "$bg_dir/rc" ]] && kill -0 "$pid" 2>/dev/null; then
+  local pid; pid=$(cat "$dir/pid")
+  while [[ ! -f "$dir/rc" ]] && kill -0 "$pid" 2>/dev/null && ((deadline - SECONDS > 15)); do sleep 2; done
+  local ran=$(( $(date +%s) - $(cat "$dir/started") ))
+  cp "$dir/run.log" "$logs/$name.log" 2>/dev/null
+  if [[ ! -f "$dir/rc" ]] && kill -0 "$pid" 2>/dev/null; then
     echo "   still running after ${ran}s: run this step again at once on the same machine"
-    tail -5 "$logs/e2e_compile_bg.log" 2>/dev/null; return 0
+    tail -5 "$logs/$name.log" 2>/dev/null; return 2
   fi
-  echo "   ended after ${ran}s, rc=$(cat "$bg_dir/rc" 2>/dev/null || echo 'none (killed)')"
-  tail -25 "$logs/e2e_compile_bg.log" 2>/dev/null
-  cp "$bg_dir"/out/e2e_*.json "$out"/ 2>/dev/null
-  rm -f "$bg_dir/pid"
-  keep_e2e
+  echo "   ended after ${ran}s, rc=$(cat "$dir/rc" 2>/dev/null || echo 'none (killed)')"
+  tail -25 "$logs/$name.log" 2>/dev/null
+  cp "$dir"/out/*.json "$out"/ 2>/dev/null
+  rm -f "$dir/pid"
+}
+bg_dir() {  # bg_dir <step>: the state dir of a background step
+  case $1 in e2e_compile_bg) echo "$state/compile_bg" ;; profile_bg) echo "$state/profile_bg" ;; esac
+}
+background_running() {  # the background step started and not collected yet, if any
+  local name; for name in e2e_compile_bg profile_bg; do
+    [[ -f "$(bg_dir "$name")/pid" ]] && { echo "$name"; return 0; }; done; return 1
+}
+e2e_compile_bg() {  # the compile rows in the background (the step list above)
+  local dir; dir=$(bg_dir e2e_compile_bg)
+  if [[ ! -f "$dir/pid" ]]; then
+    rm -rf "$dir" && mkdir -p "$dir/out"
+    local here=$out; out="$dir/out"; seed_e2e; out=$here
+  fi
+  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" background e2e_compile_bg "$dir" \
+    python benchmarks/bench_e2e.py --out "$dir/out" --resume \
+    --time-budget-s "${GEOSCAFFOLD_COMPILE_BG_BUDGET_S:-1500}" "${compile_argv[@]}" && keep_e2e
+  return 0
+}
+profile_bg() {  # the profile step in the background, under a limit of its own (the step list above)
+  local dir; dir=$(bg_dir profile_bg)
+  [[ -f "$dir/pid" ]] || rm -rf "$dir"
+  # shellcheck disable=SC2086  # GEOSCAFFOLD_PROFILE_ARGS is split into words on purpose
+  TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" background profile_bg "$dir" \
+    timeout -k 10 "${GEOSCAFFOLD_COMPILE_BG_BUDGET_S:-1500}" \
+    python benchmarks/profile_call.py --out "$dir/out" ${GEOSCAFFOLD_PROFILE_ARGS:-}
+  return 0
 }
 run_step() {
-  if [[ $1 == e2e* && $1 != e2e_compile_bg && -f "$bg_dir/pid" ]]; then
-    echo "== $1: skipped, the e2e_compile_bg process (pid $(cat "$bg_dir/pid")) is not collected yet"; return 0
+  local busy; busy=$(background_running)
+  if [[ -n "$busy" && "$busy" != "$1" ]]; then
+    # any other step would share the GPU and the CPUs with the compile it is timing (and an e2e step would write
+    # the file it replaces)
+    echo "== $1: skipped, the $busy process (pid $(cat "$(bg_dir "$busy")/pid")) is not collected yet"; return 0
   fi
   case $1 in
     tune) step tune 120 python benchmarks/tune_kernel.py --out "$out" --budget-s "${GEOSCAFFOLD_TUNE_S:-100}"
@@ -305,6 +336,7 @@ graph+blocks+images+time+merged_all+cat,graph+blocks+images+time+merged_all+cat+
                    --time-budget-s $((budget - 10)) "${compile_argv[@]}"
                  keep_e2e ;;
     e2e_compile_bg) e2e_compile_bg ;;
+    profile_bg) profile_bg ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider tests/test_transformers_gpu.py; \
                     tests=\$?; python benchmarks/bench_transformers.py --out '$out' --profile-decode && exit \$tests" ;;
     *) echo "unknown step $1" ;;

@@ -1,6 +1,7 @@
 """``benchmarks/gpu_session.sh`` on the CPU. Its fastpath step runs one pytest process per test, and the ``;``-separated
 groups of ``GEOSCAFFOLD_FASTPATH_K`` in the order given (the GPU tests skip here, which is enough to see the order).
-Its e2e_compile_bg step compiles in a process that outlives the call (the tiny pi0.5 on the CPU stands in)."""
+Its e2e_compile_bg and profile_bg steps compile in a process that outlives the call (the tiny pi0.5 on the CPU stands
+in), and every other step waits for such a process to be collected."""
 
 from __future__ import annotations
 
@@ -84,3 +85,51 @@ def test_compile_bg_outlives_the_call_that_started_it_and_a_later_call_collects_
         if pid_file.exists():
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(int(pid_file.read_text()), signal.SIGKILL)
+
+
+def _bg_env(state: Path, budget: str) -> dict[str, str]:
+    return dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+                GEOSCAFFOLD_STATE_DIR=str(state), GEOSCAFFOLD_SESSION_BUDGET=budget)
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("setsid") is None, reason="needs bash and setsid")
+def test_profile_bg_profiles_lerobots_compiled_call_in_the_background_and_brings_its_file_back(tmp_path):
+    # on an H100 the compiled-call profile's two cold compiles (one process) outlast a device call
+    state = tmp_path / "state"
+    env = dict(_bg_env(state, "600"), GEOSCAFFOLD_PROFILE_ARGS="--size tiny --device cpu --steps 2 --replays 1 "
+               "--engine compile:default --methods unpruned,geoscaffold@0.8")
+    done = _session(tmp_path / "out", "profile_bg", env)
+    log = done.stdout + done.stderr[-3000:]
+    assert "== profile_bg: started pid" in done.stdout and "ended after" in done.stdout and "rc=0" in done.stdout, log
+    data = json.loads((tmp_path / "out" / "profile_cpu.json").read_text())
+    assert data["engine"] == "compile:default"
+    assert [r["method"] for r in data["results"]] == ["unpruned", "geoscaffold@0.8"]
+    assert data["compiled_while_measured"]["graphs"] == 0
+    assert not (state / "profile_bg" / "pid").exists()
+    with tarfile.open(tmp_path / "out" / "logs.tgz") as logs:
+        assert "logs/profile_bg.log" in logs.getnames()
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("setsid") is None, reason="needs bash and setsid")
+def test_every_other_step_waits_while_a_background_step_is_not_collected(tmp_path):
+    # a stand-in for a compile still running in the background: any step timed beside it (or a second background
+    # job) would measure a shared GPU and CPUs
+    state = tmp_path / "state"
+    (state / "compile_bg").mkdir(parents=True)
+    stand_in = subprocess.Popen(["sleep", "120"])
+    try:
+        (state / "compile_bg" / "pid").write_text(f"{stand_in.pid}\n")
+        (state / "compile_bg" / "started").write_text("0\n")
+        done = _session(tmp_path / "out", "profile_bg kernel tests e2e_b1", _bg_env(state, "60"))
+        for name in ("profile_bg", "kernel", "tests", "e2e_b1"):
+            assert f"== {name}: skipped, the e2e_compile_bg process (pid {stand_in.pid}) is not collected yet" \
+                in done.stdout, done.stdout + done.stderr[-3000:]
+        assert not (state / "profile_bg").exists()
+    finally:
+        stand_in.kill()
+        stand_in.wait()
+    # once it is gone, the step that started it collects it (no file: it wrote none) and the others run again
+    done = _session(tmp_path / "out2", "e2e_compile_bg profile_bg", dict(_bg_env(state, "60"),
+                    GEOSCAFFOLD_PROFILE_ARGS="--no-such-argument"))
+    assert "== e2e_compile_bg: waiting on pid" in done.stdout and "rc=none (killed)" in done.stdout, done.stdout
+    assert "== profile_bg: started pid" in done.stdout and not (state / "compile_bg" / "pid").exists(), done.stdout
