@@ -121,7 +121,9 @@
 # process each, timed one at a time (default 2; 1: one after the other, still one process each). Not 4: one row
 # compiled alone took about 530 of a call's ~590 s (session 29), so side-by-side rows each have ~10% slack, and a row
 # whose compile has not ended by the deadline is killed (recorded with its seconds so far: a lower bound, not a row);
-# a wave of 2 on the 16-core machine is the least contention that still doubles a call.
+# a wave of 2 on the 16-core machine is the least contention that still doubles a call. e2e_compile_bg is not bound
+# by a call (GEOSCAFFOLD_COMPILE_BG_BUDGET_S), so there a wave of 4 (unpruned in it, for a compile ratio inside one
+# process) is worth trying: the compiles run mostly one thread each (untried).
 set -uo pipefail
 out="${1:-benchmarks/results}"
 state="${GEOSCAFFOLD_STATE_DIR:-.gpu_state}"
