@@ -66,7 +66,8 @@ in whichever order: the file keeps every compile row's actions (``reference_acti
 once a row and its unpruned row both have them. Each compile row also records what dynamo did
 (``compile_checks``: frames, graphs and graph breaks of its first call, seconds per compile phase, and the graphs
 a new observation of the same shapes compiled, 0 expected; ``wait_s`` / ``timing_s``: seconds spent waiting for the
-rows compiling beside it and then timing; in a worker, ``build_s`` and ``side_by_side``; ``run``: the process that
+rows compiling beside it and then timing; in a worker, ``build_s``, ``build_wait_s`` (its wave builds one model
+at a time), ``side_by_side`` and, on a GPU, ``peak_reserved_gib``; ``run``: the process that
 measured it, so that a compile-time ratio is read only between rows of one process, one host). Rows measured at another precision than asked for
 are measured again. ``--parallel-compiles N`` compiles up to N compile rows side by side, one process each, and
 times each alone (``e2e_workers.py``): a cold full-size compile takes 7-8 minutes, nearly all of it
@@ -149,6 +150,16 @@ def graph_options(engine: str) -> dict[str, bool | str]:
 def _row_key(method: str) -> tuple[str, str]:
     name, ratio, drop = _parse_method(method)
     return name + ("+drop_padding" if drop else ""), str(ratio if ratio else "-")
+
+
+def timed_calls(args: argparse.Namespace, engine: str) -> int:
+    """Timed calls per total (and per stage) of one row: at least ``--graph-iters`` where a call is a graph replay
+    or a compiled call (tens of ms: seconds a row), ``--iters`` for the host-bound eager engine. The compile rows
+    were medians of 5 until session 61, where two pruned rows of identical shapes after the selection (GeoScaffold
+    and FastV, 2 cameras, R = 0.9) came out 0.8 ms apart."""
+    if engine in GRAPH_ENGINES or engine.startswith("compile"):
+        return max(args.iters, args.graph_iters)
+    return args.iters
 
 
 def _median_ms(fn: Any, device: torch.device, iters: int, warmup: int = 1) -> float:
@@ -408,7 +419,8 @@ def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine
         mode = engine.partition(":")[2]
         worker_argv = ["--size", args.size, "--device", args.device, "--engines", "compile", "--compile-modes",
                        mode, "--shapes", shape, "--batches", str(batch), "--steps",
-                       str(args.steps), "--iters", str(args.iters), "--out", str(Path(args.out) / "workers")]
+                       str(args.steps), "--iters", str(timed_calls(args, engine)), "--out",
+                       str(Path(args.out) / "workers")]
         cache_dirs = None
         if args.compile_cache:
             worker_argv += ["--compile-cache", args.compile_cache]
@@ -419,7 +431,7 @@ def _measure(policy: Any, inputs: dict[str, Any], shape: str, batch: int, engine
         return
     rounds = args.eager_rounds if engine == "eager" else 1
     if rounds <= 1:
-        iters = max(args.iters, args.graph_iters) if engine in GRAPH_ENGINES else args.iters
+        iters = timed_calls(args, engine)
         for method in methods:
             yield method, *_try_row(policy, inputs, label, engine, method, device, args, iters,
                                     new_inputs=new_inputs)
@@ -574,15 +586,19 @@ def _inputs(policy: Any, shape: str, batch: int, compile_mode: str | None
 def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
     """One compile row in its own process (``--worker``, started by ``e2e_workers.run_workers``): build, compile,
     wait for the rows compiling beside it, time holding the lock, hand the row and actions to the parent."""
-    from e2e_workers import mark_compiling, wait_then_lock, write_result
+    from e2e_workers import build_lock, mark_compiling, wait_then_lock, write_result
 
     workdir, mode, shape, batch = Path(args.worker_dir), args.compile_modes, args.shapes, int(args.batches)
     held = []
     row = actions = None
     try:
         t0 = time.perf_counter()
-        policy = _build(args, shape, dtype, device, mode)
-        build_s = round(time.perf_counter() - t0, 1)
+        with build_lock(workdir):
+            t1 = time.perf_counter()
+            policy = _build(args, shape, dtype, device, mode)
+            if device.type == "cuda":
+                torch.cuda.empty_cache()  # the float32 init's blocks, for the workers building after this one
+        build_s, build_wait_s = round(time.perf_counter() - t1, 1), round(t1 - t0, 1)
         inputs, new_inputs = _inputs(policy, shape, batch, mode)
         if device.type == "cuda":
             torch.set_float32_matmul_precision("high")  # (lerobot's constructor set it already: stated here)
@@ -592,7 +608,9 @@ def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
                                 before_timing=lambda: held.append(wait_then_lock(workdir, args.worker, args.workers,
                                                                                  args.deadline)))
         if row is not None:
-            row["compile_checks"].update(side_by_side=args.workers, build_s=build_s)
+            row["compile_checks"].update(side_by_side=args.workers, build_s=build_s, build_wait_s=build_wait_s)
+            if device.type == "cuda":  # (how many rows one card holds side by side)
+                row["compile_checks"]["peak_reserved_gib"] = round(torch.cuda.max_memory_reserved() / 2**30, 2)
             if args.compile_cache:  # (counted before this process compiled anything: main)
                 row["compile_checks"]["cache"] = {"dir": os.environ.get("TORCHINDUCTOR_CACHE_DIR"),
                                                   "files_before": args.cache_files_before}
@@ -616,9 +634,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--iters", type=int, default=5)
     parser.add_argument("--graph-iters", type=int, default=30,
-                        help="at least this many timed calls per total and per stage in a graph engine's row (a replay "
-                             "is 20-60 ms at B = 1: seconds a row; medians of 5 left one-process rows 0.5-0.9 ms apart "
-                             "where their stages agreed, session 50)")
+                        help="at least this many timed calls per total and per stage in a graph or compile engine's "
+                             "row (a replay is 20-60 ms at B = 1: seconds a row; medians of 5 left one-process rows "
+                             "0.5-0.9 ms apart where their stages agreed, session 50)")
     parser.add_argument("--eager-rounds", type=int, default=3,
                         help="interleaved rounds of the eager engine's methods (each round times a stage --iters / rounds "
                              "times)")

@@ -7,7 +7,7 @@ after the other, the four rows of a compile group need four 600 s device calls, 
 compare processes on different hosts. Side by side on one 16-core host they fit one call:
 
 - the parent (:func:`run_workers`) starts one ``bench_e2e.py --worker I`` process per row, at most N at once;
-- each worker builds the model, compiles its row (its first call: ``compile_s``), then waits in
+- each worker builds the model (one worker of a wave at a time: :func:`build_lock`), compiles its row (its first call: ``compile_s``), then waits in
   :func:`wait_then_lock` until every worker of its wave has compiled or exited (or the time left would not cover
   the timing), and times its row holding a file lock, so that no row is timed while another one compiles or is
   timed;
@@ -27,6 +27,7 @@ compiling when the unpruned one beside it had finished in 489 s left no trace in
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import signal
@@ -62,6 +63,21 @@ def _unfinished(workdir: Path, index: int, started: float, workers: int,
     until = compiled.stat().st_mtime if compiled.exists() else time.time()
     return {"unfinished_after_s": round(until - since, 1), "compiled": compiled.exists(), "side_by_side": workers,
             **({"cache": cache} if cache is not None else {})}
+
+
+@contextlib.contextmanager
+def build_lock(workdir: Path) -> Iterator[None]:
+    """Hold the wave's build lock: its workers build their models one at a time. lerobot initialises pi0.5's
+    weights in float32 before casting them to bfloat16, 15.7 GiB a process at full size, and a wave of 5 building
+    at once ran out of an H100's 79 GiB (session 61). One at a time, each building worker adds that peak to the
+    bfloat16 models already built beside it (the builder returns the float32 blocks to the driver before it lets
+    go: ``bench_e2e._worker``). A build is seconds against minutes of compiling."""
+    with open(workdir / "build.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def wait_then_lock(workdir: Path, index: int, workers: int, deadline: float | None) -> Any:

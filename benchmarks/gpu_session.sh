@@ -122,8 +122,11 @@
 # compiled alone took about 530 of a call's ~590 s (session 29), so side-by-side rows each have ~10% slack, and a row
 # whose compile has not ended by the deadline is killed (recorded with its seconds so far: a lower bound, not a row);
 # a wave of 2 on the 16-core machine is the least contention that still doubles a call. e2e_compile_bg is not bound
-# by a call (GEOSCAFFOLD_COMPILE_BG_BUDGET_S), so there a wave of 4 (unpruned in it, for a compile ratio inside one
-# process) is worth trying: the compiles run mostly one thread each (untried).
+# by a call (GEOSCAFFOLD_COMPILE_BG_BUDGET_S): there waves of 4 (unpruned in each, for a compile ratio inside one
+# process) compiled "reduce-overhead" rows in 306-329 s each and ended within one call on an H100 (session 61). A
+# wave of 5 ran out of GPU memory then, all five building their float32-initialised models at once (15.7 GiB each);
+# the workers of a wave now build one at a time and release the float32 blocks, so more may fit: each row records
+# its peak_reserved_gib to tell (6 untried).
 set -uo pipefail
 out="${1:-benchmarks/results}"
 state="${GEOSCAFFOLD_STATE_DIR:-.gpu_state}"

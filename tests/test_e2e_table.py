@@ -184,6 +184,17 @@ def test_bench_e2e_runs_on_the_cpu_and_resumes(tmp_path, counted_bench, capsys):
     assert [t[0] for t in e2e_tables(data)[0]["rows"]] == ["eager"] * 3
 
 
+def test_compiled_and_replayed_rows_time_at_least_graph_iters_calls_and_eager_rows_iters():
+    # a compiled call is as cheap as a graph replay: medians of 5 left two rows of identical shapes 0.8 ms apart
+    bench = _bench_e2e()
+    args = argparse.Namespace(iters=5, graph_iters=30)
+    assert bench.timed_calls(args, "compile:reduce-overhead") == 30
+    assert bench.timed_calls(args, "compile:max-autotune") == 30
+    assert bench.timed_calls(args, "graph+blocks") == 30
+    assert bench.timed_calls(args, "eager") == 5
+    assert bench.timed_calls(argparse.Namespace(iters=40, graph_iters=30), "compile:default") == 40
+
+
 def test_bench_e2e_compile_rows_resume_one_by_one_against_the_stored_unpruned_actions(tmp_path, counted_bench):
     # a cold compile of full-size pi0.5 takes minutes (436 s on an H200), so compile rows must resume row by row
     bench, builds = counted_bench
@@ -249,6 +260,7 @@ def test_compile_rows_compiled_side_by_side_in_worker_processes(tmp_path, counte
         assert checks["new_observation"]["graphs"] == 0
         # where a worker's call went besides compiling (how much room --parallel-compiles must leave a row)
         assert checks["build_s"] > 0 and checks["timing_s"] > 0 and checks["wait_s"] >= 0
+        assert checks["build_wait_s"] >= 0 and "peak_reserved_gib" not in checks  # (a CUDA figure)
     # the workers' actions are the model's: another process building it again gets the same unpruned call
     from geoscaffold_kernels.lerobot_tools import build
     from geoscaffold_kernels.lerobot_tools.inputs import make_batch
@@ -297,6 +309,25 @@ def test_a_compile_worker_that_dies_is_a_failed_row_and_does_not_hold_up_the_oth
     assert sorted((m, r is None) for m, r, _ in got) == [("fastv@0.8", False), ("unpruned", True)]
     (actions,) = [a for m, _, a in got if m == "fastv@0.8"]
     assert torch.equal(actions, torch.ones(2))
+
+
+def test_a_waves_workers_build_their_models_one_at_a_time(tmp_path, stand_in_worker):
+    # lerobot builds pi0.5 in float32 first (15.7 GiB a process): a wave of 5 building at once ran out of an H100
+    run_workers, write = stand_in_worker
+    script = write("from e2e_workers import build_lock\n"
+                   "with build_lock(workdir):\n"
+                   "    (workdir / f'building_{index}').write_text(str(time.time()))\n"
+                   "    others = [p.name for p in workdir.glob('building_*') if p.name != f'building_{index}']\n"
+                   "    (workdir / f'saw_{index}').write_text(','.join(others))\n"
+                   "    time.sleep(0.5)\n"
+                   "    (workdir / f'building_{index}').unlink()\n"
+                   "write_result(workdir, index, {'method': 'm', 'ratio': '-', 'total_ms': 1.0}, torch.ones(1))\n")
+    methods = ["unpruned", "fastv@0.8", "geoscaffold@0.8"]
+    got = list(run_workers(script, [], methods, tmp_path / "work", 3, None))
+    assert sorted(m for m, row, _ in got if row is not None) == sorted(methods)
+    wave = tmp_path / "work" / "wave_0"
+    # no worker found another one building while it built
+    assert [(wave / f"saw_{i}").read_text() for i in range(3)] == ["", "", ""]
 
 
 def test_compile_workers_do_not_outlive_a_parent_that_stops(tmp_path, stand_in_worker):
