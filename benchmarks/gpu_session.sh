@@ -32,7 +32,8 @@
 #           that started it and goes on until the machine goes back: a cold compile longer than one call (lerobot's
 #           "max-autotune": > 530 s) is timed whole, the rows side by side in one process as e2e_compile's. The first
 #           call starts it and waits; each next call of this step on the same warm machine (issue it at once: an idle
-#           machine goes back ~30 s after a call) waits on; the call that sees it end copies its file into OUT and
+#           machine goes back ~30 s after a call) waits on, and brings the file as it is so far back in
+#           OUT/e2e_compile_bg_so_far/; the call that sees it end copies its file into OUT and
 #           .gpu_state/. While one is started and not collected, every other step is skipped (it would share the GPU
 #           and the CPUs with the compile being timed; an e2e step would also write the file it will replace).
 #   e2e_images  graph+blocks against graph+blocks+images (one vision-tower pass for all slots), 3 slots, B = 1,
@@ -223,7 +224,9 @@ compile_argv=(--engines compile --parallel-compiles "${GEOSCAFFOLD_COMPILE_PARAL
   ${GEOSCAFFOLD_COMPILE_ARGS:-})
 background() {  # background <step> <dir> <command...>: start the command in a session of its own (setsid), writing
   # into <dir>/out, or wait on the one an earlier call started; once it has ended, copy <dir>/out/*.json into OUT
-  # (rc 0 then; rc 2 while it still runs, so the caller collects only an ended one)
+  # (rc 0 then; rc 2 while it still runs, so the caller collects only an ended one). While it still runs, its files
+  # so far go to OUT/<step>_so_far/ (bench_e2e.py saves after every row): rows a session keeps when its device time
+  # runs out before the process ends (session 61's last wave had written all four rows, its parent not yet exited)
   local name=$1 dir=$2; shift 2
   if [[ ! -f "$dir/pid" ]]; then
     mkdir -p "$dir/out"
@@ -240,6 +243,10 @@ background() {  # background <step> <dir> <command...>: start the command in a s
   cp "$dir/run.log" "$logs/$name.log" 2>/dev/null
   if [[ ! -f "$dir/rc" ]] && kill -0 "$pid" 2>/dev/null; then
     echo "   still running after ${ran}s: run this step again at once on the same machine"
+    if compgen -G "$dir/out/*.json" >/dev/null; then
+      mkdir -p "$out/${name}_so_far" && cp "$dir"/out/*.json "$out/${name}_so_far/"
+      echo "   its files so far (not collected): $(cd "$out/${name}_so_far" && echo *.json)"
+    fi
     tail -5 "$logs/$name.log" 2>/dev/null; return 2
   fi
   echo "   ended after ${ran}s, rc=$(cat "$dir/rc" 2>/dev/null || echo 'none (killed)')"

@@ -120,15 +120,21 @@ def test_every_other_step_waits_while_a_background_step_is_not_collected(tmp_pat
     try:
         (state / "compile_bg" / "pid").write_text(f"{stand_in.pid}\n")
         (state / "compile_bg" / "started").write_text("0\n")
-        done = _session(tmp_path / "out", "profile_bg kernel tests e2e_b1", _bg_env(state, "60"))
+        # the rows it has saved so far come back with the call, apart from what a collected process returns
+        (state / "compile_bg" / "out").mkdir()
+        (state / "compile_bg" / "out" / "e2e_cpu.json").write_text('{"rows": [["three rows so far"]]}')
+        done = _session(tmp_path / "out", "e2e_compile_bg profile_bg kernel tests e2e_b1", _bg_env(state, "20"))
         for name in ("profile_bg", "kernel", "tests", "e2e_b1"):
             assert f"== {name}: skipped, the e2e_compile_bg process (pid {stand_in.pid}) is not collected yet" \
                 in done.stdout, done.stdout + done.stderr[-3000:]
         assert not (state / "profile_bg").exists()
+        assert "still running after" in done.stdout and (state / "compile_bg" / "pid").exists()
+        so_far = tmp_path / "out" / "e2e_compile_bg_so_far" / "e2e_cpu.json"
+        assert so_far.read_text() == '{"rows": [["three rows so far"]]}' and not (tmp_path / "out" / "e2e_cpu.json").exists()
     finally:
         stand_in.kill()
         stand_in.wait()
-    # once it is gone, the step that started it collects it (no file: it wrote none) and the others run again
+    # once it is gone, the step that started it collects it (as killed: it wrote no rc) and the others run again
     done = _session(tmp_path / "out2", "e2e_compile_bg profile_bg", dict(_bg_env(state, "60"),
                     GEOSCAFFOLD_PROFILE_ARGS="--no-such-argument"))
     assert "== e2e_compile_bg: waiting on pid" in done.stdout and "rc=none (killed)" in done.stdout, done.stdout
