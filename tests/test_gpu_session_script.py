@@ -43,6 +43,15 @@ def test_fastpath_groups_run_in_the_order_given(tmp_path):
     # the groups' order, not the file's (the demo test is defined after the other), and a test two groups name once
     assert ran == ["test_demo_times_the_whole_call_graph",
                    "test_select_op_under_reduce_overhead_creates_no_pool_tables"], log[-3000:]
+    # each run's JUnit XML comes back in the logs, for the ledger of GPU tests per card (benchmarks/gpu_tests.py)
+    from benchmarks.gpu_tests import junit_from_logs, outcomes_from_junit
+
+    card, files = junit_from_logs(tmp_path / "out" / "logs.tgz")
+    outcomes = [outcomes_from_junit(text) for text in files]
+    assert sorted(test for o in outcomes for test in o) == sorted(
+        f"tests/test_gpu_fast_path.py::{name}" for name in ran)
+    if card is None:  # (no CUDA here: the tests skipped, and no card was named)
+        assert all(outcome == "skipped" for o in outcomes for outcome in o.values())
 
 
 def _session(out: Path, steps: str, env: dict[str, str]) -> subprocess.CompletedProcess:
