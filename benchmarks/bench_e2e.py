@@ -67,7 +67,8 @@ once a row and its unpruned row both have them. Each compile row also records wh
 (``compile_checks``: frames, graphs and graph breaks of its first call, seconds per compile phase, and the graphs
 a new observation of the same shapes compiled, 0 expected; ``wait_s`` / ``timing_s``: seconds spent waiting for the
 rows compiling beside it and then timing; in a worker, ``build_s``, ``build_wait_s`` (its wave builds one model
-at a time), ``side_by_side`` and, on a GPU, ``peak_reserved_gib``; ``run``: the process that
+at a time), ``side_by_side`` and, on a GPU, ``build_peak_reserved_gib`` / ``peak_reserved_gib`` (the most
+memory it reserved building, then compiling and timing); ``run``: the process that
 measured it, so that a compile-time ratio is read only between rows of one process, one host). Rows measured at another precision than asked for
 are measured again. ``--parallel-compiles N`` compiles up to N compile rows side by side, one process each, and
 times each alone (``e2e_workers.py``): a cold full-size compile takes 7-8 minutes, nearly all of it
@@ -596,8 +597,11 @@ def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
         with build_lock(workdir):
             t1 = time.perf_counter()
             policy = _build(args, shape, dtype, device, mode)
+            build_peak_gib = None
             if device.type == "cuda":
                 torch.cuda.empty_cache()  # the float32 init's blocks, for the workers building after this one
+                build_peak_gib = round(torch.cuda.max_memory_reserved() / 2**30, 2)
+                torch.cuda.reset_peak_memory_stats()  # (peak_reserved_gib: compiling and timing only)
         build_s, build_wait_s = round(time.perf_counter() - t1, 1), round(t1 - t0, 1)
         inputs, new_inputs = _inputs(policy, shape, batch, mode)
         if device.type == "cuda":
@@ -609,8 +613,9 @@ def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
                                                                                  args.deadline)))
         if row is not None:
             row["compile_checks"].update(side_by_side=args.workers, build_s=build_s, build_wait_s=build_wait_s)
-            if device.type == "cuda":  # (how many rows one card holds side by side)
-                row["compile_checks"]["peak_reserved_gib"] = round(torch.cuda.max_memory_reserved() / 2**30, 2)
+            if device.type == "cuda":  # (how many rows one card holds side by side, once built)
+                row["compile_checks"].update(build_peak_reserved_gib=build_peak_gib,
+                                             peak_reserved_gib=round(torch.cuda.max_memory_reserved() / 2**30, 2))
             if args.compile_cache:  # (counted before this process compiled anything: main)
                 row["compile_checks"]["cache"] = {"dir": os.environ.get("TORCHINDUCTOR_CACHE_DIR"),
                                                   "files_before": args.cache_files_before}

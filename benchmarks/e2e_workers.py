@@ -7,10 +7,10 @@ after the other, the four rows of a compile group need four 600 s device calls, 
 compare processes on different hosts. Side by side on one 16-core host they fit one call:
 
 - the parent (:func:`run_workers`) starts one ``bench_e2e.py --worker I`` process per row, at most N at once;
-- each worker builds the model (one worker of a wave at a time: :func:`build_lock`), compiles its row (its first call: ``compile_s``), then waits in
-  :func:`wait_then_lock` until every worker of its wave has compiled or exited (or the time left would not cover
-  the timing), and times its row holding a file lock, so that no row is timed while another one compiles or is
-  timed;
+- each worker builds the model (one worker of a wave at a time: :func:`build_lock`), compiles its row (its first
+  call: ``compile_s``), then waits in :func:`wait_then_lock` until every worker of its wave has compiled or exited
+  (or the time left would not cover the timing), and times its row holding a file lock, so that no row is timed
+  while another one compiles or is timed;
 - each worker writes its row and actions with :func:`write_result`; the parent yields them as they come, so the
   results file is saved after every row, as in a sequential run.
 
