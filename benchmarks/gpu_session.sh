@@ -63,6 +63,12 @@
 #           one process: 367 s for the unpruned one alone in "reduce-overhead" on an H100, session 60) outlast a
 #           call; the call that sees it end copies its profile_<card>.json into OUT (limit:
 #           GEOSCAFFOLD_COMPILE_BG_BUDGET_S)
+#   pending_bg  the GPU tests the ledger says have not passed on this card yet, one pytest process each, ten at a
+#           time, the minutes-long compile tests first (benchmarks/run_gpu_tests.py), in a process of their own session
+#           as e2e_compile_bg (limit: GEOSCAFFOLD_COMPILE_BG_BUDGET_S; arguments: GEOSCAFFOLD_PENDING_ARGS, e.g.
+#           "--match compile_model,compiled_blocks --parallel 7"); every call of it brings the JUnit XML and log of each
+#           test ended so far back in logs.tgz (logs/junit/pending/, logs/pending/), and its outcomes so far in
+#           OUT/pending_bg_so_far/gpu_test_runs.json
 #   launch  where a whole-call graph's replay spends host time, without a profiler (benchmarks/probe_launch.py:
 #           host ms before / inside / after each segment's replay() in a call, the replay alone, the call;
 #           launch_<card>.json; GEOSCAFFOLD_LAUNCH_ARGS: its arguments, default 2 cameras, the +cat engine with and
@@ -114,7 +120,8 @@
 #   cold compile longer than a call, use e2e_compile_bg.
 # GEOSCAFFOLD_COMPILE_ARGS: extra bench_e2e.py arguments of the e2e_compile and e2e_compile_bg steps, after theirs
 #   (e.g. "--shapes cams2_text48"; the CPU test of e2e_compile_bg passes "--size tiny --device cpu").
-# GEOSCAFFOLD_COMPILE_BG_BUDGET_S: seconds the e2e_compile_bg / profile_bg process may compile and time
+# GEOSCAFFOLD_PENDING_ARGS: extra run_gpu_tests.py arguments of the pending_bg step (--match, --parallel, --first, --ids).
+# GEOSCAFFOLD_COMPILE_BG_BUDGET_S: seconds the e2e_compile_bg / profile_bg / pending_bg process may run
 #   (bench_e2e.py --time-budget-s / a timeout; default 1500: a machine is held for at most 30 minutes, and a session
 #   has 30 minutes of device time, its start included).
 # GEOSCAFFOLD_STATE_DIR: where steps keep state between calls on one warm machine (default .gpu_state, git-ignored):
@@ -263,10 +270,11 @@ background() {  # background <step> <dir> <command...>: start the command in a s
   rm -f "$dir/pid"
 }
 bg_dir() {  # bg_dir <step>: the state dir of a background step
-  case $1 in e2e_compile_bg) echo "$state/compile_bg" ;; profile_bg) echo "$state/profile_bg" ;; esac
+  case $1 in e2e_compile_bg) echo "$state/compile_bg" ;; profile_bg) echo "$state/profile_bg" ;;
+    pending_bg) echo "$state/pending_bg" ;; esac
 }
 background_running() {  # the background step started and not collected yet, if any
-  local name; for name in e2e_compile_bg profile_bg; do
+  local name; for name in e2e_compile_bg profile_bg pending_bg; do
     [[ -f "$(bg_dir "$name")/pid" ]] && { echo "$name"; return 0; }; done; return 1
 }
 e2e_compile_bg() {  # the compile rows in the background (the step list above)
@@ -287,6 +295,19 @@ profile_bg() {  # the profile step in the background, under a limit of its own (
   TORCH_LOGS="${TORCH_LOGS:-graph_breaks,recompiles}" background profile_bg "$dir" \
     timeout -k 10 "${GEOSCAFFOLD_COMPILE_BG_BUDGET_S:-1500}" \
     python benchmarks/profile_call.py --out "$dir/out" ${GEOSCAFFOLD_PROFILE_ARGS:-}
+  return 0
+}
+pending_bg() {  # the GPU tests not passed on this card yet, side by side in the background (the step list above)
+  local dir; dir=$(bg_dir pending_bg)
+  [[ -f "$dir/pid" ]] || rm -rf "$dir"
+  # shellcheck disable=SC2086  # GEOSCAFFOLD_PENDING_ARGS is split into words on purpose
+  background pending_bg "$dir" python benchmarks/run_gpu_tests.py --out "$dir" \
+    --budget-s "${GEOSCAFFOLD_COMPILE_BG_BUDGET_S:-1500}" ${GEOSCAFFOLD_PENDING_ARGS:-}
+  # each ended test's JUnit XML and log, whether the run has ended or not (the ledger merges them from logs.tgz)
+  mkdir -p "$junit/pending" "$logs/pending"
+  cp "$dir"/junit/*.xml "$junit/pending/" 2>/dev/null
+  cp "$dir"/logs/*.log "$logs/pending/" 2>/dev/null
+  [[ -f "$dir/out/gpu_test_runs.json" ]] && python benchmarks/run_gpu_tests.py --show "$dir/out/gpu_test_runs.json"
   return 0
 }
 run_step() {
@@ -359,6 +380,7 @@ graph+blocks+images+time+merged_all+cat,graph+blocks+images+time+merged_all+cat+
                  keep_e2e ;;
     e2e_compile_bg) e2e_compile_bg ;;
     profile_bg) profile_bg ;;
+    pending_bg) pending_bg ;;
     transformers) step transformers 300 bash -c "python -m pytest -q -p no:cacheprovider --junitxml '$junit/transformers.xml' \
                     tests/test_transformers_gpu.py; \
                     tests=\$?; python benchmarks/bench_transformers.py --out '$out' --profile-decode && exit \$tests" ;;

@@ -148,3 +148,26 @@ def test_every_other_step_waits_while_a_background_step_is_not_collected(tmp_pat
                     GEOSCAFFOLD_PROFILE_ARGS="--no-such-argument"))
     assert "== e2e_compile_bg: waiting on pid" in done.stdout and "rc=none (killed)" in done.stdout, done.stdout
     assert "== profile_bg: started pid" in done.stdout and not (state / "compile_bg" / "pid").exists(), done.stdout
+
+
+@pytest.mark.skipif(shutil.which("bash") is None or shutil.which("setsid") is None, reason="needs bash and setsid")
+def test_pending_bg_runs_the_cards_unpassed_tests_and_brings_each_ones_junit_back(tmp_path):
+    # on the CPU the two GPU tests skip, which is enough to see them picked from the ledger, run and brought back
+    state = tmp_path / "state"
+    env = dict(_bg_env(state, "120"), GEOSCAFFOLD_PENDING_ARGS="--card H100 --match demo_times,pool_tables "
+                                                                "--parallel 2")
+    done = _session(tmp_path / "out", "pending_bg kernel", env)
+    log = done.stdout + done.stderr[-3000:]
+    assert "== pending_bg: started pid" in done.stdout and "rc=0" in done.stdout, log
+    assert "== kernel" in done.stdout and "== kernel: skipped" not in done.stdout, log  # collected, so others run
+    runs = json.loads((tmp_path / "out" / "gpu_test_runs.json").read_text())["runs"]
+    assert sorted(r["test"].rsplit("::", 1)[1] for r in runs) == [
+        "test_demo_times_the_whole_call_graph", "test_select_op_under_reduce_overhead_creates_no_pool_tables"], log
+    from benchmarks.gpu_tests import junit_from_logs, outcomes_from_junit
+
+    _, files = junit_from_logs(tmp_path / "out" / "logs.tgz")
+    outcomes = {k: v for text in files for k, v in outcomes_from_junit(text).items()}
+    assert sorted(outcomes) == sorted(r["test"] for r in runs) and set(outcomes.values()) == {"skipped"}, log
+    with tarfile.open(tmp_path / "out" / "logs.tgz") as logs:
+        assert sum(name.startswith("logs/pending/") and name.endswith(".log") for name in logs.getnames()) == 2
+    assert not (state / "pending_bg" / "pid").exists()
