@@ -310,6 +310,22 @@ def _side_by_side_note(target: Target | None, checks: dict[str, Any]) -> Target 
     return replace(target, needed=f"{target.needed} ({'; '.join(notes)})")
 
 
+def _other_run_note(target: Target | None, checks: dict[str, Any]) -> Target | None:
+    """A compile row's speed target (``speedup_*`` against the unpruned row, ``gs_vs_fastv`` against FastV at its
+    ratio) whose two rows were timed in different processes (``run``) says so: waves on one card type differed by
+    up to ~5% in the unpruned call (session 62: 37.35 ms against session 61's 35.70 ms), so such a ratio is not
+    one of like conditions. The met flag stays the ratio's."""
+    if target is None or not (target.name.startswith("speedup_") or target.name == "gs_vs_fastv"):
+        return target
+    method, _, ratio = target.row.partition("@")
+    other = ("fastv", ratio) if target.name == "gs_vs_fastv" else ("unpruned", "-")
+    mine = checks.get(f"{target.engine}|{target.shape}|{target.batch}|{method}|{ratio}", {})
+    base = checks.get(f"{target.engine}|{target.shape}|{target.batch}|{other[0]}|{other[1]}", {})
+    if not (mine.get("run") and base.get("run")) or mine["run"] == base["run"]:
+        return target
+    return replace(target, needed=f"{target.needed} (timed in another process than the {other[0]} row)")
+
+
 def _warm_cache_note(target: Target | None, checks: dict[str, Any]) -> Target | None:
     """A ``compiles`` target with a row on either side that compiled from a cache its earlier attempts had filled
     (``cache.files_before > 0`` in its checks): not a ratio of cold compiles, so not met; it says which rows and
@@ -348,7 +364,7 @@ def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None =
                 mine += _compile_check_targets((shape, batch, engine),
                                                [r for r in group if r["engine"] == engine], checks)
                 # (this engine's targets only: a note is added once, however many compile modes follow)
-                mine = [_warm_cache_note(_side_by_side_note(t, checks), checks) for t in mine]
+                mine = [_other_run_note(_warm_cache_note(_side_by_side_note(t, checks), checks), checks) for t in mine]
             targets += mine
         compiled = [float(r["total_ms"]) for r in group if r["engine"].startswith("compile:")
                     and r["method"] == "unpruned" and _number(r.get("total_ms"))]

@@ -136,8 +136,9 @@
 # by a call (GEOSCAFFOLD_COMPILE_BG_BUDGET_S): there waves of 4 (unpruned in each, for a compile ratio inside one
 # process) compiled "reduce-overhead" rows in 306-329 s each and ended within one call on an H100 (session 61). A
 # wave of 5 ran out of GPU memory then, all five building their float32-initialised models at once (15.7 GiB each);
-# the workers of a wave now build one at a time and release the float32 blocks, so more may fit: each row records
-# its peak_reserved_gib to tell (6 untried).
+# the workers of a wave now build one at a time and release the float32 blocks: a wave of 5 fit in session 62
+# (16.75 GiB reserved while building, 9.9 GiB while timing) but compiled ~425 s a row against ~315 s in waves of 4,
+# the same rows per second, so 4 stays the choice.
 set -uo pipefail
 out="${1:-benchmarks/results}"
 state="${GEOSCAFFOLD_STATE_DIR:-.gpu_state}"

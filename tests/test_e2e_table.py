@@ -692,6 +692,26 @@ def test_compile_checks_give_the_recompile_and_graph_break_targets():
     assert breaks.value == 3.0 and not breaks.met
 
 
+def test_a_compile_rows_speedup_timed_in_another_process_than_its_unpruned_row_says_so():
+    # session 62: a redone unpruned row read 4.6% slower than the wave the other rows were timed beside
+    key = "compile:reduce-overhead|slots3_text200|1|{}"
+    checks = {key.format("unpruned|-"): {"run": "2026-12-25T04:18:27Z vm pid 8932"},
+              key.format("geoscaffold|0.8"): {"run": "2026-12-25T04:18:27Z vm pid 8932"}}
+
+    def speedup():
+        (target,) = [t for t in check_targets(rows_of(DATA), checks=checks)
+                     if t.name == "speedup_r0.8" and t.engine == "compile:reduce-overhead"]
+        return target
+
+    assert (speedup().needed, speedup().value, speedup().met) == (">= 1.15", 1.3, True)
+    checks[key.format("geoscaffold|0.8")]["run"] = "2026-12-25T01:58:00Z vm pid 611"
+    assert speedup().needed == ">= 1.15 (timed in another process than the unpruned row)"
+    assert speedup().met  # the note says what the ratio is; whether it is met stays the ratio's
+    # a row with no process label (older than session 56) says nothing it cannot know
+    del checks[key.format("geoscaffold|0.8")]["run"]
+    assert speedup().needed == ">= 1.15"
+
+
 def test_the_drop_padding_speedup_is_checked_only_where_a_camera_slot_is_masked():
     rows = [["cams2_text48", *r[1:]] for r in ROWS]  # the same rows in the shape without a masked slot
     names = {(t.name, t.engine) for t in check_targets(rows_of({**DATA, "rows": rows}))}

@@ -375,8 +375,11 @@ def test_whole_call_graph_encodes_images_together(pruning):
             for seed in (1, 2, 3):
                 inputs = _inputs(policy, seed)
                 got = model.sample_actions(**inputs, num_steps=3)
-                if seed == 1:  # the warm-up and the capture, each one pass over every encoded slot
-                    assert sizes == [2 * (2 if handle is not None else 3)] * 2, sizes
+                if seed == 1:
+                    # three eager-shaped runs of the call, each one pass over every encoded slot: the time
+                    # conditioning's recording (precompute_time_conditioning=True, the default since session 45),
+                    # the warm-up and the capture (session 62 on an H100: the expectation of two was older)
+                    assert sizes == [2 * (2 if handle is not None else 3)] * 3, sizes
                 torch.testing.assert_close(got, graphs._eager(**inputs, num_steps=3), atol=1e-4, rtol=0)
             assert not graphs.failures, graphs.failures
             assert len(graphs.stats.captures) == 1 and graphs.stats.replays == 2

@@ -154,8 +154,16 @@ def test_every_other_step_waits_while_a_background_step_is_not_collected(tmp_pat
 def test_pending_bg_runs_the_cards_unpassed_tests_and_brings_each_ones_junit_back(tmp_path):
     # on the CPU the two GPU tests skip, which is enough to see them picked from the ledger, run and brought back
     state = tmp_path / "state"
-    env = dict(_bg_env(state, "120"), GEOSCAFFOLD_PENDING_ARGS="--card H100 --match demo_times,pool_tables "
-                                                                "--parallel 2")
+    # a ledger of its own, where those two and a third (filtered out by --match) have not passed on an H100
+    ids = [f"tests/test_gpu_fast_path.py::{name}" for name in (
+        "test_select_op_under_reduce_overhead_creates_no_pool_tables", "test_demo_times_the_whole_call_graph",
+        "test_whole_call_graph_merges_projections[none]")]
+    ledger = tmp_path / "gpu_tests.json"
+    ledger.write_text(json.dumps({"title": "t", "card": "-", "date": "-", "command": "-", "notes": [],
+                                  "columns": ["test", "H100 passed", "H200 passed", "failed or cut"],
+                                  "rows": [[i, "", "s1", ""] for i in ids]}))
+    env = dict(_bg_env(state, "120"), GEOSCAFFOLD_PENDING_ARGS=f"--ledger {ledger} --card H100 "
+                                                                "--match demo_times,pool_tables --parallel 2")
     done = _session(tmp_path / "out", "pending_bg kernel", env)
     log = done.stdout + done.stderr[-3000:]
     assert "== pending_bg: started pid" in done.stdout and "rc=0" in done.stdout, log
