@@ -67,7 +67,8 @@ once a row and its unpruned row both have them. Each compile row also records wh
 (``compile_checks``: frames, graphs and graph breaks of its first call, seconds per compile phase, and the graphs
 a new observation of the same shapes compiled, 0 expected; ``wait_s`` / ``timing_s``: seconds spent waiting for the
 rows compiling beside it and then timing; in a worker, ``build_s``, ``build_wait_s`` (its wave builds one model
-at a time), ``side_by_side`` and, on a GPU, ``build_peak_reserved_gib`` / ``peak_reserved_gib`` (the most
+at a time), ``autotune_benchmarks`` / ``autotune_benchmark_s`` / ``autotune_wait_s`` (inductor's autotuning
+timings, taken one worker of the wave at a time: ``e2e_workers.exclusive_benchmarks``), ``side_by_side`` and, on a GPU, ``build_peak_reserved_gib`` / ``peak_reserved_gib`` (the most
 memory it reserved building, then compiling and timing); ``run``: the process that
 measured it, so that a compile-time ratio is read only between rows of one process, one host). Rows measured at another precision than asked for
 are measured again. ``--parallel-compiles N`` compiles up to N compile rows side by side, one process each, and
@@ -587,7 +588,7 @@ def _inputs(policy: Any, shape: str, batch: int, compile_mode: str | None
 def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
     """One compile row in its own process (``--worker``, started by ``e2e_workers.run_workers``): build, compile,
     wait for the rows compiling beside it, time holding the lock, hand the row and actions to the parent."""
-    from e2e_workers import build_lock, mark_compiling, wait_then_lock, write_result
+    from e2e_workers import build_lock, exclusive_benchmarks, mark_compiling, wait_then_lock, write_result
 
     workdir, mode, shape, batch = Path(args.worker_dir), args.compile_modes, args.shapes, int(args.batches)
     held = []
@@ -607,12 +608,14 @@ def _worker(args: argparse.Namespace, device: torch.device, dtype: str) -> int:
         if device.type == "cuda":
             torch.set_float32_matmul_precision("high")  # (lerobot's constructor set it already: stated here)
         mark_compiling(workdir, args.worker)  # (the row's first call compiles: the parent's clock at its deadline)
-        row, actions = _try_row(policy, inputs, f"compile:{mode} {shape} B={batch}", f"compile:{mode}",
-                                args.methods, device, args, args.iters, new_inputs=new_inputs,
-                                before_timing=lambda: held.append(wait_then_lock(workdir, args.worker, args.workers,
-                                                                                 args.deadline)))
+        with exclusive_benchmarks(workdir) as autotune:
+            row, actions = _try_row(policy, inputs, f"compile:{mode} {shape} B={batch}", f"compile:{mode}",
+                                    args.methods, device, args, args.iters, new_inputs=new_inputs,
+                                    before_timing=lambda: held.append(wait_then_lock(workdir, args.worker,
+                                                                                     args.workers, args.deadline)))
         if row is not None:
-            row["compile_checks"].update(side_by_side=args.workers, build_s=build_s, build_wait_s=build_wait_s)
+            row["compile_checks"].update(side_by_side=args.workers, build_s=build_s, build_wait_s=build_wait_s,
+                                         **autotune)
             if device.type == "cuda":  # (how many rows one card holds side by side, once built)
                 row["compile_checks"].update(build_peak_reserved_gib=build_peak_gib,
                                              peak_reserved_gib=round(torch.cuda.max_memory_reserved() / 2**30, 2))

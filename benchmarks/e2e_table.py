@@ -326,6 +326,28 @@ def _other_run_note(target: Target | None, checks: dict[str, Any]) -> Target | N
     return replace(target, needed=f"{target.needed} (timed in another process than the {other[0]} row)")
 
 
+def _autotuned_beside_note(target: Target | None, checks: dict[str, Any]) -> Target | None:
+    """A speed target (``speedup_*``, ``gs_vs_fastv``) of a mode that autotunes (``"max-autotune"``,
+    ``"max-autotune-no-cudagraphs"``) with a row that autotuned beside other rows without the wave's lock on its
+    timings (``side_by_side`` > 1 and no ``autotune_benchmarks``: compiled before session 65's
+    ``e2e_workers.exclusive_benchmarks``) says so: its kernels were picked by timings other rows' kernels ran
+    through (session 65, 3 slots B = 8: GeoScaffold R = 0.8 9.7% slower than FastV R = 0.8 with the same GEMM
+    shapes). The met flag stays the ratio's."""
+    if target is None or "max-autotune" not in target.engine or not (
+            target.name.startswith("speedup_") or target.name == "gs_vs_fastv"):
+        return target
+    method, _, ratio = target.row.partition("@")
+    other = ("fastv", ratio) if target.name == "gs_vs_fastv" else ("unpruned", "-")
+    records = [checks.get(f"{target.engine}|{target.shape}|{target.batch}|{label}|{r}", {})
+               for label, r in ((method, ratio), other)]
+    if not any(record.get("side_by_side", 1) > 1 and "autotune_benchmarks" not in record for record in records):
+        return target
+    note = "autotuned beside other rows' kernels"
+    if target.needed.endswith(")"):  # (one parenthesis for every note on the target)
+        return replace(target, needed=f"{target.needed[:-1]}; {note})")
+    return replace(target, needed=f"{target.needed} ({note})")
+
+
 def _warm_cache_note(target: Target | None, checks: dict[str, Any]) -> Target | None:
     """A ``compiles`` target with a row on either side that compiled from a cache its earlier attempts had filled
     (``cache.files_before > 0`` in its checks): not a ratio of cold compiles, so not met; it says which rows and
@@ -364,7 +386,8 @@ def check_targets(rows: list[dict[str, Any]], precision: dict[str, str] | None =
                 mine += _compile_check_targets((shape, batch, engine),
                                                [r for r in group if r["engine"] == engine], checks)
                 # (this engine's targets only: a note is added once, however many compile modes follow)
-                mine = [_other_run_note(_warm_cache_note(_side_by_side_note(t, checks), checks), checks) for t in mine]
+                mine = [_autotuned_beside_note(_other_run_note(_warm_cache_note(_side_by_side_note(t, checks), checks), checks),
+                                               checks) for t in mine]
             targets += mine
         compiled = [float(r["total_ms"]) for r in group if r["engine"].startswith("compile:")
                     and r["method"] == "unpruned" and _number(r.get("total_ms"))]

@@ -11,6 +11,9 @@ compare processes on different hosts. Side by side on one 16-core host they fit 
   call: ``compile_s``), then waits in :func:`wait_then_lock` until every worker of its wave has compiled or exited
   (or the time left would not cover the timing), and times its row holding a file lock, so that no row is timed
   while another one compiles or is timed;
+- inductor's autotuning timings (``"max-autotune"``'s GEMM templates, each kernel's configs) are taken one
+  process of the wave at a time (:func:`exclusive_benchmarks`), so that no row picks its kernels by timings
+  that another row's kernels on the same card distorted;
 - each worker writes its row and actions with :func:`write_result`; the parent yields them as they come, so the
   results file is saved after every row, as in a sequential run.
 
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import os
 import signal
 import subprocess
@@ -78,6 +82,59 @@ def build_lock(workdir: Path) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def exclusive_benchmarks(workdir: Path) -> Iterator[dict[str, float]]:
+    """Time inductor's autotuning candidates one worker of the wave at a time; yields this worker's counts
+    (``autotune_benchmarks``, ``autotune_benchmark_s``: seconds timing, ``autotune_wait_s``: seconds waiting for
+    the others), which go into its ``compile_checks``.
+
+    lerobot's ``"max-autotune"`` picks each GEMM's kernel (and inductor each kernel's launch config) by timing the
+    candidates on the card during the compile. Four rows compiling side by side timed them while the others ran
+    their own: in session 65 the same GEMM shape's best candidate read up to 2.9x apart between the rows of one
+    wave and they picked different kernels for it, and GeoScaffold R = 0.8 ran 9.7% slower than FastV R = 0.8 at
+    B = 8 with the same GEMM shapes (both are identical but for a ~10 us selection). Holding the card alone while
+timing takes the other rows' kernels out of those timings (not the host load of their compiles). Every timing inductor takes
+    goes through ``benchmarker.benchmark_gpu`` / ``benchmark_cpu`` (``torch._inductor.runtime.benchmarking``),
+    so those two are wrapped on the process's benchmarker instance, each call under the wave's
+    ``benchmark.lock``; a timing lasts milliseconds, so the wave's compiles still overlap everywhere else. The
+    wait is part of the row's compile_s (a user compiling alone does not wait): it is recorded to be read apart."""
+    from torch._inductor.runtime.benchmarking import benchmarker
+
+    counts = {"autotune_benchmarks": 0, "autotune_benchmark_s": 0.0, "autotune_wait_s": 0.0}
+    lock_path = workdir / "benchmark.lock"
+
+    def locked(timing: Any) -> Any:
+        @functools.wraps(timing)
+        def one_at_a_time(*args: Any, **kwargs: Any) -> Any:
+            asked = time.perf_counter()
+            with open(lock_path, "w") as lock:
+                fcntl.flock(lock, fcntl.LOCK_EX)
+                got = time.perf_counter()
+                try:
+                    return timing(*args, **kwargs)
+                finally:
+                    fcntl.flock(lock, fcntl.LOCK_UN)
+                    counts["autotune_benchmarks"] += 1
+                    counts["autotune_wait_s"] += got - asked
+                    counts["autotune_benchmark_s"] += time.perf_counter() - got
+        return one_at_a_time
+
+    names = ("benchmark_gpu", "benchmark_cpu")
+    shadowed = {name: benchmarker.__dict__[name] for name in names if name in benchmarker.__dict__}
+    for name in names:
+        setattr(benchmarker, name, locked(getattr(benchmarker, name)))
+    try:
+        yield counts
+    finally:
+        for name in names:
+            if name in shadowed:
+                setattr(benchmarker, name, shadowed[name])
+            else:
+                delattr(benchmarker, name)
+        counts["autotune_wait_s"] = round(counts["autotune_wait_s"], 1)
+        counts["autotune_benchmark_s"] = round(counts["autotune_benchmark_s"], 1)
 
 
 def wait_then_lock(workdir: Path, index: int, workers: int, deadline: float | None) -> Any:

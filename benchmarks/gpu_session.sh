@@ -138,7 +138,9 @@
 # wave of 5 ran out of GPU memory then, all five building their float32-initialised models at once (15.7 GiB each);
 # the workers of a wave now build one at a time and release the float32 blocks: a wave of 5 fit in session 62
 # (16.75 GiB reserved while building, 9.9 GiB while timing) but compiled ~425 s a row against ~315 s in waves of 4,
-# the same rows per second, so 4 stays the choice.
+# the same rows per second, so 4 stays the choice. "max-autotune" waves of 4 compiled in 595-659 s a row (session 65,
+# H100); a wave's workers take inductor's autotuning timings one at a time (e2e_workers.exclusive_benchmarks), since
+# timings taken beside the other rows' kernels picked different kernels for one GEMM shape in one wave.
 set -uo pipefail
 out="${1:-benchmarks/results}"
 state="${GEOSCAFFOLD_STATE_DIR:-.gpu_state}"

@@ -261,6 +261,8 @@ def test_compile_rows_compiled_side_by_side_in_worker_processes(tmp_path, counte
         # where a worker's call went besides compiling (how much room --parallel-compiles must leave a row)
         assert checks["build_s"] > 0 and checks["timing_s"] > 0 and checks["wait_s"] >= 0
         assert checks["build_wait_s"] >= 0 and "peak_reserved_gib" not in checks  # (a CUDA figure)
+        # inductor's autotuning timings went through the wave's lock (a count, possibly 0 on a CPU compile)
+        assert checks["autotune_benchmarks"] >= 0 and checks["autotune_wait_s"] >= 0
     # the workers' actions are the model's: another process building it again gets the same unpruned call
     from geoscaffold_kernels.lerobot_tools import build
     from geoscaffold_kernels.lerobot_tools.inputs import make_batch
@@ -328,6 +330,57 @@ def test_a_waves_workers_build_their_models_one_at_a_time(tmp_path, stand_in_wor
     wave = tmp_path / "work" / "wave_0"
     # no worker found another one building while it built
     assert [(wave / f"saw_{i}").read_text() for i in range(3)] == ["", "", ""]
+
+
+def test_a_waves_workers_time_their_autotuning_candidates_one_at_a_time(tmp_path, stand_in_worker):
+    # "max-autotune" picks kernels by timing candidates on the card; side by side, one row's timings ran while the
+    # others' kernels did (session 65: the same GEMM's best candidate read up to 2.9x apart within one wave)
+    run_workers, write = stand_in_worker
+    script = write("from e2e_workers import exclusive_benchmarks\n"
+                   "from torch._inductor.runtime.benchmarking import benchmarker\n"
+                   "def candidate():\n"
+                   "    (workdir / f'timing_{index}').touch()\n"
+                   "    others = [p.name for p in workdir.glob('timing_*') if p.name != f'timing_{index}']\n"
+                   "    with open(workdir / f'saw_{index}', 'a') as saw:\n"
+                   "        saw.write(','.join(others))\n"
+                   "    time.sleep(0.2)\n"
+                   "    (workdir / f'timing_{index}').unlink()\n"
+                   "with exclusive_benchmarks(workdir) as counts:\n"
+                   "    (workdir / f'ready_{index}').touch()\n"
+                   "    while len(list(workdir.glob('ready_*'))) < 3:  # all three time at once without the lock\n"
+                   "        time.sleep(0.01)\n"
+                   "    for _ in range(2):  # inductor's own entry point, as its autotuning calls it\n"
+                   "        benchmarker.benchmark(candidate, device='cpu', warmup=0, rep=0)\n"
+                   "write_result(workdir, index, {'method': 'm', 'ratio': '-', 'total_ms': 1.0, **counts},\n"
+                   "             torch.ones(1))\n")
+    methods = ["unpruned", "fastv@0.8", "geoscaffold@0.8"]
+    got = list(run_workers(script, [], methods, tmp_path / "work", 3, None))
+    rows = {m: row for m, row, _ in got}
+    assert sorted(rows) == sorted(methods) and all(row is not None for row in rows.values())
+    wave = tmp_path / "work" / "wave_0"
+    # no candidate ran while another worker's did
+    assert [(wave / f"saw_{i}").read_text() for i in range(3)] == ["", "", ""]
+    for row in rows.values():
+        assert row["autotune_benchmarks"] == 2
+        assert row["autotune_benchmark_s"] >= 2 * 2 * 0.2 - 0.05  # (warmup and rep: two candidate calls each)
+    # three workers asking at once: someone waited for another one's timings
+    assert max(row["autotune_wait_s"] for row in rows.values()) >= 0.3
+
+
+def test_exclusive_benchmarks_gives_the_benchmarker_back_as_it_was(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from e2e_workers import exclusive_benchmarks
+    from torch._inductor.runtime.benchmarking import benchmarker
+
+    before = {name: getattr(benchmarker, name) for name in ("benchmark_gpu", "benchmark_cpu")}
+    with exclusive_benchmarks(tmp_path) as counts:
+        assert benchmarker.benchmark_cpu is not before["benchmark_cpu"]
+        assert benchmarker.benchmark(lambda: None, device="cpu", warmup=0, rep=0) >= 0
+    assert counts["autotune_benchmarks"] == 1
+    assert "benchmark_cpu" not in benchmarker.__dict__ and "benchmark_gpu" not in benchmarker.__dict__
+    assert {name: getattr(benchmarker, name) for name in before} == before
 
 
 def test_compile_workers_do_not_outlive_a_parent_that_stops(tmp_path, stand_in_worker):
@@ -710,6 +763,38 @@ def test_a_compile_rows_speedup_timed_in_another_process_than_its_unpruned_row_s
     # a row with no process label (older than session 56) says nothing it cannot know
     del checks[key.format("geoscaffold|0.8")]["run"]
     assert speedup().needed == ">= 1.15"
+
+
+def test_a_max_autotune_speedup_whose_rows_autotuned_beside_others_without_the_lock_says_so():
+    # session 65: side by side, "max-autotune" rows picked their kernels by timings the other rows' kernels ran
+    # through; since then a wave's workers take those timings one at a time (autotune_benchmarks in their checks)
+    rows = [*ROWS, _row("compile:max-autotune", "geoscaffold", 0.8, total=27.0, speedup=1.222, compile_s=310.0)]
+    key = "compile:max-autotune|slots3_text200|1|{}"
+    checks = {key.format("unpruned|-"): {"side_by_side": 4, "autotune_benchmarks": 80},
+              key.format("geoscaffold|0.8"): {"side_by_side": 4, "autotune_benchmarks": 75}}
+
+    def speedup():
+        (target,) = [t for t in check_targets(rows_of({**DATA, "rows": rows}), checks=checks)
+                     if t.name == "speedup_r0.8" and t.engine == "compile:max-autotune"]
+        return target
+
+    assert speedup().needed == ">= 1.15" and speedup().met
+    del checks[key.format("unpruned|-")]["autotune_benchmarks"]  # (an older row: autotuned without the lock)
+    assert speedup().needed == ">= 1.15 (autotuned beside other rows' kernels)" and speedup().met
+    checks[key.format("unpruned|-")]["run"] = "2026-12-25T09:43:54Z vm pid 713"  # and another process: one note
+    checks[key.format("geoscaffold|0.8")]["run"] = "2026-12-25T11:12:09Z vm pid 713"
+    assert speedup().needed == (">= 1.15 (timed in another process than the unpruned row; "
+                                "autotuned beside other rows' kernels)")
+    checks[key.format("unpruned|-")]["side_by_side"] = 1  # alone, no lock needed
+    del checks[key.format("unpruned|-")]["run"]
+    assert speedup().needed == ">= 1.15"
+    # a mode that does not autotune GEMMs says nothing of it
+    rows_ro = [*ROWS]
+    checks_ro = {"compile:reduce-overhead|slots3_text200|1|unpruned|-": {"side_by_side": 4},
+                 "compile:reduce-overhead|slots3_text200|1|geoscaffold|0.8": {"side_by_side": 4}}
+    (reduce_overhead,) = [t for t in check_targets(rows_of({**DATA, "rows": rows_ro}), checks=checks_ro)
+                          if t.name == "speedup_r0.8" and t.engine == "compile:reduce-overhead"]
+    assert "autotuned" not in reduce_overhead.needed
 
 
 def test_the_drop_padding_speedup_is_checked_only_where_a_camera_slot_is_masked():
