@@ -313,17 +313,25 @@ def test_a_compile_worker_that_dies_is_a_failed_row_and_does_not_hold_up_the_oth
     assert torch.equal(actions, torch.ones(2))
 
 
+def _alone_while(doing: str, seconds: float, indent: str) -> str:
+    """Stand-in worker lines that mark ``doing`` for ``seconds`` and append to ``saw_<index>`` the other workers
+    found doing it meanwhile (all ``saw_*`` empty: one worker at a time)."""
+    return "".join(indent + line + "\n" for line in (
+        f"(workdir / f'{doing}_{{index}}').touch()",
+        f"others = [p.name for p in workdir.glob('{doing}_*') if p.name != f'{doing}_{{index}}']",
+        "with open(workdir / f'saw_{index}', 'a') as saw:",
+        "    saw.write(','.join(others))",
+        f"time.sleep({seconds})",
+        f"(workdir / f'{doing}_{{index}}').unlink()"))
+
+
 def test_a_waves_workers_build_their_models_one_at_a_time(tmp_path, stand_in_worker):
     # lerobot builds pi0.5 in float32 first (15.7 GiB a process): a wave of 5 building at once ran out of an H100
     run_workers, write = stand_in_worker
     script = write("from e2e_workers import build_lock\n"
                    "with build_lock(workdir):\n"
-                   "    (workdir / f'building_{index}').write_text(str(time.time()))\n"
-                   "    others = [p.name for p in workdir.glob('building_*') if p.name != f'building_{index}']\n"
-                   "    (workdir / f'saw_{index}').write_text(','.join(others))\n"
-                   "    time.sleep(0.5)\n"
-                   "    (workdir / f'building_{index}').unlink()\n"
-                   "write_result(workdir, index, {'method': 'm', 'ratio': '-', 'total_ms': 1.0}, torch.ones(1))\n")
+                   + _alone_while("building", 0.5, "    ")
+                   + "write_result(workdir, index, {'method': 'm', 'ratio': '-', 'total_ms': 1.0}, torch.ones(1))\n")
     methods = ["unpruned", "fastv@0.8", "geoscaffold@0.8"]
     got = list(run_workers(script, [], methods, tmp_path / "work", 3, None))
     assert sorted(m for m, row, _ in got if row is not None) == sorted(methods)
@@ -339,13 +347,8 @@ def test_a_waves_workers_time_their_autotuning_candidates_one_at_a_time(tmp_path
     script = write("from e2e_workers import exclusive_benchmarks\n"
                    "from torch._inductor.runtime.benchmarking import benchmarker\n"
                    "def candidate():\n"
-                   "    (workdir / f'timing_{index}').touch()\n"
-                   "    others = [p.name for p in workdir.glob('timing_*') if p.name != f'timing_{index}']\n"
-                   "    with open(workdir / f'saw_{index}', 'a') as saw:\n"
-                   "        saw.write(','.join(others))\n"
-                   "    time.sleep(0.2)\n"
-                   "    (workdir / f'timing_{index}').unlink()\n"
-                   "with exclusive_benchmarks(workdir) as counts:\n"
+                   + _alone_while("timing", 0.2, "    ")
+                   + "with exclusive_benchmarks(workdir) as counts:\n"
                    "    (workdir / f'ready_{index}').touch()\n"
                    "    while len(list(workdir.glob('ready_*'))) < 3:  # all three time at once without the lock\n"
                    "        time.sleep(0.01)\n"
